@@ -1,0 +1,42 @@
+# FlowS: `make help` lists the targets.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+FLOWS := $(VENV)/bin/flows
+DEMO_DIR ?= runs/demo
+
+.DEFAULT_GOAL := help
+.PHONY: help setup demo test bench lint proto
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-8s %s\n", $$1, $$2}'
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	@# CPU build of torch unless an NVIDIA GPU is present (a plain `torch` request pulls a CUDA build).
+	@if command -v nvidia-smi >/dev/null 2>&1 && nvidia-smi >/dev/null 2>&1; then \
+		$(PY) -m pip install -q torch; \
+	else \
+		$(PY) -m pip install -q torch==2.13.0; \
+	fi
+	$(PY) -m pip install -q -e '.[dev]'
+	@touch $@
+
+setup: $(VENV)/.installed ## create .venv and install flows with its dev tools
+
+demo: setup ## synthesise scenes, prep, train the demo config, validate against a baseline
+	$(PY) -m flows.demo --out $(DEMO_DIR)
+
+test: setup ## run the test suite (CPU)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
+
+bench: setup ## run every benchmark under bench/ (figures in bench/results/)
+	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+lint: setup ## ruff check
+	$(VENV)/bin/ruff check src data_prep tests bench
+
+proto: setup ## regenerate data_prep/proto/*_pb2.py from the .proto files
+	$(PY) -m grpc_tools.protoc -I . --python_out=. --pyi_out=. data_prep/proto/map.proto data_prep/proto/scenario.proto data_prep/proto/motion_submission.proto

@@ -1,0 +1,1 @@
+"""FlowS metrics."""
