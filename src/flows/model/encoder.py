@@ -1,0 +1,154 @@
+"""MTR++-style symmetric, query-centric scene encoder: batch (contracts §4) -> SceneContext (§5)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
+from flows.model.context import SceneContext
+from flows.model.local_attention import LocalAttentionLayer, gather_tokens, nearest_valid
+from flows.model.polyline_encoder import PolylineEncoder
+from flows.model.relative_pose import RelativePoseEmbedding, relative_pose
+
+NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
+
+
+class SceneEncoder(nn.Module):
+    """Polyline tokens for agents and map segments, then local attention over relative poses.
+
+    Every token carries a scene-frame pose but only local-frame features; attention uses only
+    the relative pose of each neighbour in the query token's frame, so every output is
+    invariant to a rigid transform of the scene.
+    """
+
+    def __init__(
+        self,
+        d_model: int = 256,
+        num_layers: int = 6,
+        num_heads: int = 8,
+        ffn_dim: int = 1024,
+        dropout: float = 0.1,
+        num_neighbors: int = 16,
+        memory_size: int = 32,
+        agent_feature_dim: int = AGENT_FEATURE_DIM,
+        map_feature_dim: int = MAP_FEATURE_DIM,
+        num_map_types: int = 21,
+        agent_polyline_layers: int = 3,
+        map_polyline_layers: int = 3,
+        agent_polyline_dim: int | None = None,
+        map_polyline_dim: int = 64,
+        pose_hidden_dim: int = 64,
+        num_agent_types: int = NUM_AGENT_TYPES,
+        attention_backend: str = "sdpa",
+        check_inputs: bool = True,
+    ) -> None:
+        super().__init__()
+        if num_neighbors < 1 or memory_size < 1:
+            raise ValueError(f"SceneEncoder: num_neighbors ({num_neighbors}) and memory_size ({memory_size}) must be >= 1")
+        self.d_model = d_model
+        self.num_neighbors = num_neighbors
+        self.memory_size = memory_size
+        self.num_map_types = num_map_types
+        self.num_agent_types = num_agent_types
+        self.check_inputs = check_inputs
+        self.agent_polyline = PolylineEncoder(
+            agent_feature_dim, agent_polyline_dim or d_model, d_model, agent_polyline_layers
+        )
+        self.map_polyline = PolylineEncoder(map_feature_dim, map_polyline_dim, d_model, map_polyline_layers)
+        self.agent_type_embedding = nn.Embedding(num_agent_types, d_model)
+        self.map_type_embedding = nn.Embedding(num_map_types, d_model)
+        # Shared trunk for the neighbour poses (they do not change across layers); each layer
+        # projects it into its own key/value offsets.
+        self.neighbor_pose = RelativePoseEmbedding(pose_hidden_dim, pose_hidden_dim)
+        self.layers = nn.ModuleList(
+            LocalAttentionLayer(d_model, num_heads, ffn_dim, dropout, pose_hidden_dim, attention_backend)
+            for _ in range(num_layers)
+        )
+        self.final_norm = nn.LayerNorm(d_model)
+        self.memory_pose = RelativePoseEmbedding(d_model, pose_hidden_dim)
+        self.memory_norm = nn.LayerNorm(d_model)
+
+    def _check(self, batch: dict) -> None:
+        required = (
+            "agent_pose", "agent_features", "agent_valid", "agent_mask", "agent_type",
+            "map_pose", "map_features", "map_point_valid", "map_mask", "map_type",
+            "target_index", "target_mask",
+        )  # fmt: skip
+        missing = [k for k in required if k not in batch]
+        if missing:
+            raise KeyError(f"SceneEncoder: batch lacks keys {missing}")
+        B, A = batch["agent_mask"].shape
+        M = batch["map_mask"].shape[1]
+        expect = {
+            "agent_pose": (B, A, 3),
+            "agent_valid": tuple(batch["agent_features"].shape[:3]),
+            "agent_type": (B, A),
+            "map_pose": (B, M, 3),
+            "map_point_valid": tuple(batch["map_features"].shape[:3]),
+            "map_type": (B, M),
+            "target_mask": tuple(batch["target_index"].shape),
+        }
+        for key, shape in expect.items():
+            if tuple(batch[key].shape) != shape:
+                raise ValueError(f"SceneEncoder: batch[{key!r}] has shape {tuple(batch[key].shape)}, expected {shape}")
+        if tuple(batch["agent_features"].shape[:2]) != (B, A) or tuple(batch["map_features"].shape[:2]) != (B, M):
+            raise ValueError("SceneEncoder: agent_features/map_features leading dims do not match agent_mask/map_mask")
+        # One host sync per forward; disable with check_inputs=False where that matters.
+        ti, tm = batch["target_index"], batch["target_mask"]
+        if bool(((ti < 0) | (ti >= A)).masked_select(tm).any()):
+            raise ValueError(f"SceneEncoder: target_index out of range [0, {A}) for a valid target")
+        if bool((~batch["agent_mask"].gather(1, ti.clamp(0, max(A - 1, 0)))).masked_select(tm).any()):
+            raise ValueError("SceneEncoder: a valid target points at a padded agent (agent_mask False)")
+        for key, n in (("agent_type", self.num_agent_types), ("map_type", self.num_map_types)):
+            t = batch[key]
+            if bool(((t < 0) | (t >= n)).any()):
+                raise ValueError(f"SceneEncoder: batch[{key!r}] has codes outside [0, {n})")
+
+    def forward(self, batch: dict) -> SceneContext:
+        """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5)."""
+        if self.check_inputs:
+            self._check(batch)
+        agent_mask = batch["agent_mask"]  # [B, A]
+        map_mask = batch["map_mask"]  # [B, M]
+        agent_valid = batch["agent_valid"] & agent_mask[..., None]  # [B, A, 11]
+        map_valid = batch["map_point_valid"] & map_mask[..., None]  # [B, M, P]
+
+        agent_tok = self.agent_polyline(batch["agent_features"], agent_valid)  # [B, A, D]
+        agent_tok = agent_tok + self.agent_type_embedding(batch["agent_type"].masked_fill(~agent_mask, 0))
+        map_tok = self.map_polyline(batch["map_features"], map_valid)  # [B, M, D]
+        map_tok = map_tok + self.map_type_embedding(batch["map_type"].masked_fill(~map_mask, 0))
+
+        tokens = torch.cat([agent_tok, map_tok], dim=1)  # [B, L, D]
+        token_mask = torch.cat([agent_mask, map_mask], dim=1)  # [B, L]
+        token_pose = torch.cat([batch["agent_pose"], batch["map_pose"]], dim=1)  # [B, L, 3]
+        tokens = tokens * token_mask[..., None].to(tokens.dtype)
+
+        nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, self.num_neighbors)
+        nbr_pose = gather_tokens(token_pose, nbr_index)  # [B, L, k, 3]
+        pose_feat = self.neighbor_pose(relative_pose(token_pose[:, :, None, :], nbr_pose))  # [B, L, k, H_pose]
+        for layer in self.layers:
+            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, token_mask)
+        tokens = self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
+
+        target_mask = batch["target_mask"]  # [B, N]
+        target_index = batch["target_index"].masked_fill(~target_mask, 0)  # [B, N]
+        target_context = gather_tokens(tokens, target_index[..., None])[:, :, 0]  # [B, N, D]
+        target_context = target_context * target_mask[..., None].to(tokens.dtype)
+        target_pose = gather_tokens(token_pose, target_index[..., None])[:, :, 0]  # [B, N, 3]
+
+        mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, self.memory_size)
+        mem_valid = mem_valid & target_mask[..., None]  # [B, N, Km]
+        mem_pose = gather_tokens(token_pose, mem_index)  # [B, N, Km, 3]
+        memory = gather_tokens(tokens, mem_index) + self.memory_pose(
+            relative_pose(target_pose[:, :, None, :], mem_pose)
+        )
+        memory = self.memory_norm(memory) * mem_valid[..., None].to(memory.dtype)  # [B, N, Km, D]
+        return SceneContext(
+            tokens=tokens,
+            token_pose=token_pose,
+            token_mask=token_mask,
+            target_context=target_context,
+            memory=memory,
+            memory_mask=mem_valid,
+        )

@@ -1,0 +1,161 @@
+"""Local (k-nearest-neighbour) attention with relative-pose embeddings, MTR++-style."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+ATTENTION_BACKENDS = ("sdpa", "math")
+
+# The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
+# token is its own attention batch here, so long inputs are split into chunks of this size.
+_SDPA_MAX_BATCH = 32768
+
+
+def nearest_valid(
+    query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The k nearest valid keys of every query by Euclidean distance, nearest first.
+
+    query_xy [B, Lq, 2], key_xy [B, Lk, 2], key_mask [B, Lk] -> (index [B, Lq, k] into the key axis,
+    valid [B, Lq, k]). Padding keys are never selected; slots beyond the number of valid keys are
+    invalid and their index is 0 (a safe gather target whose value must be masked by the caller).
+    """
+    if k < 1:
+        raise ValueError(f"nearest_valid: k must be >= 1, got {k}")
+    dx = query_xy[:, :, None, 0] - key_xy[:, None, :, 0]  # [B, Lq, Lk]
+    dy = query_xy[:, :, None, 1] - key_xy[:, None, :, 1]
+    d2 = dx * dx + dy * dy
+    d2 = d2.masked_fill(~key_mask[:, None, :], math.inf)
+    num_keys = d2.shape[-1]
+    if num_keys < k:
+        d2 = F.pad(d2, (0, k - num_keys), value=math.inf)
+    # NaN (a garbage padded query pose) compares as not finite and ends up invalid too.
+    dist2, index = torch.topk(d2, k, dim=-1, largest=False, sorted=True)  # [B, Lq, k]
+    valid = torch.isfinite(dist2)
+    index = torch.where(valid, index, torch.zeros_like(index))
+    return index, valid
+
+
+def gather_tokens(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x [B, L, C], index [B, Lq, k] -> [B, Lq, k, C]."""
+    B, Lq, k = index.shape
+    flat = index.reshape(B, Lq * k, 1).expand(B, Lq * k, x.shape[-1])
+    return torch.gather(x, 1, flat).reshape(B, Lq, k, x.shape[-1])
+
+
+def neighbour_attention(
+    q: torch.Tensor,
+    key: torch.Tensor,
+    value: torch.Tensor,
+    valid: torch.Tensor,
+    dropout_p: float = 0.0,
+    backend: str = "sdpa",
+) -> torch.Tensor:
+    """Each query attends to its own neighbour set.
+
+    q [B, L, H, dh], key/value [B, L, n, H, dh], valid [B, L, n] -> [B, L, H * dh].
+    Rows without a valid neighbour return zeros (never NaN).
+    """
+    B, L, H, dh = q.shape
+    n = key.shape[2]
+    any_valid = valid.any(dim=-1, keepdim=True)  # [B, L, 1]
+    # An all-False mask row would give NaN; let such rows see slot 0 (finite values) and zero
+    # their output below.
+    first = torch.zeros_like(valid)
+    first[..., 0] = True
+    mask = valid | (first & ~any_valid)
+    q4 = q.reshape(B * L, H, 1, dh)
+    k4 = key.reshape(B * L, n, H, dh).transpose(1, 2)  # [B*L, H, n, dh]
+    v4 = value.reshape(B * L, n, H, dh).transpose(1, 2)
+    m4 = mask.reshape(B * L, 1, 1, n)
+    if backend == "sdpa":
+        outs = [
+            F.scaled_dot_product_attention(qc, kc, vc, attn_mask=mc, dropout_p=dropout_p)
+            for qc, kc, vc, mc in zip(
+                q4.split(_SDPA_MAX_BATCH),
+                k4.split(_SDPA_MAX_BATCH),
+                v4.split(_SDPA_MAX_BATCH),
+                m4.split(_SDPA_MAX_BATCH),
+                strict=True,
+            )
+        ]
+        out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)
+    elif backend == "math":
+        scores = (q4 @ k4.transpose(-1, -2)) / math.sqrt(dh)  # [B*L, H, 1, n]
+        scores = scores.masked_fill(~m4, float("-inf"))
+        weights = torch.softmax(scores, dim=-1)
+        weights = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)
+        out = weights @ v4
+    else:
+        raise ValueError(f"neighbour_attention: backend must be one of {ATTENTION_BACKENDS}, got {backend!r}")
+    out = out.reshape(B, L, H * dh)
+    return out * any_valid.to(out.dtype)
+
+
+class LocalAttentionLayer(nn.Module):
+    """Pre-norm transformer layer where each token attends to its k nearest valid tokens.
+
+    The neighbour's relative pose (in the query token's frame) enters as an embedding added to
+    the keys and the values, so the layer sees only relative geometry.
+    """
+
+    def __init__(
+        self,
+        d_model: int,
+        num_heads: int,
+        ffn_dim: int,
+        dropout: float,
+        pose_dim: int,
+        attention_backend: str = "sdpa",
+    ) -> None:
+        super().__init__()
+        if d_model % num_heads != 0:
+            raise ValueError(f"LocalAttentionLayer: d_model {d_model} not divisible by num_heads {num_heads}")
+        if attention_backend not in ATTENTION_BACKENDS:
+            raise ValueError(f"LocalAttentionLayer: attention_backend must be one of {ATTENTION_BACKENDS}")
+        self.num_heads = num_heads
+        self.dropout = dropout
+        self.attention_backend = attention_backend
+        self.norm_attn = nn.LayerNorm(d_model)
+        self.q_proj = nn.Linear(d_model, d_model)
+        self.kv_proj = nn.Linear(d_model, 2 * d_model)
+        self.pose_proj = nn.Sequential(nn.ReLU(), nn.Linear(pose_dim, 2 * d_model))
+        self.out_proj = nn.Linear(d_model, d_model)
+        self.norm_ffn = nn.LayerNorm(d_model)
+        self.ffn = nn.Sequential(
+            nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+        )
+        self.drop = nn.Dropout(dropout)
+
+    def forward(
+        self,
+        x: torch.Tensor,
+        nbr_index: torch.Tensor,
+        nbr_valid: torch.Tensor,
+        pose_feat: torch.Tensor,
+        token_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D]."""
+        B, L, D = x.shape
+        H = self.num_heads
+        h = self.norm_attn(x)
+        q = self.q_proj(h).reshape(B, L, H, D // H)
+        kv = gather_tokens(self.kv_proj(h), nbr_index) + self.pose_proj(pose_feat)  # [B, L, k, 2D]
+        key, value = kv.chunk(2, dim=-1)
+        n = nbr_index.shape[-1]
+        attn = neighbour_attention(
+            q,
+            key.reshape(B, L, n, H, D // H),
+            value.reshape(B, L, n, H, D // H),
+            nbr_valid,
+            dropout_p=self.dropout if self.training else 0.0,
+            backend=self.attention_backend,
+        )
+        x = x + self.drop(self.out_proj(attn))
+        x = x + self.drop(self.ffn(self.norm_ffn(x)))
+        # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
+        return x * token_mask[..., None].to(x.dtype)

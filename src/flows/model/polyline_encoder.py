@@ -1,0 +1,60 @@
+"""PointNet-style polyline encoder: per-element MLP, max-pool over the valid elements only."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Max over dim -2 of x [..., P, C] using only elements with valid [..., P]; 0 where none is valid."""
+    neg = torch.finfo(x.dtype).min
+    pooled = x.masked_fill(~valid[..., None], neg).amax(dim=-2)  # [..., C]
+    any_valid = valid.any(dim=-1, keepdim=True)  # [..., 1]
+    return torch.where(any_valid, pooled, torch.zeros_like(pooled))
+
+
+def _point_layer(in_dim: int, out_dim: int) -> nn.Module:
+    # LayerNorm (not BatchNorm as in MTR): per-element statistics keep padding from
+    # influencing valid polylines.
+    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+
+
+class PolylineEncoder(nn.Module):
+    """Encode polylines [B, S, P, F] with element mask [B, S, P] into tokens [B, S, out_dim].
+
+    The first half of the point layers sees each element alone; their max-pooled feature is
+    then appended to every element for the remaining layers (PointNet segmentation style), and a
+    final max-pool over valid elements plus an MLP gives the token.
+    """
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 3) -> None:
+        super().__init__()
+        if num_layers < 1:
+            raise ValueError(f"PolylineEncoder: num_layers must be >= 1, got {num_layers}")
+        num_pre = max(1, num_layers // 2)
+        num_post = num_layers - num_pre
+        pre = [_point_layer(in_dim, hidden_dim)] + [_point_layer(hidden_dim, hidden_dim) for _ in range(num_pre - 1)]
+        self.pre = nn.Sequential(*pre)
+        post = [_point_layer(2 * hidden_dim if i == 0 else hidden_dim, hidden_dim) for i in range(num_post)]
+        self.post = nn.Sequential(*post)
+        self.out = nn.Sequential(nn.Linear(hidden_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim))
+        self.in_dim = in_dim
+
+    def forward(self, features: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """features [B, S, P, F], valid [B, S, P] -> tokens [B, S, out_dim] (zeros where no element is valid)."""
+        if features.shape[-1] != self.in_dim:
+            raise ValueError(f"PolylineEncoder: expected feature dim {self.in_dim}, got shape {tuple(features.shape)}")
+        if valid.shape != features.shape[:-1]:
+            raise ValueError(
+                f"PolylineEncoder: valid mask shape {tuple(valid.shape)} does not match features {tuple(features.shape)}"
+            )
+        # Garbage in invalid elements must not reach anything: zero them before the MLP.
+        x = features.to(self.pre[0][0].weight.dtype).masked_fill(~valid[..., None], 0.0)
+        x = self.pre(x)  # [B, S, P, H]
+        if len(self.post) > 0:
+            pooled = masked_max(x, valid)  # [B, S, H]
+            x = torch.cat([x, pooled[..., None, :].expand_as(x)], dim=-1)
+            x = self.post(x)
+        token = self.out(masked_max(x, valid))  # [B, S, out_dim]
+        return token * valid.any(dim=-1, keepdim=True).to(token.dtype)
