@@ -260,3 +260,28 @@ def test_bad_input_is_reported():
     bad = dict(batch, agent_pose=batch["agent_pose"][..., :2])
     with pytest.raises(ValueError, match="agent_pose"):
         enc(bad)
+
+
+def test_permuting_map_segments_permutes_tokens_only():
+    batch = random_batch(seed=12)
+    enc = _encoder()
+    ref = enc(batch)
+    A, M = batch["agent_mask"].shape[1], batch["map_mask"].shape[1]
+    perm = torch.randperm(M, generator=torch.Generator().manual_seed(1))
+    shuffled = dict(batch)
+    for key in ("map_pose", "map_features", "map_point_valid", "map_mask", "map_type"):
+        shuffled[key] = batch[key][:, perm]
+    out = enc(shuffled)
+    torch.testing.assert_close(out.target_context, ref.target_context, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out.tokens[:, A:], ref.tokens[:, A:][:, perm], atol=1e-5, rtol=0)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    batch = random_batch(seed=13)
+    enc = _encoder()
+    ref = enc(batch)
+    dev = torch.device("cuda")
+    out = enc.to(dev)({k: (v.to(dev) if torch.is_tensor(v) else v) for k, v in batch.items()})
+    torch.testing.assert_close(out.target_context.cpu(), ref.target_context, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(out.memory.cpu(), ref.memory, atol=1e-4, rtol=1e-4)

@@ -20,6 +20,14 @@ class SceneEncoder(nn.Module):
     Every token carries a scene-frame pose but only local-frame features; attention uses only
     the relative pose of each neighbour in the query token's frame, so every output is
     invariant to a rigid transform of the scene.
+
+    Arguments (config keys `model.encoder.*`): `d_model`, `num_layers`, `num_heads`, `ffn_dim`,
+    `dropout` of the local-attention layers; `num_neighbors` k tokens each token attends to;
+    `memory_size` Km tokens kept per target in `memory`; polyline encoders with
+    `agent_polyline_layers` x `agent_polyline_dim` (None: d_model) and `map_polyline_layers` x
+    `map_polyline_dim`; `pose_hidden_dim` width of the relative-pose embedding; `attention_backend`
+    "sdpa" (torch scaled_dot_product_attention) or "math" (explicit softmax, same result);
+    `check_inputs` validates shapes, codes and target rows (one host sync per forward).
     """
 
     def __init__(
