@@ -1,0 +1,85 @@
+# FlowS default model (paper sizes, D = 256). Keys equal the constructor arguments:
+#   model.encoder -> flows.model.encoder.SceneEncoder
+#   model.prior   -> flows.model.prior.LearnedPrior (+ `enabled`, `samples` read by FlowsModel)
+#   model.field   -> flows.model.displacement_field.DisplacementField
+#                    (+ `enabled`, `consistency`, `pairing`, `tau_pair` read by FlowsModel)
+#   model.scoring -> flows.model.scoring.ScoringHead
+#   model.nms     -> flows.model.nms.nms
+#   loss          -> flows.losses.objective.FlowsObjective
+#   optim, inference -> flows.module.FlowsModule
+# context_dim of prior/field/scoring is taken from encoder.d_model; num_modes/future_steps of
+# the field and scoring from the prior section.
+model:
+  encoder:
+    d_model: 256
+    num_layers: 6
+    num_heads: 8
+    ffn_dim: 1024
+    dropout: 0.1
+    num_neighbors: 16
+    memory_size: 32
+  prior:
+    enabled: true          # false: base N(0, I) in normalised space (Gaussian CFM baseline)
+    samples: 1             # S anchor samples per mode; Q = num_modes * samples candidates
+    hidden_dim: 128
+    num_layers: 2
+    dropout: 0.15
+    num_modes: 6
+    future_steps: 80
+    num_waypoints: 16
+    decoder_channels: 64
+    init_log_sigma: -0.5   # log sigma at the first step at initialisation
+    log_sigma_rise: 0.5    # ... rising linearly by this much to the last step
+    sigma_min: 0.0
+  field:
+    enabled: true          # false: "prior only" (anchors are the predictions)
+    consistency: true      # false: no L_cons
+    pairing: wta           # wta | posterior | uniform (DESIGN §9.1)
+    tau_pair: 1.0          # metres; posterior pairing draws an anchor with prob softmax(-ADE / tau_pair)
+    hidden_dim: 256
+    time_embed_dim: 64
+    num_heads: 8
+    num_layers: 2
+    dropout: 0.0
+  scoring:
+    hidden_dim: 128
+    num_heads: 4
+    num_layers: 1
+    dropout: 0.0
+  nms:
+    num_out: 6
+    thr_min: 2.5
+    thr_max: 3.5
+    length_min: 10.0       # path length (m) of the top trajectory at which the threshold starts rising
+    length_max: 50.0       # ... and reaches thr_max
+loss:
+  lambda_nll: 1.0
+  lambda_mix: 1.0
+  lambda_ent: 0.01
+  lambda_div: 0.1
+  lambda_flow: 1.0
+  lambda_cons: 1.0
+  lambda_rank: 0.1
+  lambda_conf: 1.0
+  tau_mix: 1.0
+  div_margin: 3.0          # metres (paper: m in [3, 6])
+  consistency_fraction: 0.25
+  consistency_levels: 3    # d in {1/2, 1/4, 1/8}
+  rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
+optim:
+  name: adamw              # adamw | adam
+  lr: 1.0e-4
+  weight_decay: 0.01
+  betas: [0.9, 0.999]
+  schedule: cosine         # cosine | multistep | constant
+  warmup_steps: 1000
+  milestones: [22, 24, 26, 28]   # epochs (multistep)
+  gamma: 0.5
+  min_lr_ratio: 0.01       # cosine floor as a fraction of lr
+  total_steps: null        # null: the Trainer's estimated_stepping_batches
+  ema_decay: 0.999
+  ema_warmup: true
+inference:
+  steps: 1
+  tau: 0.0                 # anchor temperature, also used to draw the training anchors
+  use_ema: true

@@ -1,0 +1,133 @@
+"""The full FlowS objective L = L_prior + L_step + lambda_rank L_PL + lambda_conf L_conf (DESIGN §5)."""
+
+from __future__ import annotations
+
+import torch
+
+from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
+from flows.losses.masking import ade, masked_mean, per_step_mean
+from flows.losses.prior_losses import (
+    diversity_hinge,
+    mixture_kl,
+    mode_nll,
+    negative_entropy,
+    responsibilities,
+)
+from flows.losses.ranking import confidence_loss, plackett_luce_nll
+from flows.model.flows_model import FlowsModel
+
+LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
+
+
+class FlowsObjective:
+    """Computes every loss term on a batch; the weights are the `loss` config section."""
+
+    def __init__(
+        self,
+        lambda_nll: float = 1.0,
+        lambda_mix: float = 1.0,
+        lambda_ent: float = 0.01,
+        lambda_div: float = 0.1,
+        lambda_flow: float = 1.0,
+        lambda_cons: float = 1.0,
+        lambda_rank: float = 0.1,
+        lambda_conf: float = 1.0,
+        tau_mix: float = 1.0,
+        div_margin: float = 3.0,
+        consistency_fraction: float = 0.25,
+        consistency_levels: int = 3,
+        rank_top_m: int | None = None,
+    ) -> None:
+        if tau_mix <= 0 or div_margin <= 0:
+            raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
+        self.weights = {
+            "nll": lambda_nll, "mix": lambda_mix, "ent": lambda_ent, "div": lambda_div,
+            "flow": lambda_flow, "cons": lambda_cons, "rank": lambda_rank, "conf": lambda_conf,
+        }
+        self.tau_mix, self.div_margin = tau_mix, div_margin
+        self.consistency_fraction, self.consistency_levels = consistency_fraction, consistency_levels
+        self.rank_top_m = rank_top_m
+
+    def _pair(self, model: FlowsModel, base, nll, dist_m, sup, generator):
+        """Which anchors carry L_flow / L_cons (DESIGN §9.1) -> (anchors [B, N, P, T, 2], mode [B, N, P])."""
+        a, mode = base.anchors.detach(), base.mode
+        B, N, Q, T, _ = a.shape
+        if base.prior is None:
+            # Gaussian CFM baseline: an independent N(0, I) sample per target (eqs. 1-3).
+            z = torch.randn((B, N, 1, T, 2), generator=generator, device=a.device, dtype=a.dtype)
+            return z, torch.full((B, N, 1), -1, dtype=torch.long, device=a.device)
+        if model.pairing == "uniform":
+            return a, mode
+        if model.pairing == "wta":
+            # Winner mode by NLL, then its sample nearest the ground truth.
+            k_star = nll.argmin(-1)  # [B, N]
+            score = dist_m.masked_fill(mode != k_star[..., None], float("inf"))
+            idx = score.argmin(-1, keepdim=True)
+        else:  # posterior: anchor drawn with probability softmax(-dist / tau_pair)
+            probs = torch.softmax(-dist_m / model.tau_pair, -1).reshape(B * N, Q)
+            idx = torch.multinomial(probs, 1, generator=generator).reshape(B, N, 1)
+        pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
+        return pa, torch.gather(mode, 2, idx)
+
+    def __call__(
+        self,
+        model: FlowsModel,
+        batch: dict,
+        teacher: FlowsModel | None = None,
+        tau: float = 0.0,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Returns every term by name (LOSS_NAMES, unweighted) and 'total' (weighted sum)."""
+        target_type = batch["target_type"]
+        y_m = batch["target_future"]  # [B, N, T, 2] metres, target frame
+        valid = batch["target_future_valid"] & batch["target_mask"][..., None]  # [B, N, T]
+        sup = valid.any(-1)  # [B, N] targets that supervise anything
+        y = model.normalizer.normalize(y_m, target_type)
+        ctx = model.encode(batch)
+        base = model.base(ctx, tau, generator)
+        zero = y.new_zeros(())
+        losses = dict.fromkeys(LOSS_NAMES, zero)
+        q_valid = valid[:, :, None].expand(-1, -1, base.anchors.shape[2], -1)
+        dist_anchor = ade(model.normalizer.denormalize(base.anchors.detach(), target_type), y_m[:, :, None], q_valid)
+
+        nll = None
+        if base.prior is not None:
+            p = base.prior
+            nll = mode_nll(p.mu, p.log_sigma, y, valid)  # [B, N, K]
+            losses["nll"] = masked_mean(nll.min(-1).values, sup)
+            losses["mix"] = masked_mean(mixture_kl(nll, p.logits, self.tau_mix), sup)
+            losses["ent"] = masked_mean(negative_entropy(p.log_sigma, valid, responsibilities(nll, self.tau_mix)), sup)
+            mu_m = model.normalizer.denormalize(p.mu, target_type)
+            losses["div"] = masked_mean(diversity_hinge(mu_m, self.div_margin), batch["target_mask"])
+
+        if model.field is not None:
+            pa, pmode = self._pair(model, base, nll, dist_anchor, sup, generator)
+            P = pa.shape[2]
+            p_valid = valid[:, :, None].expand(-1, -1, P, -1)
+            y_fill = torch.where(p_valid[..., None], y[:, :, None], pa)  # invalid steps stay on the anchor
+            use_cons = model.consistency and teacher is not None and self.weights["cons"] > 0
+            steps = sample_steps(pa.shape[:3], self.consistency_fraction if use_cons else 0.0,
+                                 self.consistency_levels, y.device, generator)
+            x_t = interpolant(pa, y_fill, steps.t)
+            s = model.field(x_t, steps.t, steps.d_student, pmode, ctx)  # [B, N, P, T, 2]
+            pair_sup = sup[..., None].expand(-1, -1, P)
+            flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
+            losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
+            if use_cons:
+                with torch.no_grad():
+                    tctx = teacher.encode(batch)
+                    target = consistency_target(
+                        lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half
+                    )
+                cons_err = per_step_mean((s - target) ** 2, p_valid)
+                losses["cons"] = masked_mean(cons_err, pair_sup & steps.is_consistency)
+
+        # Scoring is trained on the candidates exactly as inference builds them (one step, d = 1).
+        with torch.no_grad():
+            cand = model.refine(base.anchors.detach(), base.mode, ctx, steps=1)
+        conf, selection = model.score(cand, base.init_logit.detach(), ctx)
+        dist = ade(model.normalizer.denormalize(cand, target_type), y_m[:, :, None], q_valid)
+        losses["rank"] = masked_mean(plackett_luce_nll(selection, dist, self.rank_top_m), sup)
+        losses["conf"] = masked_mean(confidence_loss(conf, dist), sup)
+        losses["total"] = sum(self.weights[k] * losses[k] for k in LOSS_NAMES)
+        return losses

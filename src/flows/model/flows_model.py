@@ -1,0 +1,154 @@
+"""FlowsModel: encoder -> prior anchors (or N(0, I)) -> displacement field steps -> scoring -> NMS."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from flows.model.context import SceneContext
+from flows.model.displacement_field import DisplacementField
+from flows.model.nms import nms
+from flows.model.normalizer import TrajectoryNormalizer
+from flows.model.prior import LearnedPrior, PriorOutput, anchors
+from flows.model.scoring import ScoringHead
+
+PAIRINGS = ("wta", "posterior", "uniform")
+
+
+@dataclass
+class BaseSample:
+    """Starting points of the flow for every candidate, in normalised space."""
+
+    anchors: torch.Tensor  # [B, N, Q, T, 2]
+    mode: torch.Tensor  # [B, N, Q] int, -1 for the Gaussian base
+    init_logit: torch.Tensor  # [B, N, Q] log pi_k of the candidate's mode (0 for the Gaussian base)
+    prior: PriorOutput | None
+
+
+class FlowsModel(nn.Module):
+    """The whole predictor; `predict` is the inference path of contracts §5."""
+
+    def __init__(
+        self,
+        encoder: nn.Module,
+        prior: LearnedPrior | None,
+        field: DisplacementField | None,
+        scoring: ScoringHead,
+        normalizer: TrajectoryNormalizer,
+        num_modes: int = 6,
+        future_steps: int = 80,
+        samples: int = 1,
+        consistency: bool = True,
+        pairing: str = "wta",
+        tau_pair: float = 1.0,
+        nms_args: dict | None = None,
+    ) -> None:
+        super().__init__()
+        # A disabled part is None (no unused parameters under DDP).
+        prior_enabled, field_enabled = prior is not None, field is not None
+        if not (prior_enabled or field_enabled):
+            raise ValueError("model: prior.enabled and field.enabled cannot both be false (nothing would predict)")
+        if pairing not in PAIRINGS:
+            raise ValueError(f"model.field.pairing: expected one of {PAIRINGS}, got {pairing!r}")
+        if samples < 1:
+            raise ValueError(f"model.prior.samples must be >= 1, got {samples}")
+        self.encoder, self.prior, self.field, self.scoring = encoder, prior, field, scoring
+        self.normalizer = normalizer
+        self.samples, self.num_modes, self.future_steps = samples, num_modes, future_steps
+        self.prior_enabled, self.field_enabled = prior_enabled, field_enabled
+        self.consistency = consistency and field_enabled
+        self.pairing, self.tau_pair = pairing, tau_pair
+        self.nms_args = dict(nms_args or {})
+
+    @property
+    def num_candidates(self) -> int:
+        """Q = K * S."""
+        return self.num_modes * self.samples
+
+    @classmethod
+    def build(cls, model: dict, normalization: dict | None = None) -> FlowsModel:
+        """Builds from the `model` config section (keys = constructor arguments, see configs/model/flows.yaml)."""
+        from flows.model.encoder import SceneEncoder
+
+        cfg = {k: dict(model.get(k) or {}) for k in ("encoder", "prior", "field", "scoring", "nms")}
+        unknown = set(model) - set(cfg)
+        if unknown:
+            raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted(cfg)})")
+        encoder = SceneEncoder(**cfg["encoder"])
+        d = encoder.d_model
+        prior_cfg, field_cfg = cfg["prior"], cfg["field"]
+        prior_enabled = bool(prior_cfg.pop("enabled", True))
+        samples = int(prior_cfg.pop("samples", 1))
+        field_enabled = bool(field_cfg.pop("enabled", True))
+        consistency = bool(field_cfg.pop("consistency", True))
+        pairing = str(field_cfg.pop("pairing", "wta"))
+        tau_pair = float(field_cfg.pop("tau_pair", 1.0))
+        future_steps = int(prior_cfg.get("future_steps", 80))
+        num_modes = int(prior_cfg.get("num_modes", 6))
+        prior = LearnedPrior(context_dim=d, **prior_cfg) if prior_enabled else None
+        field = (
+            DisplacementField(context_dim=d, num_modes=num_modes, future_steps=future_steps, **field_cfg)
+            if field_enabled
+            else None
+        )
+        scoring = ScoringHead(context_dim=d, future_steps=future_steps, **cfg["scoring"])
+        return cls(
+            encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps),
+            num_modes=num_modes, future_steps=future_steps, samples=samples,
+            consistency=consistency, pairing=pairing, tau_pair=tau_pair, nms_args=cfg["nms"],
+        )
+
+    def encode(self, batch: dict) -> SceneContext:
+        """Scene encoder pass."""
+        return self.encoder(batch)
+
+    def base(self, ctx: SceneContext, tau: float, generator: torch.Generator | None = None) -> BaseSample:
+        """Anchors from the prior (eq. 9), or K*S samples of N(0, I) when the prior is disabled."""
+        c = ctx.target_context
+        B, N, _ = c.shape
+        Q, T = self.num_candidates, self.future_steps
+        if not self.prior_enabled:
+            z = torch.randn((B, N, Q, T, 2), generator=generator, device=c.device, dtype=c.dtype)
+            mode = torch.full((B, N, Q), -1, dtype=torch.long, device=c.device)
+            return BaseSample(z, mode, torch.zeros(B, N, Q, device=c.device, dtype=c.dtype), None)
+        out = self.prior(c)
+        a, mode = anchors(out, tau, self.samples, generator)
+        init = torch.gather(torch.log_softmax(out.logits, -1), 2, mode)
+        return BaseSample(a, mode, init, out)
+
+    def refine(self, x: torch.Tensor, mode: torch.Tensor, ctx: SceneContext, steps: int = 1) -> torch.Tensor:
+        """n equal Euler steps X <- X + (1/n) s(X, i/n, 1/n); n = 1 is Y = A + s(A, 0, 1). [B, N, Q, T, 2]."""
+        if not self.field_enabled:
+            return x
+        if steps < 1:
+            raise ValueError(f"inference.steps must be >= 1, got {steps}")
+        h = 1.0 / steps
+        for i in range(steps):
+            t = torch.full(x.shape[:3], i * h, device=x.device, dtype=x.dtype)
+            x = x + h * self.field(x, t, torch.full_like(t, h), mode, ctx)
+        return x
+
+    def score(self, candidates: torch.Tensor, init_logit: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (conf_logit, selection logit = initial log pi + rank residual), both [B, N, Q]."""
+        conf, rank = self.scoring(candidates, init_logit, ctx)
+        return conf, init_logit + rank
+
+    def select(self, candidates_m: torch.Tensor, conf: torch.Tensor, selection: torch.Tensor) -> dict:
+        """NMS ordered by the selection logit; probabilities from the confidence head over the kept 6."""
+        traj, _, index = nms(candidates_m, selection, **self.nms_args)
+        prob = torch.gather(conf, 2, index).softmax(-1)
+        return {"trajectory": traj, "score": prob, "index": index}
+
+    @torch.no_grad()
+    def predict(self, batch: dict, steps: int = 1, tau: float = 0.0, generator: torch.Generator | None = None) -> dict:
+        """Contracts §5: trajectory [B, N, 6, T, 2] metres (target frame), score [B, N, 6], candidates, candidate_score."""
+        ctx = self.encode(batch)
+        base = self.base(ctx, tau, generator)
+        cand = self.refine(base.anchors, base.mode, ctx, steps)
+        conf, selection = self.score(cand, base.init_logit, ctx)
+        cand_m = self.normalizer.denormalize(cand, batch["target_type"])
+        out = self.select(cand_m, conf, selection)
+        out.update(candidates=cand_m, candidate_score=selection, candidate_conf=conf)
+        return out

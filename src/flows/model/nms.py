@@ -1,0 +1,58 @@
+"""Greedy endpoint NMS with a length-adaptive threshold; always returns exactly num_out trajectories."""
+
+from __future__ import annotations
+
+import torch
+
+
+def adaptive_threshold(
+    top_traj: torch.Tensor, thr_min: float, thr_max: float, length_min: float, length_max: float
+) -> torch.Tensor:
+    """top_traj [..., T, 2] metres -> threshold [...] scaled linearly with its path length, clamped to [thr_min, thr_max]."""
+    start = torch.zeros_like(top_traj[..., :1, :])
+    path = torch.cat([start, top_traj], dim=-2)
+    length = (path[..., 1:, :] - path[..., :-1, :]).norm(dim=-1).sum(-1)
+    frac = ((length - length_min) / max(length_max - length_min, 1e-6)).clamp(0.0, 1.0)
+    return thr_min + (thr_max - thr_min) * frac
+
+
+def nms(
+    traj: torch.Tensor,
+    score: torch.Tensor,
+    num_out: int = 6,
+    thr_min: float = 2.5,
+    thr_max: float = 3.5,
+    length_min: float = 10.0,
+    length_max: float = 50.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """traj [B, N, Q, T, 2] metres, score [B, N, Q] logits -> (traj [B, N, 6, T, 2], prob [B, N, 6], index [B, N, 6]).
+
+    Greedy: repeatedly keep the best unsuppressed candidate and suppress every candidate whose
+    endpoint lies within the threshold of it. When fewer than num_out survive, the remaining
+    slots take the best not-yet-kept candidates in score order. prob = softmax of kept scores.
+    """
+    Q = traj.shape[2]
+    if Q < num_out:
+        raise ValueError(f"nms: need at least num_out={num_out} candidates, got Q={Q}")
+    end = traj[..., -1, :]  # [B, N, Q, 2]
+    dist = torch.cdist(end.float(), end.float())  # [B, N, Q, Q]
+    order = score.argsort(dim=-1, descending=True)
+    top = torch.gather(traj, 2, order[..., :1, None, None].expand(-1, -1, 1, *traj.shape[-2:])).squeeze(2)
+    thr = adaptive_threshold(top, thr_min, thr_max, length_min, length_max)  # [B, N]
+    close = dist < thr[..., None, None]
+    neg_inf = torch.finfo(score.dtype).min
+    available = torch.ones_like(score, dtype=torch.bool)
+    taken = torch.zeros_like(score, dtype=torch.bool)
+    picks = []
+    for _ in range(num_out):  # loop over output slots, vectorised over scenes, targets and candidates
+        pick_free = torch.where(available, score, neg_inf).argmax(-1)  # [B, N]
+        pick_pad = torch.where(taken, neg_inf, score).argmax(-1)
+        pick = torch.where(available.any(-1), pick_free, pick_pad)
+        picks.append(pick)
+        taken = taken.scatter(-1, pick[..., None], True)
+        suppressed = torch.gather(close, 2, pick[..., None, None].expand(-1, -1, 1, Q)).squeeze(2)
+        available = available & ~suppressed & ~taken
+    index = torch.stack(picks, dim=-1)  # [B, N, num_out]
+    out = torch.gather(traj, 2, index[..., None, None].expand(-1, -1, -1, *traj.shape[-2:]))
+    kept_score = torch.gather(score, 2, index)
+    return out, kept_score.softmax(-1), index

@@ -1,0 +1,64 @@
+"""Per-type, per-step standardisation of future trajectories (manifest `normalization`, contracts §3)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# WOMD type code -> row of the normalisation table (VEHICLE, PEDESTRIAN, CYCLIST).
+# UNSET (0) and OTHER (4) use the VEHICLE row: WOMD targets are never of those types,
+# and padded targets are masked out of every loss anyway.
+_TYPE_TO_ROW = (0, 0, 1, 2, 0)
+TYPE_NAMES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+
+
+class TrajectoryNormalizer(nn.Module):
+    """Maps target-frame futures in metres to per-type, per-step standardised units and back."""
+
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        super().__init__()
+        mean = torch.as_tensor(mean, dtype=torch.float32)
+        std = torch.as_tensor(std, dtype=torch.float32)
+        if mean.ndim != 3 or mean.shape[0] != 3 or mean.shape[-1] != 2 or mean.shape != std.shape:
+            raise ValueError(
+                f"normalization: expected mean/std of shape [3, T, 2] with equal shapes, "
+                f"got mean {tuple(mean.shape)} and std {tuple(std.shape)}"
+            )
+        if not bool((std > 0).all()):
+            raise ValueError("normalization: every std entry must be > 0")
+        self.register_buffer("mean", mean)  # [3, T, 2]
+        self.register_buffer("std", std)  # [3, T, 2]
+        self.register_buffer("type_to_row", torch.tensor(_TYPE_TO_ROW, dtype=torch.long), persistent=False)
+
+    @classmethod
+    def from_manifest(cls, normalization: dict | None, future_steps: int = 80) -> TrajectoryNormalizer:
+        """Builds from a manifest `normalization` entry; None gives the identity (mean 0, std 1)."""
+        if normalization is None:
+            return cls(torch.zeros(3, future_steps, 2), torch.ones(3, future_steps, 2))
+        for key in ("types", "mean", "std"):
+            if key not in normalization:
+                raise ValueError(f"normalization: missing key '{key}' (expected types/mean/std, contracts §3)")
+        types = list(normalization["types"])
+        if types != list(TYPE_NAMES):
+            raise ValueError(f"normalization.types: expected {list(TYPE_NAMES)}, got {types}")
+        mean = torch.tensor(normalization["mean"], dtype=torch.float32)
+        std = torch.tensor(normalization["std"], dtype=torch.float32)
+        if mean.shape[1] != future_steps:
+            raise ValueError(f"normalization.mean: expected {future_steps} steps, got shape {tuple(mean.shape)}")
+        return cls(mean, std)
+
+    def _stats(self, target_type: torch.Tensor, extra_dims: int) -> tuple[torch.Tensor, torch.Tensor]:
+        rows = self.type_to_row[target_type.clamp(0, len(_TYPE_TO_ROW) - 1)]  # [B, N]
+        mean, std = self.mean[rows], self.std[rows]  # [B, N, T, 2]
+        shape = rows.shape + (1,) * extra_dims + self.mean.shape[1:]
+        return mean.reshape(shape), std.reshape(shape)
+
+    def normalize(self, traj: torch.Tensor, target_type: torch.Tensor) -> torch.Tensor:
+        """[B, N, ..., T, 2] metres -> standardised units."""
+        mean, std = self._stats(target_type, traj.ndim - target_type.ndim - 2)
+        return (traj - mean) / std
+
+    def denormalize(self, traj: torch.Tensor, target_type: torch.Tensor) -> torch.Tensor:
+        """[B, N, ..., T, 2] standardised units -> metres."""
+        mean, std = self._stats(target_type, traj.ndim - target_type.ndim - 2)
+        return traj * std + mean

@@ -1,0 +1,118 @@
+"""Learned scene-conditioned prior (paper 3.3, eqs. 6-9): K FiLM-modulated modes with mu, sigma, pi."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from flows.model.embeddings import ResidualMLP
+
+
+@dataclass
+class PriorOutput:
+    """Mixture parameters, all in normalised space."""
+
+    mu: torch.Tensor  # [B, N, K, T, 2]
+    log_sigma: torch.Tensor  # [B, N, K, T, 2]
+    logits: torch.Tensor  # [B, N, K]  (log pi up to a constant)
+
+
+class TemporalRefiner(nn.Module):
+    """Small 1D temporal conv decoder refining interpolated coarse waypoints over the T steps."""
+
+    def __init__(self, cond_dim: int, channels: int, kernel_size: int = 5) -> None:
+        super().__init__()
+        pad = kernel_size // 2
+        self.cond = nn.Linear(cond_dim, channels)
+        self.conv_in = nn.Conv1d(2 + channels, channels, kernel_size, padding=pad)
+        self.conv_mid = nn.Conv1d(channels, channels, kernel_size, padding=pad)
+        self.conv_out = nn.Conv1d(channels, 2, kernel_size, padding=pad)
+        # Zero-initialised output: at the start the refiner passes the waypoint curve through.
+        nn.init.zeros_(self.conv_out.weight)
+        nn.init.zeros_(self.conv_out.bias)
+
+    def forward(self, coarse: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """coarse [R, T, 2], z [R, H] -> refined [R, T, 2]."""
+        steps = coarse.shape[1]
+        x = coarse.transpose(1, 2)  # [R, 2, T]
+        cond = self.cond(z)[..., None].expand(-1, -1, steps)  # [R, C, T]
+        h = F.gelu(self.conv_in(torch.cat([x, cond], dim=1)))
+        h = h + F.gelu(self.conv_mid(h))
+        return (x + self.conv_out(h)).transpose(1, 2)
+
+
+class LearnedPrior(nn.Module):
+    """h(c) residual MLP -> z_k = gamma_k * h + beta_k -> heads for mu_k, sigma_k, pi_k."""
+
+    def __init__(
+        self,
+        context_dim: int = 256,
+        hidden_dim: int = 128,
+        num_layers: int = 2,
+        dropout: float = 0.15,
+        num_modes: int = 6,
+        future_steps: int = 80,
+        num_waypoints: int = 16,
+        decoder_channels: int = 64,
+        init_log_sigma: float = -0.5,
+        log_sigma_rise: float = 0.5,
+        sigma_min: float = 0.0,
+    ) -> None:
+        super().__init__()
+        if num_waypoints < 2 or num_waypoints > future_steps:
+            raise ValueError(f"prior.num_waypoints must be in [2, future_steps], got {num_waypoints}")
+        self.num_modes, self.future_steps, self.num_waypoints = num_modes, future_steps, num_waypoints
+        self.sigma_min = float(sigma_min)
+        self.input = nn.Linear(context_dim, hidden_dim)
+        self.h = ResidualMLP(hidden_dim, num_layers, hidden_dim, dropout)
+        self.h_norm = nn.LayerNorm(hidden_dim)
+        # Mode queries q_k; FiLM parameters gamma_k, beta_k are produced from them.
+        self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
+        self.film = nn.Linear(hidden_dim, 2 * hidden_dim)
+        self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
+        self.refiner = TemporalRefiner(hidden_dim, decoder_channels)
+        self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
+        self.logit_head = nn.Linear(hidden_dim, 1)
+        # sigma starts at exp(init_log_sigma) at the first step rising linearly by log_sigma_rise.
+        base = init_log_sigma + log_sigma_rise * torch.linspace(0.0, 1.0, future_steps)
+        self.register_buffer("log_sigma_base", base[:, None].expand(future_steps, 2).clone())  # [T, 2]
+        nn.init.zeros_(self.sigma_head.weight)
+        nn.init.zeros_(self.sigma_head.bias)
+
+    def forward(self, c: torch.Tensor) -> PriorOutput:
+        """c [B, N, D] -> PriorOutput."""
+        B, N, _ = c.shape
+        K, T, W = self.num_modes, self.future_steps, self.num_waypoints
+        h = self.h_norm(self.h(self.input(c)))  # [B, N, H]
+        gamma, beta = self.film(self.mode_queries).chunk(2, dim=-1)  # [K, H] each
+        z = (1.0 + gamma) * h[:, :, None, :] + beta  # [B, N, K, H]
+        waypoints = self.waypoint_head(z).reshape(B * N * K, W, 2)
+        coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
+        mu = self.refiner(coarse, z.reshape(B * N * K, -1)).reshape(B, N, K, T, 2)
+        raw = self.sigma_head(z).reshape(B, N, K, T, 2) + self.log_sigma_base
+        if self.sigma_min > 0:
+            log_sigma = torch.logaddexp(raw, torch.full_like(raw, math.log(self.sigma_min)))
+        else:
+            log_sigma = raw
+        logits = self.logit_head(z).squeeze(-1)  # [B, N, K]
+        return PriorOutput(mu=mu, log_sigma=log_sigma, logits=logits)
+
+
+def anchors(
+    prior_out: PriorOutput, tau: float, samples: int, generator: torch.Generator | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """A_k = mu_k + tau sigma_k eps (eq. 9), S samples per mode, mode-major -> ([B, N, K*S, T, 2], mode [B, N, K*S])."""
+    mu, log_sigma = prior_out.mu, prior_out.log_sigma
+    B, N, K, T, _ = mu.shape
+    mu_s = mu[:, :, :, None].expand(B, N, K, samples, T, 2)
+    if tau > 0:
+        eps = torch.randn(mu_s.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        a = mu_s + tau * log_sigma.exp()[:, :, :, None] * eps
+    else:
+        a = mu_s
+    mode = torch.arange(K, device=mu.device).repeat_interleave(samples).expand(B, N, K * samples)
+    return a.reshape(B, N, K * samples, T, 2), mode
