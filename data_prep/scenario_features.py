@@ -1,0 +1,375 @@
+"""WOMD Scenario -> scene record (docs/contracts.md section 2), vectorised with numpy.
+
+Frames: origin at the SDC's position at the current step, x along its heading;
+`p_scene = R(-h0) (p_global - xy0)` computed in float64, stored as float32. z stays in the global
+frame (the origin holds only x0, y0, h0). Invalid steps hold zeros and are flagged invalid.
+
+Map segments (P = 20 points): WOMD polylines are sampled about every 0.5 m. Lane centres, road
+lines and road edges are cut into pieces where two consecutive points are more than `gap_m`
+(5 m) apart, then thinned to about `spacing_m` (1 m): a point is kept when its arc length along
+the piece enters a new `spacing_m` bin, and the first and last point of every piece are always
+kept (so kept points are a subset of the raw points and ends are exact). Each piece is cut into
+segments of up to P points that share their end point with the next segment (so a polyline stays
+connected). 1 m spacing makes a segment about 19 m long and keeps a real scene's ~20k points in
+~550 segments (~130 KB of float32 points), which is what lets a scene fit the 300 KB budget.
+Crosswalk / speed-bump / driveway polygons keep all their corners and are closed (first point
+repeated at the end); a stop sign is a one-point segment. When there are more than
+`max_map_segments` segments, the ones nearest (closest valid point) to any target's current
+position are kept, in their original order.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from data_prep import wire
+from data_prep.proto import scenario_pb2
+
+NUM_STEPS = 91
+CURRENT_INDEX = 10
+HISTORY_STEPS = 11
+FUTURE_STEPS = 80
+BOX_STEPS = np.arange(15, 91, 5)  # 2 Hz steps 15, 20, ..., 90 (overlap metric)
+POINTS_PER_SEGMENT = 20
+
+# map type codes, contracts section 1
+ROAD_LINE_BASE = 5
+ROAD_EDGE_BASE = 14
+STOP_SIGN = 17
+CROSSWALK = 18
+SPEED_BUMP = 19
+DRIVEWAY = 20
+NUM_MAP_TYPES = 21
+
+_POLYLINE_TAG = {"lane": 0x42, "road_line": 0x12, "road_edge": 0x12}  # LaneCenter.polyline = 8, others = 2
+_POLYGON_TAG = 0x0A  # Crosswalk / SpeedBump / Driveway polygon = 1
+_POLYGON_TYPES = {"crosswalk": CROSSWALK, "speed_bump": SPEED_BUMP, "driveway": DRIVEWAY}
+
+
+class SceneError(ValueError):
+    """A scenario that cannot become a scene record (names the scenario and what is wrong)."""
+
+
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    return (angle + np.pi) % (2.0 * np.pi) - np.pi
+
+
+# ---------------------------------------------------------------- tracks
+
+
+def _states_slow(tracks) -> np.ndarray:
+    return np.array(
+        [
+            [
+                (s.center_x, s.center_y, s.center_z, s.length, s.width, s.height, s.heading,
+                 s.velocity_x, s.velocity_y, float(s.valid))
+                for s in track.states
+            ]
+            for track in tracks
+        ],
+        dtype=np.float64,
+    ).reshape(len(tracks), -1, 10)
+
+
+def track_states(tracks, num_steps: int) -> np.ndarray:
+    """All tracks' states as float64 [num_tracks, num_steps, 10]: x, y, z, l, w, h, heading, vx, vy, valid."""
+    bufs = [t.SerializeToString() for t in tracks]
+    firsts = np.array([wire.skip_to_field(b, 0x1A) for b in bufs], dtype=np.int64)
+    if len(bufs) and (firsts >= 0).all():
+        offsets = np.concatenate([[0], np.cumsum([len(b) for b in bufs])[:-1]]).astype(np.int64)
+        u8 = np.frombuffer(b"".join(bufs), dtype=np.uint8)
+        bounds = wire.record_bounds(u8, offsets + firsts, np.full(len(bufs), num_steps), 0x1A)
+        if bounds is not None:
+            values = wire.decode_records(u8, bounds[0], bounds[1], wire.STATE_FIELDS, wire._STATE_TABLES)
+            if values is not None:
+                return values.reshape(len(bufs), num_steps, 10)
+    return _states_slow(tracks)
+
+
+# ---------------------------------------------------------------- map
+
+
+def _points_slow(points) -> np.ndarray:
+    return np.array([(p.x, p.y, p.z) for p in points], dtype=np.float64).reshape(-1, 3)
+
+
+def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Raw map geometry: per feature float64 [n, 3] points, type code, feature id, is-polyline flag."""
+    kinds, subs, bufs, firsts, counts = [], [], [], [], []
+    types = np.zeros(len(map_features), dtype=np.int64)
+    ids = np.zeros(len(map_features), dtype=np.int64)
+    for i, feature in enumerate(map_features):
+        kind = feature.WhichOneof("feature_data")
+        ids[i] = feature.id
+        sub = getattr(feature, kind) if kind else None
+        if kind == "lane":
+            types[i] = sub.type
+            pts = sub.polyline
+        elif kind == "road_line":
+            types[i] = ROAD_LINE_BASE + sub.type
+            pts = sub.polyline
+        elif kind == "road_edge":
+            types[i] = ROAD_EDGE_BASE + sub.type
+            pts = sub.polyline
+        elif kind in _POLYGON_TYPES:
+            types[i] = _POLYGON_TYPES[kind]
+            pts = sub.polygon
+        elif kind == "stop_sign":
+            types[i] = STOP_SIGN
+            pts = None
+        else:
+            types[i] = -1  # feature without geometry: dropped below
+            pts = None
+        kinds.append(kind)
+        subs.append(sub)
+        if pts is not None and len(pts):
+            b = sub.SerializeToString()
+            bufs.append(b)
+            firsts.append(wire.skip_to_field(b, _POLYLINE_TAG.get(kind, _POLYGON_TAG)))
+            counts.append(len(pts))
+        else:
+            bufs.append(b"")
+            firsts.append(-1)
+            counts.append(0)
+    counts_a = np.array(counts, dtype=np.int64)
+    firsts_a = np.array(firsts, dtype=np.int64)
+    fast = (counts_a > 0) & (firsts_a >= 0)
+    decoded: dict[int, np.ndarray] = {}
+    if fast.any():
+        sel = np.nonzero(fast)[0]
+        lens = np.array([len(bufs[i]) for i in sel], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        u8 = np.frombuffer(b"".join(bufs[i] for i in sel), dtype=np.uint8)
+        tags = u8[offsets + firsts_a[sel]]
+        # lanes and polygons use different tags; record_bounds checks one tag, so group by it
+        for tag in np.unique(tags):
+            group = np.nonzero(tags == tag)[0]
+            gfirst, gcount = offsets[group] + firsts_a[sel][group], counts_a[sel][group]
+            gv = wire.decode_uniform_points(u8, gfirst, gcount, int(tag))
+            if gv is None:
+                gb = wire.record_bounds(u8, gfirst, gcount, int(tag))
+                gv = (
+                    None if gb is None
+                    else wire.decode_records(u8, gb[0], gb[1], wire.POINT_FIELDS, wire._POINT_TABLES)
+                )
+            if gv is None:
+                continue  # that group falls back to the attribute path
+            splits = np.cumsum(counts_a[sel][group])[:-1]
+            for j, pts in zip(group, np.split(gv, splits), strict=True):
+                decoded[int(sel[j])] = pts
+    points: list[np.ndarray] = []
+    for i, (kind, sub) in enumerate(zip(kinds, subs, strict=True)):
+        if i in decoded:
+            points.append(decoded[i])
+        elif kind == "stop_sign":
+            p = sub.position
+            points.append(np.array([[p.x, p.y, p.z]], dtype=np.float64))
+        elif counts_a[i] > 0:
+            points.append(_points_slow(sub.polygon if kind in _POLYGON_TYPES else sub.polyline))
+        else:
+            points.append(np.zeros((0, 3), dtype=np.float64))
+    is_polyline = np.array([k in _POLYLINE_TAG for k in kinds], dtype=bool)
+    return points, types, ids, is_polyline
+
+
+def segment_map(
+    points: list[np.ndarray],
+    types: np.ndarray,
+    ids: np.ndarray,
+    is_polyline: np.ndarray,
+    spacing_m: float = 1.0,
+    gap_m: float = 5.0,
+    points_per_segment: int = POINTS_PER_SEGMENT,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cut features into segments: (points [M, P, 3] float64, valid [M, P], feature row [M])."""
+    P = points_per_segment
+    geo = [
+        np.concatenate([p, p[:1]]) if (not is_polyline[i] and len(p) > 2) else p
+        for i, p in enumerate(points)
+    ]  # close polygons
+    lens = np.array([len(p) for p in geo], dtype=np.int64)
+    keep_feat = (lens > 0) & (types >= 0)
+    lens = np.where(keep_feat, lens, 0)
+    if lens.sum() == 0:
+        return np.zeros((0, P, 3)), np.zeros((0, P), dtype=bool), np.zeros(0, dtype=np.int64)
+    xyz = np.concatenate([geo[i] for i in np.nonzero(keep_feat)[0]])
+    feat = np.repeat(np.arange(len(geo)), lens)
+    n = len(xyz)
+    first_of_feat = np.ones(n, dtype=bool)
+    first_of_feat[1:] = feat[1:] != feat[:-1]
+    poly = is_polyline[feat]
+    step = np.zeros(n)
+    step[1:] = np.linalg.norm(xyz[1:, :2] - xyz[:-1, :2], axis=1)
+    step[first_of_feat] = 0.0
+    start = first_of_feat | (poly & (step > gap_m))
+    step[start] = 0.0
+    # arc length inside each piece
+    cum = np.cumsum(step)
+    piece = np.cumsum(start) - 1
+    arc = cum - cum[np.nonzero(start)[0]][piece]
+    last = np.ones(n, dtype=bool)
+    last[:-1] = start[1:]
+    bins = np.floor(arc / spacing_m)
+    new_bin = np.ones(n, dtype=bool)
+    new_bin[1:] = bins[1:] != bins[:-1]
+    keep = ~poly | start | last | new_bin
+    xyz, piece = xyz[keep], piece[keep]
+    # rank of each kept point inside its piece
+    m = len(xyz)
+    pstart = np.ones(m, dtype=bool)
+    pstart[1:] = piece[1:] != piece[:-1]
+    first_idx = np.nonzero(pstart)[0]
+    pid = np.cumsum(pstart) - 1
+    rank = np.arange(m) - first_idx[pid]
+    plen = np.diff(np.append(first_idx, m))
+    stride = P - 1
+    nseg = np.maximum(1, -(-(plen - 1) // stride))
+    seg_base = np.concatenate([[0], np.cumsum(nseg)[:-1]])
+    is_last = rank == plen[pid] - 1
+    primary = ~(is_last & (rank > 0) & (rank % stride == 0))
+    seg = np.where(primary, rank // stride, rank // stride - 1)
+    slot = np.where(primary, rank % stride, stride)
+    M = int(nseg.sum())
+    out = np.zeros((M, P, 3))
+    valid = np.zeros((M, P), dtype=bool)
+    gseg = seg_base[pid] + seg
+    out[gseg, slot] = xyz
+    valid[gseg, slot] = True
+    dup = (rank > 0) & (rank % stride == 0) & ~is_last  # also the last point of the previous segment
+    out[gseg[dup] - 1, stride] = xyz[dup]
+    valid[gseg[dup] - 1, stride] = True
+    feat_of_piece = feat[keep][first_idx]
+    return out, valid, np.repeat(feat_of_piece, nseg)
+
+
+# ---------------------------------------------------------------- scene
+
+
+def extract_scene(
+    scenario: scenario_pb2.Scenario,
+    split: str,
+    max_map_segments: int = 1024,
+    spacing_m: float = 1.0,
+    gap_m: float = 5.0,
+) -> dict:
+    """Scene record of one Scenario (contracts section 2); `split` 'test' has no future."""
+    sid = scenario.scenario_id
+    if split not in ("train", "val", "test"):
+        raise ValueError(f"split must be train, val or test, got {split!r}")
+    cur = scenario.current_time_index
+    if cur != CURRENT_INDEX:
+        raise SceneError(f"scenario {sid!r}: current_time_index {cur}, expected {CURRENT_INDEX}")
+    tracks = scenario.tracks
+    if not len(tracks):
+        raise SceneError(f"scenario {sid!r}: no tracks")
+    num_steps = len(tracks[0].states)
+    need = HISTORY_STEPS if split == "test" else NUM_STEPS
+    for i, t in enumerate(tracks):
+        if len(t.states) != num_steps or num_steps < need:
+            raise SceneError(
+                f"scenario {sid!r}: track {i} (id {t.id}) has {len(t.states)} states; every track needs "
+                f"the same number, at least {need} for the {split} split"
+            )
+    states = track_states(tracks, num_steps)  # [T, S, 10] float64 global
+    valid_all = states[..., 9] > 0.5
+    sdc = scenario.sdc_track_index
+    if not 0 <= sdc < len(tracks) or not valid_all[sdc, cur]:
+        raise SceneError(f"scenario {sid!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
+    x0, y0, h0 = states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6])
+    c, s = np.cos(h0), np.sin(h0)
+    rot = np.array([[c, s], [-s, c]])  # R(-h0)
+
+    def to_scene_xy(xy: np.ndarray) -> np.ndarray:
+        return (xy - np.array([x0, y0])) @ rot.T
+
+    track_index = np.array([p.track_index for p in scenario.tracks_to_predict], dtype=np.int64)
+    if len(track_index) and (track_index.min() < 0 or track_index.max() >= len(tracks)):
+        raise SceneError(f"scenario {sid!r}: tracks_to_predict index out of range ({track_index.tolist()})")
+    if len(np.unique(track_index)) != len(track_index):
+        raise SceneError(f"scenario {sid!r}: tracks_to_predict repeats a track ({track_index.tolist()})")
+    kept_mask = valid_all[:, :HISTORY_STEPS].any(axis=1)
+    kept_mask[track_index] = True
+    kept = np.nonzero(kept_mask)[0]
+    row_of = np.full(len(tracks), -1, dtype=np.int64)
+    row_of[kept] = np.arange(len(kept))
+    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
+    obj_types = np.array([t.object_type for t in tracks], dtype=np.int8)
+
+    def frame_states(st: np.ndarray) -> np.ndarray:
+        """[..., 10] global -> [..., 9] scene-frame x, y, z, l, w, h, heading, vx, vy (invalid: 0)."""
+        out = np.empty(st.shape[:-1] + (9,))
+        out[..., 0:2] = to_scene_xy(st[..., 0:2])
+        out[..., 2:6] = st[..., 2:6]
+        out[..., 6] = _wrap(st[..., 6] - h0)
+        out[..., 7:9] = st[..., 7:9] @ rot.T
+        out[st[..., 9] <= 0.5] = 0.0
+        return out
+
+    hist = frame_states(states[kept, :HISTORY_STEPS])  # [A, 11, 9]
+    hist_valid = valid_all[kept, :HISTORY_STEPS]
+    n_t = len(track_index)
+    future = np.zeros((n_t, FUTURE_STEPS, 5), dtype=np.float32)
+    future_valid = np.zeros((n_t, FUTURE_STEPS), dtype=bool)
+    box = np.zeros((len(kept), len(BOX_STEPS), 5), dtype=np.float32)
+    box_valid = np.zeros((len(kept), len(BOX_STEPS)), dtype=bool)
+    if split != "test":
+        fut = frame_states(states[track_index, cur + 1 : cur + 1 + FUTURE_STEPS])
+        future[:] = fut[..., [0, 1, 6, 7, 8]]
+        future_valid[:] = valid_all[track_index, cur + 1 : cur + 1 + FUTURE_STEPS]
+        bx = frame_states(states[kept][:, BOX_STEPS])
+        box[:] = bx[..., [0, 1, 3, 4, 6]]
+        box_valid[:] = valid_all[kept][:, BOX_STEPS]
+
+    # map
+    pts, types, ids, is_poly = map_polylines(scenario.map_features)
+    seg_pts, seg_valid, seg_feat = segment_map(pts, types, ids, is_poly, spacing_m, gap_m)
+    seg_xy = to_scene_xy(seg_pts[..., :2])
+    seg_xy[~seg_valid] = 0.0
+    if len(seg_feat) > max_map_segments:
+        if n_t:
+            th = hist[row_of[track_index]]
+            tv = hist_valid[row_of[track_index]]
+            # current position, or the last valid history step when invalid now
+            last = HISTORY_STEPS - 1 - np.argmax(tv[:, ::-1], axis=1)
+            anchors = th[np.arange(n_t), last, :2]
+        else:
+            anchors = np.zeros((1, 2))  # no targets: nearest to the SDC
+        d = np.linalg.norm(seg_xy[:, :, None, :] - anchors[None, None], axis=-1).min(axis=2)  # [M, P]
+        d = np.where(seg_valid, d, np.inf).min(axis=1)
+        sel = np.sort(np.argpartition(d, max_map_segments - 1)[:max_map_segments])
+        seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
+    map_points = np.zeros(seg_pts.shape, dtype=np.float32)
+    map_points[..., :2] = seg_xy
+    map_points[..., 2] = np.where(seg_valid, seg_pts[..., 2], 0.0)
+
+    # traffic lights at the current step, per lane id
+    tl = np.zeros(len(seg_feat), dtype=np.int8)
+    if len(scenario.dynamic_map_states) > cur:
+        lane_state = {ls.lane: ls.state for ls in scenario.dynamic_map_states[cur].lane_states}
+        if lane_state:
+            feat_tl = np.array([lane_state.get(int(i), 0) for i in ids], dtype=np.int8)
+            is_lane = types[seg_feat] <= 3
+            tl = np.where(is_lane, feat_tl[seg_feat], 0).astype(np.int8)
+
+    interest = set(scenario.objects_of_interest)
+    return {
+        "scenario_id": sid,
+        "origin": np.array([x0, y0, h0], dtype=np.float64),
+        "track_ids": track_ids[kept],
+        "object_types": obj_types[kept],
+        "is_sdc": kept == sdc,
+        "is_interest": np.array([int(track_ids[k]) in interest for k in kept], dtype=bool),
+        "history": hist.astype(np.float32),
+        "history_valid": hist_valid,
+        "target_index": row_of[track_index],
+        "target_difficulty": np.array([p.difficulty for p in scenario.tracks_to_predict], dtype=np.int8),
+        "future": future,
+        "future_valid": future_valid,
+        "box_future": box,
+        "box_future_valid": box_valid,
+        "map_points": map_points,
+        "map_point_valid": seg_valid,
+        "map_types": types[seg_feat].astype(np.int8),
+        "map_feature_ids": ids[seg_feat],
+        "map_tl_state": tl,
+    }

@@ -1,0 +1,140 @@
+"""TFRecord framing: lazy reader with both masked CRC32C checks, atomic writer (contracts section 8).
+
+Each record: uint64 length (LE) | uint32 masked_crc32c(length bytes) | data | uint32 masked_crc32c(data),
+with masked = ((crc >> 15) | (crc << 17)) + 0xa282ead8 (mod 2^32), crc = CRC-32C (Castagnoli).
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import google_crc32c
+
+_MASK_DELTA = 0xA282EAD8
+_HEADER = 12  # u64 length + u32 crc
+_FOOTER = 4
+
+
+class TFRecordError(ValueError):
+    """A TFRecord file that cannot be read; names the file, the record index and the byte offset."""
+
+    def __init__(self, path: str | os.PathLike, record_index: int, offset: int, message: str) -> None:
+        self.path = str(path)
+        self.record_index = record_index
+        self.offset = offset
+        self.message = message
+        super().__init__(f"{self.path}: record {record_index} at byte offset {offset}: {message}")
+
+    def __reduce__(self):
+        # keep the exception picklable across worker processes
+        return (type(self), (self.path, self.record_index, self.offset, self.message))
+
+
+@dataclass(frozen=True)
+class Record:
+    """One record's payload, its index in the file and the byte offset of its length field."""
+
+    index: int
+    offset: int
+    data: bytes
+
+
+def masked_crc32c(data: bytes | memoryview) -> int:
+    """TFRecord's masked CRC-32C of `data`."""
+    crc = google_crc32c.value(bytes(data)) if isinstance(data, memoryview) else google_crc32c.value(data)
+    return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
+
+
+def iter_records(path: str | os.PathLike, verify: bool = True) -> Iterator[Record]:
+    """Yield the records of a TFRecord file one at a time, checking both CRCs when `verify`."""
+    path = Path(path)
+    try:
+        f = open(path, "rb")
+    except OSError as exc:
+        raise TFRecordError(path, 0, 0, f"cannot open: {exc.strerror or exc}") from exc
+    with f:
+        size = os.fstat(f.fileno()).st_size
+        if size == 0:
+            raise TFRecordError(path, 0, 0, "empty file (0 bytes): no records")
+        index = 0
+        offset = 0
+        while True:
+            header = f.read(_HEADER)
+            if not header:
+                return
+            if len(header) < 8:
+                raise TFRecordError(
+                    path, index, offset, f"truncated in the length field ({len(header)} of 8 bytes; file size {size})"
+                )
+            if len(header) < _HEADER:
+                raise TFRecordError(
+                    path, index, offset,
+                    f"truncated in the length CRC ({len(header) - 8} of 4 bytes; file size {size})",
+                )
+            length_bytes = header[:8]
+            (length,) = struct.unpack("<Q", length_bytes)
+            (length_crc,) = struct.unpack("<I", header[8:12])
+            if verify and masked_crc32c(length_bytes) != length_crc:
+                raise TFRecordError(
+                    path, index, offset,
+                    f"bad length CRC: stored 0x{length_crc:08x}, computed 0x{masked_crc32c(length_bytes):08x}",
+                )
+            remaining = size - offset - _HEADER
+            if length > remaining:
+                # read nothing huge: a length beyond the file end is a truncation (or garbage caught above)
+                raise TFRecordError(
+                    path, index, offset,
+                    f"truncated in the data: record length {length} but only {max(remaining, 0)} bytes remain",
+                )
+            data = f.read(length)
+            if len(data) < length:
+                raise TFRecordError(path, index, offset, f"truncated in the data ({len(data)} of {length} bytes)")
+            footer = f.read(_FOOTER)
+            if len(footer) < _FOOTER:
+                raise TFRecordError(
+                    path, index, offset, f"truncated in the data CRC ({len(footer)} of 4 bytes)"
+                )
+            (data_crc,) = struct.unpack("<I", footer)
+            if verify:
+                computed = masked_crc32c(data)
+                if computed != data_crc:
+                    raise TFRecordError(
+                        path, index, offset, f"bad data CRC: stored 0x{data_crc:08x}, computed 0x{computed:08x}"
+                    )
+            yield Record(index=index, offset=offset, data=data)
+            index += 1
+            offset += _HEADER + length + _FOOTER
+
+
+def encode_record(payload: bytes) -> bytes:
+    """Frame one payload as a TFRecord record."""
+    length_bytes = struct.pack("<Q", len(payload))
+    return (
+        length_bytes
+        + struct.pack("<I", masked_crc32c(length_bytes))
+        + payload
+        + struct.pack("<I", masked_crc32c(payload))
+    )
+
+
+def write_records(path: str | os.PathLike, payloads: Iterable[bytes]) -> int:
+    """Write payloads as a TFRecord file atomically (temp name + rename); returns the record count."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    count = 0
+    try:
+        with open(tmp, "wb") as f:
+            for payload in payloads:
+                f.write(encode_record(bytes(payload)))
+                count += 1
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return count
