@@ -1,0 +1,98 @@
+"""SceneDataset over real shards (the project's ShardWriter) and FlowsDataModule loaders / resume."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from data_scene_factory import random_scene, write_split
+
+from data_prep.shards import ShardError
+from flows.data.datamodule import FlowsDataModule
+from flows.data.dataset import SceneDataset
+from flows.data.features import scene_to_sample
+
+
+def _scenes(n: int, offset: int = 0) -> list[dict]:
+    return [
+        random_scene(num_agents=6 + i % 4, num_targets=1 + i % 3, num_map=10 + i % 5, seed=offset + i,
+                     scenario_id=f"s{offset + i:03d}")
+        for i in range(n)
+    ]
+
+
+def test_dataset_reads_shards_and_pickles(tmp_path: Path) -> None:
+    scenes = _scenes(7)
+    write_split(tmp_path / "train", scenes, per_shard=3)
+    ds = SceneDataset(tmp_path / "train", max_agents=8, max_map=12)
+    assert len(ds) == 7
+    for i in (0, 4, 6):
+        got, want = ds[i], scene_to_sample(scenes[i], 8, 12)
+        assert got["scenario_id"] == scenes[i]["scenario_id"]
+        for key in ("agent_features", "map_features", "target_future", "target_index"):
+            np.testing.assert_array_equal(got[key], want[key])
+    clone = pickle.loads(pickle.dumps(ds))
+    assert clone._reader is None  # the map is reopened lazily in the worker
+    np.testing.assert_array_equal(clone[5]["agent_features"], ds[5]["agent_features"])
+    assert len(pickle.dumps(ds)) < 20_000
+
+
+def test_sha256_mismatch_is_a_clear_error(tmp_path: Path) -> None:
+    split = write_split(tmp_path / "val", _scenes(4), split="val", per_shard=2)
+    shard = split / "val-00001.shard"
+    data = bytearray(shard.read_bytes())
+    data[200] ^= 0xFF  # flip a byte inside the first scene's arrays
+    shard.write_bytes(bytes(data))
+    with pytest.raises(ShardError, match=r"val-00001\.shard.*sha256"):
+        SceneDataset(split, max_agents=8, max_map=8)
+    SceneDataset(split, max_agents=8, max_map=8, verify=False)  # opt-out still opens
+
+
+def _module(tmp_path: Path, **kw) -> FlowsDataModule:
+    write_split(tmp_path / "train", _scenes(11), per_shard=4)
+    write_split(tmp_path / "val", _scenes(5, offset=100), split="val", per_shard=2)
+    return FlowsDataModule(str(tmp_path), batch_size=2, eval_batch_size=3, num_workers=0, max_agents=8,
+                           max_map=12, seed=5, **kw)
+
+
+def test_datamodule_loaders_and_normalization(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    dm = _module(tmp_path)
+    dm.setup("fit")
+    assert dm.normalization["types"] == ["VEHICLE", "PEDESTRIAN", "CYCLIST"]
+    batches = list(dm.train_dataloader())
+    assert len(batches) == 6 and batches[0]["agent_features"].dtype == torch.float32
+    seen = [sid for b in batches for sid in b["scenario_id"]]
+    assert sorted(seen) == [f"s{i:03d}" for i in range(11)]
+    val = [sid for b in dm.val_dataloader() for sid in b["scenario_id"]]
+    assert val == [f"s{100 + i:03d}" for i in range(5)]
+    # two simulated ranks: disjoint train parts of equal length, val exactly once overall
+    parts, vparts = [], []
+    for rank in range(2):
+        monkeypatch.setattr(dm, "_world", lambda rank=rank: (rank, 2))
+        parts.append([sid for b in dm.train_dataloader() for sid in b["scenario_id"]])
+        vparts.append([sid for b in dm.val_dataloader() for sid in b["scenario_id"]])
+    assert len(parts[0]) == len(parts[1]) == 6
+    assert set(parts[0]) | set(parts[1]) == {f"s{i:03d}" for i in range(11)}
+    assert sorted(vparts[0] + vparts[1]) == val
+
+
+def test_datamodule_resume_continues_at_the_same_batch(tmp_path: Path) -> None:
+    dm = _module(tmp_path)
+    sampler = dm.train_sampler()
+    sampler.set_epoch(3)
+    full = [b["scenario_id"] for b in dm._loader(dm.dataset("train"), sampler, 2, False)]
+    # a checkpoint after 2 batches of epoch 3
+    state = {"epoch": 3, "batches": 2, "batch_size": 2, "world_size": 1, "seed": 5}
+    fresh = FlowsDataModule(str(tmp_path), batch_size=2, num_workers=0, max_agents=8, max_map=12, seed=5)
+    fresh.load_state_dict(state)
+    rest = [b["scenario_id"] for b in fresh.train_dataloader()]
+    assert rest == full[2:]
+    assert len(fresh.train_dataloader()) == len(full)  # next loader: the full next epoch, no offset
+    with pytest.warns(UserWarning, match="restarts from its first batch"):
+        fresh.load_state_dict({**state, "world_size": 4})
+        assert [b["scenario_id"] for b in fresh.train_dataloader()] == full
+    with pytest.raises(KeyError, match="lacks"):
+        fresh.load_state_dict({"epoch": 1})
