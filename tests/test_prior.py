@@ -1,0 +1,76 @@
+"""Learned prior: shapes, sigma initialisation, anchors (eq. 9), the Gaussian base, normalisation."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from batch_factory import random_batch
+from flows.model.flows_model import FlowsModel
+from flows.model.normalizer import TrajectoryNormalizer
+from flows.model.prior import LearnedPrior, anchors
+from tiny_model import tiny_config
+
+
+def _prior(**kw):
+    torch.manual_seed(0)
+    return LearnedPrior(context_dim=16, hidden_dim=32, num_modes=4, future_steps=20, num_waypoints=5, decoder_channels=8, **kw).eval()
+
+
+def test_prior_shapes_and_sigma_initialisation():
+    prior = _prior()
+    out = prior(torch.randn(2, 3, 16))
+    assert out.mu.shape == (2, 3, 4, 20, 2) and out.log_sigma.shape == (2, 3, 4, 20, 2) and out.logits.shape == (2, 3, 4)
+    ls = out.log_sigma
+    assert torch.allclose(ls[..., 0, :], torch.full_like(ls[..., 0, :], -0.5))  # initial log sigma -0.5 ...
+    assert bool((ls[..., 1:, :] > ls[..., :-1, :]).all())  # ... rising with the step
+    assert torch.allclose(ls[..., -1, :], torch.zeros_like(ls[..., -1, :]))
+    assert not torch.allclose(out.mu[:, :, 0], out.mu[:, :, 1])  # FiLM'd modes differ
+
+
+def test_sigma_min_is_a_floor():
+    prior = _prior(sigma_min=0.5, init_log_sigma=-5.0, log_sigma_rise=0.0)
+    out = prior(torch.randn(2, 3, 16))
+    assert bool((out.log_sigma >= math.log(0.5)).all())
+    assert torch.allclose(out.log_sigma.exp(), torch.full_like(out.log_sigma, 0.5 + math.exp(-5.0)), atol=1e-6)
+
+
+def test_anchors_follow_reparameterisation():
+    prior = _prior()
+    out = prior(torch.randn(1, 2, 16))
+    a0, mode = anchors(out, 0.0, 3)
+    assert a0.shape == (1, 2, 12, 20, 2) and mode[0, 0].tolist() == [0, 0, 0, 1, 1, 1, 2, 2, 2, 3, 3, 3]
+    assert torch.equal(a0[:, :, 3], out.mu[:, :, 1])  # tau = 0: anchors are the means
+    tau, S = 0.7, 4000
+    a, mode = anchors(out, tau, S, torch.Generator().manual_seed(0))
+    eps = (a.reshape(1, 2, 4, S, 20, 2) - out.mu[:, :, :, None]) / (tau * out.log_sigma.exp()[:, :, :, None])
+    assert abs(eps.mean().item()) < 0.01 and abs(eps.std().item() - 1.0) < 0.01
+
+
+def test_disabled_prior_gives_standard_normal_base():
+    cfg = tiny_config(prior={"enabled": False, "samples": 50})
+    model = FlowsModel.build(cfg["model"]).eval()
+    assert model.prior is None
+    ctx = model.encode(random_batch())
+    base = model.base(ctx, tau=0.3, generator=torch.Generator().manual_seed(0))
+    z = base.anchors  # [B, N, 300, 80, 2]
+    assert z.shape[2] == 300 and bool((base.mode == -1).all()) and bool((base.init_logit == 0).all())
+    assert abs(z.mean().item()) < 0.01 and abs(z.std().item() - 1.0) < 0.01
+    per_dim_std = z.reshape(-1, 160).std(0)
+    assert float((per_dim_std - 1).abs().max()) < 0.1
+
+
+def test_normalizer_round_trip_and_errors():
+    g = torch.Generator().manual_seed(0)
+    mean, std = torch.randn(3, 80, 2, generator=g), torch.rand(3, 80, 2, generator=g) + 0.5
+    norm = TrajectoryNormalizer.from_manifest({"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": mean.tolist(), "std": std.tolist(), "count": [1, 1, 1]})
+    traj = torch.randn(2, 3, 6, 80, 2, generator=g)
+    types = torch.tensor([[1, 2, 3], [3, 0, 1]])
+    z = norm.normalize(traj, types)
+    assert torch.allclose(z[0, 1], (traj[0, 1] - mean[1]) / std[1], atol=1e-6)  # PEDESTRIAN row
+    assert torch.allclose(z[1, 0], (traj[1, 0] - mean[2]) / std[2], atol=1e-6)  # CYCLIST row
+    assert torch.allclose(norm.denormalize(z, types), traj, atol=1e-5)
+    with pytest.raises(ValueError, match="std"):
+        TrajectoryNormalizer.from_manifest({"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": mean.tolist()})
