@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import torch
-
 from batch_factory import random_batch
-from flows.model.flows_model import FlowsModel
 from tiny_model import tiny_config
+
+from flows.model.flows_model import FlowsModel
 
 
 def _model(**overrides):

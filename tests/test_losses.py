@@ -6,14 +6,20 @@ import itertools
 import math
 
 import torch
-
 from batch_factory import random_batch
+from tiny_model import tiny_config
+
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
-from flows.losses.prior_losses import diversity_hinge, mixture_kl, mode_nll, negative_entropy, responsibilities
+from flows.losses.prior_losses import (
+    diversity_hinge,
+    mixture_kl,
+    mode_nll,
+    negative_entropy,
+    responsibilities,
+)
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
 from flows.model.flows_model import FlowsModel
-from tiny_model import tiny_config
 
 torch.set_default_dtype(torch.float32)
 

@@ -6,12 +6,12 @@ import math
 
 import pytest
 import torch
-
 from batch_factory import random_batch
+from tiny_model import tiny_config
+
 from flows.model.flows_model import FlowsModel
 from flows.model.normalizer import TrajectoryNormalizer
 from flows.model.prior import LearnedPrior, anchors
-from tiny_model import tiny_config
 
 
 def _prior(**kw):
