@@ -136,3 +136,41 @@ def from_batch(batch: dict) -> TargetGroundTruth:
         scenario_ids=list(batch.get("scenario_id", [])),
         object_id=ids[b_idx, n_idx].to(torch.int64) if ids is not None else None,
     )
+
+
+def from_scene_records(records: Sequence[dict]) -> TargetGroundTruth:
+    """GT of the targets of prepared scene records (contracts section 2), in each record's scene frame."""
+    max_rows = max([len(r["track_ids"]) for r in records], default=0)
+    boxes = torch.zeros(len(records), max_rows, C.NUM_PREDICTION_POINTS, 5, dtype=torch.float64)
+    box_valid = torch.zeros(len(records), max_rows, C.NUM_PREDICTION_POINTS, dtype=torch.bool)
+    parts: dict[str, list] = {k: [] for k in ("type", "states", "valid", "size", "scene", "row", "id")}
+    for i, rec in enumerate(records):
+        rows = len(rec["track_ids"])
+        boxes[i, :rows] = torch.as_tensor(np.asarray(rec["box_future"], dtype=np.float64))
+        current_valid = torch.as_tensor(np.asarray(rec["history_valid"])[:, -1])
+        box_valid[i, :rows] = torch.as_tensor(np.asarray(rec["box_future_valid"])) & current_valid[:, None]
+        target = torch.as_tensor(np.asarray(rec["target_index"], dtype=np.int64))
+        history = torch.as_tensor(np.asarray(rec["history"], dtype=np.float64))[target, -1]  # [N, 9]
+        current = history[:, [0, 1, 6, 7, 8]]
+        future = torch.as_tensor(np.asarray(rec["future"], dtype=np.float64))
+        parts["states"].append(torch.cat([current[:, None], future], dim=1))
+        parts["valid"].append(torch.cat([current_valid[target, None], torch.as_tensor(np.asarray(rec["future_valid"]))], 1))
+        parts["size"].append(boxes[i, target, :, 2:4])
+        parts["type"].append(torch.as_tensor(np.asarray(rec["object_types"], dtype=np.int64))[target])
+        parts["scene"].append(torch.full((len(target),), i, dtype=torch.int64))
+        parts["row"].append(target)
+        parts["id"].append(torch.as_tensor(np.asarray(rec["track_ids"], dtype=np.int64))[target])
+    def cat(name: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
+        return torch.cat(parts[name]) if parts[name] else torch.zeros(shape, dtype=dtype)
+    return TargetGroundTruth(
+        object_type=cat("type", (0,), torch.int64),
+        states=cat("states", (0, 81, 5), torch.float64),
+        valid=cat("valid", (0, 81), torch.bool).bool(),
+        size=cat("size", (0, 16, 2), torch.float64),
+        boxes=boxes,
+        box_valid=box_valid,
+        scene_index=cat("scene", (0,), torch.int64),
+        row=cat("row", (0,), torch.int64),
+        scenario_ids=[str(r["scenario_id"]) for r in records],
+        object_id=cat("id", (0,), torch.int64),
+    )

@@ -1,0 +1,1 @@
+"""Predictions files (npz) and WOMD challenge submissions."""
