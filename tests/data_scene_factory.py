@@ -1,4 +1,4 @@
-"""Random scene records in the layout of docs/contracts.md section 2, and helpers to shard them."""
+"""Random scene records (docs/contracts.md section 2), helpers to shard them, invariance tolerances."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from data_prep.shards import SCHEMA_VERSION, ShardWriter, write_manifest
+from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
 
 
 def random_scene(
@@ -150,3 +151,52 @@ def write_split(directory: Path, scenes: list[dict], split: str = "train", per_s
     }
     write_manifest(directory, manifest)
     return directory
+
+
+# ------------------------------------------------ invariance tolerances (float32 records)
+EPS32 = float(np.finfo(np.float32).eps)
+
+
+def _assert_within(a: np.ndarray, b: np.ndarray, tol: np.ndarray, what: str) -> None:
+    """|a - b| <= tol (tol broadcast over the trailing axes), with the worst offender in the message."""
+    tol = tol.reshape(tol.shape + (1,) * (a.ndim - tol.ndim))
+    excess = np.abs(a.astype(np.float64) - b) - tol
+    worst = np.unravel_index(np.argmax(excess), excess.shape)
+    assert excess.max() <= 0, f"{what}: |diff| exceeds tolerance by {excess.max():.3g} at {worst}"
+
+
+def assert_map_features_close(a: dict, b: dict) -> None:
+    """Samples' map features equal to 1e-5, or to 4 float32 ulps of the segment's distance from the
+    scene origin when larger (records hold scene-frame points as float32); unit directions to that
+    rounding over the segment's shortest step."""
+    feats, valid = a["map_features"], a["map_point_valid"]
+    reach = np.abs(a["map_pose"][:, :2]).max(-1) + np.abs(feats[..., :2]).max(axis=(1, 2))  # [M]
+    step = np.linalg.norm(feats[:, 1:, :2] - feats[:, :-1, :2], axis=-1)
+    min_step = np.where(valid[:, 1:] & valid[:, :-1], step, np.inf).min(axis=1)
+    min_step = np.where(np.isfinite(min_step), np.maximum(min_step, 1e-3), 1.0)
+    tol = np.maximum(1e-5, 4 * EPS32 * reach)  # rounding of the points and of the heading's baseline
+    keep = [i for i in range(MAP_FEATURE_DIM) if i not in (3, 4)]
+    _assert_within(feats[..., keep], b["map_features"][..., keep], tol, "map features")
+    dir_tol = np.maximum(1e-5, 4 * EPS32 * reach / min_step)
+    _assert_within(feats[..., 3:5], b["map_features"][..., 3:5], dir_tol, "map directions")
+
+
+def assert_target_future_close(a: dict, b: dict) -> None:
+    """Target-frame futures equal to 1e-5, plus the float32 rounding of the target's heading (WOMD
+    stores headings as float32) times the distance travelled, plus 4 ulps of the scene-frame reach."""
+    fut = a["target_future"].astype(np.float64)  # [N, 80, 2]
+    reach = np.abs(a["agent_pose"][a["target_index"], :2]).max(-1)[:, None] + np.abs(fut).max(-1)
+    tol = 1e-5 + 2 * EPS32 * math.pi * np.linalg.norm(fut, axis=-1) + 4 * EPS32 * reach  # [N, 80]
+    _assert_within(a["target_future"], b["target_future"], tol, "target futures")
+
+
+def assert_agent_features_close(a: dict, b: dict) -> None:
+    """Samples' agent features equal to 1e-5 (or 2 float32 ulps of the agent's distance when larger),
+    except ax/ay: a 0.1 s difference of float32 velocities carries their rounding x10."""
+    feats = a["agent_features"]
+    reach = np.abs(a["agent_pose"][:, :2]).max(-1) + np.abs(feats[..., :2]).max(axis=(1, 2))  # [A]
+    speed = np.abs(feats[..., 5:7]).max(axis=(1, 2))
+    keep = [i for i in range(AGENT_FEATURE_DIM) if i not in (7, 8)]
+    _assert_within(feats[..., keep], b["agent_features"][..., keep], np.maximum(1e-5, 2 * EPS32 * reach), "agents")
+    acc_tol = np.maximum(1e-5, 4 * EPS32 * np.maximum(speed, 1.0) / 0.1)
+    _assert_within(feats[..., 7:9], b["agent_features"][..., 7:9], acc_tol, "agent accelerations")

@@ -6,7 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from data_scene_factory import random_scene, rigid_transform_scene
+from data_scene_factory import (
+    assert_agent_features_close,
+    assert_map_features_close,
+    assert_target_future_close,
+    random_scene,
+    rigid_transform_scene,
+)
 
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM, scene_to_sample
 
@@ -15,26 +21,6 @@ def _rot(theta: float) -> np.ndarray:
     """Matrix taking scene-frame vectors into a frame of heading theta."""
     c, s = math.cos(theta), math.sin(theta)
     return np.array([[c, s], [-s, c]])
-
-
-def assert_agent_features_close(a: np.ndarray, b: np.ndarray, history: np.ndarray) -> None:
-    """Equal to 1e-5, except ax/ay: a 0.1 s difference of float32 velocities carries their rounding x10."""
-    speed = float(np.abs(history[..., 7:9]).max())
-    acc_tol = 4 * np.finfo(np.float32).eps * max(speed, 1.0) / 0.1
-    keep = [i for i in range(AGENT_FEATURE_DIM) if i not in (7, 8)]
-    np.testing.assert_allclose(a[..., keep], b[..., keep], atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(a[..., 7:9], b[..., 7:9], atol=max(acc_tol, 1e-5))
-
-
-def assert_map_features_close(a: np.ndarray, b: np.ndarray, points: np.ndarray, valid: np.ndarray) -> None:
-    """Equal to 1e-5, except the unit directions: float32 rounding of the points over their spacing."""
-    pair = valid[:, 1:] & valid[:, :-1]
-    step = np.linalg.norm(points[:, 1:, :2] - points[:, :-1, :2], axis=-1)[pair]
-    reach = float(np.abs(points[..., :2]).max())
-    dir_tol = 4 * np.finfo(np.float32).eps * max(reach, 1.0) / max(float(step.min()), 1e-3)
-    keep = [i for i in range(MAP_FEATURE_DIM) if i not in (3, 4)]
-    np.testing.assert_allclose(a[..., keep], b[..., keep], atol=1e-5, rtol=1e-5)
-    np.testing.assert_allclose(a[..., 3:5], b[..., 3:5], atol=max(dir_tol, 1e-5))
 
 
 def test_agent_features_match_direct_computation() -> None:
@@ -83,9 +69,9 @@ def test_map_features_match_direct_computation() -> None:
     for m in range(25):
         idx = [p for p in range(20) if valid[m, p]]
         origin = pts[m, idx[0], :2]
-        dirs = [pts[m, p + 1, :2] - pts[m, p, :2] for p in idx if p + 1 in idx]
-        mean = sum((d / np.linalg.norm(d) for d in dirs), np.zeros(2))
-        heading = math.atan2(mean[1], mean[0]) if np.linalg.norm(mean) > 1e-6 else 0.0
+        far = max(idx, key=lambda p: np.linalg.norm(pts[m, p, :2] - origin))
+        chord = pts[m, far, :2] - origin
+        heading = math.atan2(chord[1], chord[0]) if np.linalg.norm(chord) > 1e-6 else 0.0
         np.testing.assert_allclose(sample["map_pose"][m], [*origin, heading], atol=1e-5)
         R = _rot(heading)
         for p in range(20):
@@ -173,9 +159,9 @@ def test_local_features_invariant_to_rigid_motion_of_scene(angle: float, shift: 
     moved = rigid_transform_scene(scene, angle, shift)
     a = scene_to_sample(scene, max_agents=12, max_map=25)
     b = scene_to_sample(moved, max_agents=12, max_map=25)
-    np.testing.assert_allclose(a["target_future"], b["target_future"], atol=1e-5, rtol=1e-5)
-    assert_map_features_close(a["map_features"], b["map_features"], scene["map_points"], scene["map_point_valid"])
-    assert_agent_features_close(a["agent_features"], b["agent_features"], scene["history"])
+    assert_target_future_close(a, b)
+    assert_map_features_close(a, b)
+    assert_agent_features_close(a, b)
     for key in ("agent_valid", "map_point_valid", "agent_type", "map_type", "target_index"):
         np.testing.assert_array_equal(a[key], b[key])
     # poses move with the scene

@@ -98,15 +98,20 @@ def agent_features(
 
 
 def segment_poses(points: np.ndarray, point_valid: np.ndarray) -> np.ndarray:
-    """Pose of each map segment: first valid point, heading of the mean unit direction (0 when undefined)."""
+    """Pose of each map segment: first valid point, heading towards the valid point farthest from it.
+
+    For a polyline that does not fold back this is the chord, i.e. the mean of its step vectors;
+    for a closed polygon (crosswalk, speed bump) a diagonal. The longest baseline keeps the heading
+    well conditioned against float32 rounding; a single-point segment (stop sign) gets heading 0.
+    """
     # points [M, P, 3], point_valid [M, P] -> [M, 3]
     num = points.shape[0]
     first = np.argmax(point_valid, axis=1)
     origin = points[np.arange(num), first, :2]
-    unit, _ = _unit_steps(points, point_valid)
-    mean = unit.sum(axis=1)  # [M, 2]
-    norm = np.sqrt((mean**2).sum(-1))
-    heading = np.where(norm > _EPS, np.arctan2(mean[:, 1], mean[:, 0]), 0.0)
+    offset = points[..., :2] - origin[:, None, :]
+    dist2 = np.where(point_valid, (offset**2).sum(-1), -1.0)
+    far = offset[np.arange(num), np.argmax(dist2, axis=1)]
+    heading = np.where((far**2).sum(-1) > _EPS**2, np.arctan2(far[:, 1], far[:, 0]), 0.0)
     pose = np.concatenate([origin, heading[:, None]], axis=-1).astype(np.float32)
     pose[~point_valid.any(axis=1)] = 0.0
     return pose
