@@ -1,0 +1,13 @@
+# Diagnostic (DESIGN.md 9.1): the prior's anchors are the predictions (no displacement field).
+defaults:
+  - experiment: flows_womd
+  - _self_
+
+run:
+  name: anchors_only
+model:
+  prior:
+    enabled: true
+  field:
+    enabled: false
+    consistency: false

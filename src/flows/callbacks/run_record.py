@@ -1,0 +1,24 @@
+"""Puts the resolved run config (and its schema version) into every checkpoint Lightning writes."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning.pytorch as pl
+from lightning.pytorch.callbacks import Callback
+
+from flows.config.schema import SCHEMA_VERSION
+
+TRAINING_KIND = "training"
+
+
+class RunRecord(Callback):
+    """checkpoint['kind'] = 'training', checkpoint['flows'] = {config, config_schema_version}."""
+
+    def __init__(self, config: dict[str, Any]) -> None:
+        self.config = config
+
+    def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict[str, Any]) -> None:
+        """Add the record (the loaders of flows.inference dispatch on `kind`)."""
+        checkpoint["kind"] = TRAINING_KIND
+        checkpoint["flows"] = {"config": self.config, "config_schema_version": SCHEMA_VERSION}
