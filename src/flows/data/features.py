@@ -106,24 +106,20 @@ def segment_poses(points: np.ndarray, point_valid: np.ndarray) -> np.ndarray:
     """
     # points [M, P, 3], point_valid [M, P] -> [M, 3]
     num = points.shape[0]
+    rows = np.arange(num)
     first = np.argmax(point_valid, axis=1)
-    origin = points[np.arange(num), first, :2]
-    offset = points[..., :2] - origin[:, None, :]
-    dist2 = np.where(point_valid, (offset**2).sum(-1), -1.0)
-    far = offset[np.arange(num), np.argmax(dist2, axis=1)]
-    heading = np.where((far**2).sum(-1) > _EPS**2, np.arctan2(far[:, 1], far[:, 0]), 0.0)
-    pose = np.concatenate([origin, heading[:, None]], axis=-1).astype(np.float32)
-    pose[~point_valid.any(axis=1)] = 0.0
+    origin = points[rows, first, :2]
+    ox = points[..., 0] - origin[:, 0:1]
+    oy = points[..., 1] - origin[:, 1:2]
+    dist2 = ox * ox + oy * oy
+    dist2[~point_valid] = -1.0
+    far = np.argmax(dist2, axis=1)
+    fx, fy = ox[rows, far], oy[rows, far]
+    pose = np.empty((num, 3), dtype=np.float32)
+    pose[:, :2] = origin
+    pose[:, 2] = np.where(fx * fx + fy * fy > _EPS**2, np.arctan2(fy, fx), 0.0)
+    pose[~point_valid[rows, first]] = 0.0  # no valid point at all
     return pose
-
-
-def _unit_steps(points: np.ndarray, point_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit vectors point i -> i+1 (scene frame) [M, P-1, 2], zero where either end is invalid or they coincide."""
-    step = points[:, 1:, :2] - points[:, :-1, :2]
-    norm = np.sqrt((step**2).sum(-1))
-    ok = point_valid[:, 1:] & point_valid[:, :-1] & (norm > _EPS)
-    unit = np.where(ok[..., None], step / np.maximum(norm, _EPS)[..., None], 0.0)
-    return unit, ok
 
 
 def select_map(points: np.ndarray, point_valid: np.ndarray, target_xy: np.ndarray, max_map: int) -> np.ndarray:
@@ -157,23 +153,28 @@ def map_features(points: np.ndarray, point_valid: np.ndarray, pose: np.ndarray, 
     cos = np.cos(pose[:, 2:3])
     sin = np.sin(pose[:, 2:3])
     x, y = _rotate(points[..., 0] - pose[:, 0:1], points[..., 1] - pose[:, 1:2], cos, sin)
-    unit, _ = _unit_steps(points, point_valid)
-    dx, dy = _rotate(unit[..., 0], unit[..., 1], cos, sin)
-    prev_ok = point_valid[:, 1:] & point_valid[:, :-1]
-    out = np.zeros((num, num_points, MAP_FEATURE_DIM), dtype=np.float32)
+    x *= point_valid
+    y *= point_valid
+    # Unit vector to the next point, from local differences (a rotation keeps lengths).
+    sx, sy = x[:, 1:] - x[:, :-1], y[:, 1:] - y[:, :-1]
+    norm = np.sqrt(sx * sx + sy * sy)
+    pair = point_valid[:, 1:] & point_valid[:, :-1]
+    inv = np.where(pair & (norm > _EPS), 1.0 / np.maximum(norm, _EPS), 0.0).astype(np.float32)
+    out = np.empty((num, num_points, MAP_FEATURE_DIM), dtype=np.float32)
     out[..., 0] = x
     out[..., 1] = y
-    out[..., 2] = points[..., 2] - z_ref
-    out[:, :-1, 3] = dx  # the last point has no next point: direction 0
-    out[:, :-1, 4] = dy
+    out[..., 2] = (points[..., 2] - z_ref) * point_valid
+    out[:, :-1, 3] = sx * inv
+    out[:, :-1, 4] = sy * inv
+    out[:, -1, 3:5] = 0.0  # the last point has no next point
     # Previous point; the point itself where there is none (its own offset is then zero).
-    out[..., 5] = x
-    out[..., 6] = y
-    out[:, 1:, 5] = np.where(prev_ok, x[:, :-1], x[:, 1:])
-    out[:, 1:, 6] = np.where(prev_ok, y[:, :-1], y[:, 1:])
+    out[:, 0, 5] = x[:, 0]
+    out[:, 0, 6] = y[:, 0]
+    out[:, 1:, 5] = np.where(pair, x[:, :-1], x[:, 1:])
+    out[:, 1:, 6] = np.where(pair, y[:, :-1], y[:, 1:])
     state = np.clip(tl_state.astype(np.int64), 0, len(_TL_SLOT) - 1)
-    out[np.arange(num)[:, None], np.arange(num_points)[None, :], (7 + _TL_SLOT[state])[:, None]] = 1.0
-    out *= point_valid[..., None]
+    one_hot = (_TL_SLOT[state][:, None] == np.arange(4)[None, :]).astype(np.float32)  # [M, 4]
+    out[..., 7:11] = one_hot[:, None, :] * point_valid[..., None]
     return out
 
 
@@ -232,8 +233,9 @@ def scene_to_sample(scene: dict[str, Any], max_agents: int, max_map: int) -> dic
     point_valid = np.asarray(scene["map_point_valid"], dtype=bool)
     target_pose = pose_all[target_index]
     map_rows = select_map(points, point_valid, target_pose[:, :2], max_map)
-    points = points[map_rows]
-    point_valid = point_valid[map_rows]
+    if len(map_rows) != len(points):
+        points = points[map_rows]
+        point_valid = point_valid[map_rows]
     map_pose = segment_poses(points, point_valid)
     map_feats = map_features(points, point_valid, map_pose, np.asarray(scene["map_tl_state"])[map_rows], z_ref)
 
@@ -250,7 +252,7 @@ def scene_to_sample(scene: dict[str, Any], max_agents: int, max_map: int) -> dic
         "map_pose": map_pose,  # [M, 3]
         "map_features": map_feats,  # [M, P, F_M]
         "map_point_valid": point_valid,
-        "map_type": np.asarray(scene["map_types"]).astype(np.int64)[map_rows],
+        "map_type": np.asarray(scene["map_types"])[map_rows].astype(np.int64),
         "target_index": new_target.astype(np.int64),  # [N]
         "target_type": object_types[target_index],
         "target_future": to_target_frame(future[..., :2], future_valid, target_pose),  # [N, 80, 2]
