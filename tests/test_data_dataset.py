@@ -96,3 +96,58 @@ def test_datamodule_resume_continues_at_the_same_batch(tmp_path: Path) -> None:
         assert [b["scenario_id"] for b in fresh.train_dataloader()] == full
     with pytest.raises(KeyError, match="lacks"):
         fresh.load_state_dict({"epoch": 1})
+
+
+class _Recorder:
+    """A minimal LightningModule that records which scenes each training step saw."""
+
+    @staticmethod
+    def make():
+        import lightning.pytorch as pl
+
+        class Recorder(pl.LightningModule):
+            def __init__(self) -> None:
+                super().__init__()
+                self.w = torch.nn.Parameter(torch.zeros(1))
+                self.seen: list[tuple[int, tuple[str, ...]]] = []
+
+            def training_step(self, batch, batch_idx):
+                self.seen.append((self.current_epoch, tuple(batch["scenario_id"])))
+                return (self.w * batch["agent_features"].mean()).sum() + self.w.square().sum()
+
+            def configure_optimizers(self):
+                return torch.optim.SGD(self.parameters(), lr=0.01)
+
+        return Recorder()
+
+
+def _trainer(tmp_path: Path, callbacks: list):
+    import lightning.pytorch as pl
+
+    return pl.Trainer(
+        max_epochs=2, accelerator="cpu", devices=1, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0,
+        use_distributed_sampler=False, callbacks=callbacks, default_root_dir=str(tmp_path),
+    )
+
+
+@pytest.mark.parametrize("step,workers", [(3, 0), (8, 0), (8, 1)])
+def test_lightning_mid_epoch_resume_continues_the_epoch(tmp_path: Path, step: int, workers: int) -> None:
+    """A real Trainer resumed from a mid-epoch checkpoint trains on exactly the batches left."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    _module(tmp_path)  # writes the splits
+    make_dm = lambda: FlowsDataModule(str(tmp_path), batch_size=2, num_workers=workers,  # noqa: E731
+                                      max_map=12, max_agents=8, seed=5)
+    ckpt_dir = tmp_path / "ckpt"
+    model = _Recorder.make()
+    _trainer(tmp_path, [ModelCheckpoint(dirpath=ckpt_dir, every_n_train_steps=1, save_top_k=-1)]).fit(
+        model, datamodule=make_dm())
+    full = model.seen
+    assert len(full) == 12 and [e for e, _ in full] == [0] * 6 + [1] * 6
+    assert full[:6] != full[6:]  # a fresh shuffle per epoch
+    # resume from the checkpoint written after `step` optimizer steps (mid epoch 0 or 1)
+    ckpt = next(ckpt_dir.glob(f"epoch={step // 6}-step={step}*.ckpt"))
+    resumed = _Recorder.make()
+    _trainer(tmp_path, []).fit(resumed, datamodule=make_dm(), ckpt_path=str(ckpt))
+    assert resumed.seen == full[step:]

@@ -8,6 +8,14 @@ the number of training batches this epoch already used (from the attached traine
 after `load_state_dict()` the next `train_dataloader()` starts that epoch's sampler at
 `batches * batch_size`, so the resumed run sees exactly the batches the interrupted one had left.
 The loader's `len()` stays the full epoch; Lightning restores its batch counter and stops at it.
+Nothing else is needed on the trainer side: `trainer.fit(module, datamodule=dm, ckpt_path=...)`
+with a fresh FlowsDataModule of the same root / batch_size / seed / world size (a different one
+warns and restarts the epoch from its first batch). Lightning's warning "your dataloader is not
+resumable" is expected: the position is restored through the datamodule, not the DataLoader
+(tests/test_data_dataset.py checks a real resumed Trainer sees exactly the remaining batches).
+Validation / test / predict give ranks counts that may differ by one (no padded repeats), so no
+per-step cross-rank sync may run in those loops (e.g. `self.log(..., sync_dist=True)` per step);
+metrics should sync once at epoch end.
 """
 
 from __future__ import annotations
@@ -175,6 +183,11 @@ class FlowsDataModule(pl.LightningDataModule):
         if trainer is not None:
             epoch = int(trainer.current_epoch)
             batches = int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+            total = trainer.num_training_batches
+            if isinstance(total, int) and total > 0 and batches >= total:
+                # the epoch is used up (saved at its last batch or after it ended): resume at the next one
+                last = self._last_train_sampler.epoch if self._last_train_sampler is not None else epoch
+                epoch, batches = max(epoch, last + 1), 0
         elif self._last_train_sampler is not None:
             epoch = self._last_train_sampler.epoch
             batches = self._last_train_sampler.start_index // self.batch_size
