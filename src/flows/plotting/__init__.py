@@ -1,0 +1,1 @@
+"""Scene drawings (matplotlib, Agg backend)."""

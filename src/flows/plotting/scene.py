@@ -1,0 +1,93 @@
+"""Draw one scene from plain arrays: map polylines, histories, ground truth, modes coloured by probability."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+# Line styles per map kind: lane centres light, road edges dark, crosswalks filled.
+MAP_STYLE = {
+    "lane": {"color": "0.75", "lw": 0.6, "ls": "--"},
+    "road_line": {"color": "0.55", "lw": 0.7, "ls": "-"},
+    "road_edge": {"color": "0.15", "lw": 1.0, "ls": "-"},
+    "crosswalk": {"color": "tab:olive", "lw": 0.8, "ls": "-"},
+}
+
+
+def draw_scene(
+    ax: Any,
+    map_polylines: Sequence[np.ndarray],  # each [P, 2]
+    map_kinds: Sequence[str],  # "lane" | "road_line" | "road_edge" | "crosswalk"
+    history: np.ndarray,  # [A, H, 2]
+    history_valid: np.ndarray,  # [A, H] bool
+    gt_future: np.ndarray,  # [N, T, 2] targets' GT
+    gt_valid: np.ndarray,  # [N, T] bool
+    modes: np.ndarray | None = None,  # [N, K, T', 2]
+    probability: np.ndarray | None = None,  # [N, K]
+    title: str | None = None,
+) -> None:
+    """Draw a scene on matplotlib axes; every array is in one frame (scene or global)."""
+    import matplotlib
+    import matplotlib.cm as cm
+    import matplotlib.colors as mcolors
+
+    for pts, kind in zip(map_polylines, map_kinds, strict=True):
+        pts = np.asarray(pts)
+        if len(pts) < 2:
+            continue
+        style = MAP_STYLE.get(kind, MAP_STYLE["lane"])
+        if kind == "crosswalk":
+            ax.fill(pts[:, 0], pts[:, 1], color=style["color"], alpha=0.25, zorder=1)
+        ax.plot(pts[:, 0], pts[:, 1], zorder=1, **style)
+    for a in range(len(history)):
+        pts = history[a][history_valid[a]]
+        if len(pts):
+            ax.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=1.0, zorder=3)
+            ax.scatter(pts[-1:, 0], pts[-1:, 1], s=6, color="tab:blue", zorder=4)
+    norm = mcolors.Normalize(vmin=0.0, vmax=1.0)
+    cmap = matplotlib.colormaps["plasma"]
+    for n in range(len(gt_future)):
+        pts = gt_future[n][gt_valid[n]]
+        if len(pts):
+            ax.plot(pts[:, 0], pts[:, 1], color="tab:green", lw=2.0, zorder=5, label="ground truth" if n == 0 else None)
+        if modes is None:
+            continue
+        prob = probability[n] if probability is not None else np.full(modes.shape[1], 1.0 / modes.shape[1])
+        for k in np.argsort(prob):  # most probable drawn last, on top
+            ax.plot(modes[n, k, :, 0], modes[n, k, :, 1], color=cmap(norm(float(prob[k]))), lw=1.4,
+                    alpha=0.9, zorder=6)
+            ax.scatter(modes[n, k, -1:, 0], modes[n, k, -1:, 1], s=10, color=cmap(norm(float(prob[k]))), zorder=7)
+    if modes is not None:
+        ax.figure.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, fraction=0.04, label="mode probability")
+    ax.set_aspect("equal")
+    if title:
+        ax.set_title(title, fontsize=8)
+
+
+def scenario_arrays(scenario, object_ids: Sequence[int]) -> dict:
+    """Arrays for `draw_scene` from a Scenario proto (global frame), targets in `object_ids` order."""
+    polylines, kinds = [], []
+    for feature in scenario.map_features:
+        kind = feature.WhichOneof("feature_data")
+        if kind in ("lane", "road_line", "road_edge"):
+            poly = getattr(feature, kind).polyline
+            polylines.append(np.array([[p.x, p.y] for p in poly], dtype=np.float64).reshape(-1, 2))
+            kinds.append(kind)
+        elif kind == "crosswalk":
+            poly = feature.crosswalk.polygon
+            pts = np.array([[p.x, p.y] for p in poly], dtype=np.float64).reshape(-1, 2)
+            polylines.append(np.concatenate([pts, pts[:1]]) if len(pts) else pts)
+            kinds.append(kind)
+    current = scenario.current_time_index
+    history = np.array([[[s.center_x, s.center_y] for s in t.states[: current + 1]] for t in scenario.tracks])
+    history_valid = np.array([[s.valid for s in t.states[: current + 1]] for t in scenario.tracks], dtype=bool)
+    by_id = {t.id: t for t in scenario.tracks}
+    missing = [o for o in object_ids if o not in by_id]
+    if missing:
+        raise ValueError(f"scenario {scenario.scenario_id}: no track with object id {missing}")
+    future = np.array([[[s.center_x, s.center_y] for s in by_id[o].states[current + 1 :]] for o in object_ids])
+    future_valid = np.array([[s.valid for s in by_id[o].states[current + 1 :]] for o in object_ids], dtype=bool)
+    return {"map_polylines": polylines, "map_kinds": kinds, "history": history, "history_valid": history_valid,
+            "gt_future": future.reshape(len(object_ids), -1, 2), "gt_valid": future_valid.reshape(len(object_ids), -1)}
