@@ -144,6 +144,15 @@ register_kind(TRAINING_KIND, _load_training)
 register_kind(INFERENCE_KIND, _load_inference)
 
 
+def _load_ensemble(ckpt: dict[str, Any], path: Path) -> Predictor:
+    from flows.ensemble.io import predictor_from_ensemble  # late: flows.ensemble imports this module
+
+    return predictor_from_ensemble(ckpt, path)
+
+
+register_kind("ensemble", _load_ensemble)
+
+
 def state_dict_mismatch(module: torch.nn.Module, state: dict[str, torch.Tensor]) -> str:
     """'' when `state` fits `module` exactly; else a listing of missing / unexpected keys and shape differences."""
     own = module.state_dict()
@@ -275,3 +284,34 @@ def predict_split(ckpt_path: str | os.PathLike, data_dir: str | os.PathLike, dev
     """Predictions of any checkpoint kind for every scene of a prepared split, global frame (contracts §6)."""
     predictor = load_predictor(ckpt_path, device=device)
     return predict_loader(predictor, eval_loader(predictor, data_dir, batch_size, num_workers))
+
+
+@torch.no_grad()
+def evaluate_loader(predictor: Predictor, loader) -> dict[str, Any]:
+    """Official WOMD metrics of the predictor's validation_step outputs over `loader` (the metrics report dict)."""
+    from flows.callbacks.validation_metrics import predictions_in_scene_frame
+    from flows.metrics.ground_truth import from_batch
+    from flows.metrics.motion_metrics import MotionMetrics
+
+    module, device = predictor.module, predictor.device
+    metric = MotionMetrics().to(device)
+    seen = 0
+    for i, batch in enumerate(loader):
+        if "gt" not in batch:
+            raise ValueError("the split has no ground truth (a test split?): use `flows predict` / `flows submit`")
+        batch = to_device(batch, device)
+        out = module.validation_step(batch, i)
+        trajectory, score = predictions_in_scene_frame(out, batch)
+        if trajectory.shape[0]:
+            metric.update(trajectory, score, from_batch(batch))
+            seen += int(trajectory.shape[0])
+    if seen == 0:
+        raise ValueError("no valid targets to evaluate")
+    return metric.compute()
+
+
+def evaluate_split(ckpt_path: str | os.PathLike, data_dir: str | os.PathLike, device: str | torch.device = "cpu",
+                   batch_size: int | None = None, num_workers: int | None = None) -> dict[str, Any]:
+    """Metrics report (breakdowns, by_object_type, by_horizon, average) of any checkpoint kind on a split."""
+    predictor = load_predictor(ckpt_path, device=device)
+    return evaluate_loader(predictor, eval_loader(predictor, data_dir, batch_size, num_workers))

@@ -1,0 +1,1 @@
+"""Ensembles of trained FlowS models: one file, pooled candidates, NMS or endpoint clustering."""

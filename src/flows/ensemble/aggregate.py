@@ -1,0 +1,178 @@
+"""Pooling of member candidates: per-member score normalisation, weighting, duplicate merging, NMS or clustering."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from flows.model.nms import adaptive_threshold, nms
+
+AGGREGATIONS = ("nms", "cluster")
+# Pooled order score of a candidate merged into another one: below every real (>= 0) score,
+# above nms()'s "taken" sentinel, so it is only ever used as padding.
+_MERGED = -1.0
+
+
+@dataclass
+class MemberCandidates:
+    """One member's raw output for a batch (all target frame, metres)."""
+
+    candidates: torch.Tensor  # [B, N, Q, T, 2]
+    selection: torch.Tensor  # [B, N, Q] logits ordering the candidates (FlowsModel `candidate_score`)
+    confidence: torch.Tensor  # [B, N, Q] logits giving the probabilities (FlowsModel `candidate_conf`)
+
+
+@dataclass
+class PooledCandidates:
+    """Candidates of all members of each target, with weighted per-member-normalised scores."""
+
+    candidates: torch.Tensor  # [B, N, P, T, 2], P = sum of the members' Q
+    order: torch.Tensor  # [B, N, P] sum_m w_m softmax_Q(selection_m): what NMS / clustering rank by
+    mass: torch.Tensor  # [B, N, P] sum_m w_m softmax_Q(confidence_m): probability mass
+    member: torch.Tensor  # [P] int, member of each pooled candidate
+
+
+def normalize_weights(weights: list[float] | None, num_members: int) -> torch.Tensor:
+    """Member weights as a float tensor summing to 1 (uniform when None); refuses negative / wrong-length lists."""
+    if num_members < 1:
+        raise ValueError("ensemble: needs at least one member")
+    if weights is None:
+        return torch.full((num_members,), 1.0 / num_members, dtype=torch.float64)
+    w = torch.as_tensor([float(x) for x in weights], dtype=torch.float64)
+    if w.numel() != num_members:
+        raise ValueError(f"ensemble weights: expected {num_members} values (one per member), got {w.numel()}")
+    if not bool(torch.isfinite(w).all()) or bool((w < 0).any()) or float(w.sum()) <= 0:
+        raise ValueError(f"ensemble weights: expected finite non-negative values with a positive sum, got {w.tolist()}")
+    return w / w.sum()
+
+
+def pool(members: list[MemberCandidates], weights: torch.Tensor) -> PooledCandidates:
+    """Concatenates the members' candidates; each member's scores are softmaxed over its Q, then weighted."""
+    if len(members) != weights.numel():
+        raise ValueError(f"pool: {len(members)} members but {weights.numel()} weights")
+    cands, order, mass, member = [], [], [], []
+    for i, (m, w) in enumerate(zip(members, weights.tolist(), strict=True)):
+        cands.append(m.candidates)
+        # Softmax per member and target makes scores of differently calibrated members comparable.
+        order.append(w * m.selection.float().softmax(-1))
+        mass.append(w * m.confidence.float().softmax(-1))
+        member.append(torch.full((m.candidates.shape[2],), i, dtype=torch.long, device=m.candidates.device))
+    return PooledCandidates(torch.cat(cands, 2), torch.cat(order, -1), torch.cat(mass, -1), torch.cat(member))
+
+
+def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandidates:
+    """Candidates of different members within `tol` metres (RMS over the trajectory) become one.
+
+    The later one gives its scores to the earlier one and takes its exact trajectory with the
+    `_MERGED` order score: an exact copy is suppressed by NMS exactly when its representative
+    is, and clusters with it, so agreeing members reinforce one hypothesis instead of spending
+    the padding slots on copies (an ensemble of a model with itself equals the model).
+    """
+    cand = pooled.candidates
+    B, N, P, T, _ = cand.shape
+    flat = cand.reshape(B, N, P, T * 2).float()
+    rms = torch.cdist(flat, flat) / (T**0.5)  # [B, N, P, P]
+    member = pooled.member
+    idx = torch.arange(P, device=cand.device)
+    # i may join j only if j comes earlier and belongs to another (hence earlier) member.
+    allowed = (idx[None, :] < idx[:, None]) & (member[None, :] != member[:, None])  # [P(i), P(j)]
+    dup = (rms < tol) & allowed
+    first = torch.where(dup, idx, P).min(-1).values  # [B, N, P], P where none
+    rep = torch.where(first < P, first, idx.expand(B, N, P))
+    # A representative may itself have joined an earlier member: each hop goes one member back.
+    for _ in range(int(member.max()) if P else 0):
+        rep = torch.gather(rep, 2, rep)
+    is_rep = rep == idx
+    order = torch.zeros_like(pooled.order).scatter_add_(2, rep, pooled.order)
+    mass = torch.zeros_like(pooled.mass).scatter_add_(2, rep, pooled.mass)
+    order = torch.where(is_rep, order, torch.full_like(order, _MERGED))
+    mass = torch.where(is_rep, mass, torch.zeros_like(mass))
+    cand = torch.gather(cand, 2, rep[..., None, None].expand(-1, -1, -1, T, 2))
+    return PooledCandidates(cand, order, mass, member)
+
+
+def _renormalize(mass: torch.Tensor) -> torch.Tensor:
+    return mass / mass.sum(-1, keepdim=True).clamp_min(torch.finfo(mass.dtype).tiny)
+
+
+def select_nms(pooled: PooledCandidates, nms_args: dict | None = None) -> dict:
+    """The model's adaptive NMS over the pooled candidates, ranked by `order`; probabilities = kept mass renormalised."""
+    traj, _, index = nms(pooled.candidates, pooled.order, **dict(nms_args or {}))
+    score = _renormalize(torch.gather(pooled.mass, 2, index))
+    return {"trajectory": traj, "score": score, "index": index}
+
+
+def select_cluster(
+    pooled: PooledCandidates,
+    num_out: int = 6,
+    thr_min: float = 2.5,
+    thr_max: float = 3.5,
+    length_min: float = 10.0,
+    length_max: float = 50.0,
+) -> dict:
+    """Score-weighted clustering of endpoints to num_out trajectories.
+
+    Greedy, as NMS: the best unassigned candidate seeds a cluster of every unassigned candidate
+    whose endpoint lies within the adaptive threshold of the seed's; the cluster's trajectory is
+    the mass-weighted mean of its members' trajectories and its probability the summed mass.
+    When fewer than num_out clusters form, the remaining slots take the best candidates that
+    seeded nothing, each with its own mass (as NMS pads).
+    """
+    cand, order, mass = pooled.candidates, pooled.order, pooled.mass
+    B, N, P, T, _ = cand.shape
+    if P < num_out:
+        raise ValueError(f"cluster: need at least num_out={num_out} candidates, got {P}")
+    end = cand[..., -1, :].float()
+    close = torch.cdist(end, end)  # [B, N, P, P]
+    top = torch.gather(cand, 2, order.argmax(-1)[..., None, None, None].expand(-1, -1, 1, T, 2)).squeeze(2)
+    close = close < adaptive_threshold(top, thr_min, thr_max, length_min, length_max)[..., None, None]
+    neg_inf = torch.finfo(order.dtype).min
+    free = torch.ones_like(order, dtype=torch.bool)
+    seeded = torch.zeros_like(order, dtype=torch.bool)
+    trajs, masses, seeds = [], [], []
+    for _ in range(num_out):
+        seed_free = torch.where(free, order, neg_inf).argmax(-1)  # [B, N]
+        seed_pad = torch.where(seeded, neg_inf, order).argmax(-1)
+        has_free = free.any(-1)
+        seed = torch.where(has_free, seed_free, seed_pad)
+        seeded = seeded.scatter(-1, seed[..., None], True)
+        near = torch.gather(close, 2, seed[..., None, None].expand(-1, -1, 1, P)).squeeze(2)  # [B, N, P]
+        own = torch.nn.functional.one_hot(seed, P).bool()
+        members = torch.where(has_free[..., None], near & free, own) | own
+        w = mass * members  # [B, N, P]
+        total = w.sum(-1)  # [B, N]
+        seed_traj = torch.gather(cand, 2, seed[..., None, None, None].expand(-1, -1, 1, T, 2)).squeeze(2)
+        mean = (w[..., None, None] * cand).sum(2) / total.clamp_min(torch.finfo(w.dtype).tiny)[..., None, None]
+        # A cluster without mass (all of it merged away) keeps its seed's trajectory.
+        trajs.append(torch.where((total > 0)[..., None, None], mean.to(cand.dtype), seed_traj))
+        masses.append(total)
+        seeds.append(seed)
+        free = free & ~members
+    traj = torch.stack(trajs, 2)  # [B, N, num_out, T, 2]
+    score = _renormalize(torch.stack(masses, -1))
+    return {"trajectory": traj, "score": score, "index": torch.stack(seeds, -1)}
+
+
+def aggregate(
+    members: list[MemberCandidates],
+    weights: torch.Tensor,
+    method: str = "nms",
+    nms_args: dict | None = None,
+    merge_tol: float = 1e-3,
+) -> dict:
+    """Members' candidates -> dict(trajectory [B, N, 6, T, 2], score [B, N, 6], index [B, N, 6] into the pool,
+    candidates [B, N, P, T, 2], candidate_score / candidate_conf [B, N, P] (log of the weighted normalised scores))."""
+    if method not in AGGREGATIONS:
+        raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {method!r}")
+    pooled = pool(members, weights.to(members[0].candidates.device))
+    merged = merge_duplicates(pooled, merge_tol)
+    out = select_nms(merged, nms_args) if method == "nms" else select_cluster(merged, **dict(nms_args or {}))
+    out["score"] = out["score"].to(members[0].confidence.dtype)
+    out.update(candidates=pooled.candidates, candidate_score=_log(pooled.order), candidate_conf=_log(pooled.mass))
+    return out
+
+
+def _log(p: torch.Tensor) -> torch.Tensor:
+    # Finite even for a zero-weight member, so downstream softmaxes never meet -inf - -inf.
+    return p.clamp_min(torch.finfo(p.dtype).tiny).log()

@@ -1,0 +1,140 @@
+"""The ensemble file (`kind: ensemble`): build from member checkpoints, save atomically, load as a predictor."""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import flows
+from flows.ensemble.aggregate import AGGREGATIONS, normalize_weights
+from flows.ensemble.ensemble_model import EnsembleModel
+from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible, read_members
+from flows.ensemble.module import EnsembleModule
+from flows.io.atomic import atomic_write
+
+FORMAT_VERSION = 1
+_KEYS = ("format_version", "members", "weights", "aggregation", "inference")
+
+
+def build_payload(
+    members: list[Member],
+    weights: list[float] | None = None,
+    aggregation: str = "nms",
+    nms_args: dict | None = None,
+    merge_tol: float = 1e-3,
+    steps: int | None = None,
+    tau: float | None = None,
+) -> dict[str, Any]:
+    """The ensemble file's dict; refuses incompatible members (EnsembleError naming member and difference)."""
+    if aggregation not in AGGREGATIONS:
+        raise EnsembleError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+    try:
+        w = normalize_weights(weights, len(members)).tolist()
+    except ValueError as e:
+        raise EnsembleError(str(e)) from e
+    schema = check_compatible(members, [m.build() for m in members])
+    first = members[0]
+    inf = dict(first.hyper_parameters.get("inference") or {})
+    if nms_args is None:
+        nms_args = dict(first.hyper_parameters["model"].get("nms") or {})
+    return {
+        "kind": ENSEMBLE_KIND,
+        "format_version": FORMAT_VERSION,
+        "members": [m.to_record() for m in members],
+        "weights": w,
+        "aggregation": {"method": aggregation, "nms": dict(nms_args), "merge_tol": float(merge_tol)},
+        "inference": {"steps": int(inf.get("steps", 1) if steps is None else steps),
+                      "tau": float(inf.get("tau", 0.0) if tau is None else tau)},
+        "data_schema": schema,
+        "normalization": first.normalization,
+        # The first member's resolved run config sizes the evaluation data loaders (data.*).
+        "config": first.config,
+        "created_by": f"flows {getattr(flows, '__version__', '?')}",
+    }
+
+
+def build_from_files(paths: list[str | os.PathLike], weights: list[float] | None = None, **kwargs: Any) -> dict[str, Any]:
+    """Member checkpoint files (training, inference or ensemble kind) -> ensemble dict.
+
+    An ensemble given as a member contributes its members, their weights scaled by its own weight."""
+    if not paths:
+        raise EnsembleError("ensemble: needs at least one member checkpoint")
+    if weights is not None and len(weights) != len(paths):
+        raise EnsembleError(f"ensemble --weights: expected {len(paths)} values (one per member file), got {len(weights)}")
+    members, flat_w = [], []
+    for i, path in enumerate(paths):
+        file_w = 1.0 if weights is None else float(weights[i])
+        for member, share in read_members(path):
+            members.append(member)
+            flat_w.append(file_w * share)
+    return build_payload(members, flat_w, **kwargs)
+
+
+def save_ensemble(payload: dict[str, Any], path: str | os.PathLike) -> Path:
+    """torch.save to a temp file in the same directory, then rename (never half-written)."""
+    path = Path(path)
+    with atomic_write(path) as handle:
+        torch.save(payload, handle)
+    return path
+
+
+def _check_payload(ckpt: dict[str, Any], path: Path | str) -> None:
+    if ckpt.get("kind") != ENSEMBLE_KIND:
+        raise EnsembleError(f"{path}: kind {ckpt.get('kind')!r}, expected {ENSEMBLE_KIND!r}")
+    missing = [k for k in _KEYS if k not in ckpt]
+    if missing:
+        raise EnsembleError(f"{path}: ensemble file lacks {missing}")
+    if ckpt["format_version"] != FORMAT_VERSION:
+        raise EnsembleError(f"{path}: ensemble format_version {ckpt['format_version']!r}, this code reads {FORMAT_VERSION}")
+    if len(ckpt["weights"]) != len(ckpt["members"]) or not ckpt["members"]:
+        raise EnsembleError(f"{path}: {len(ckpt['members'])} members but {len(ckpt['weights'])} weights")
+
+
+def members_of(ckpt: dict[str, Any], path: Path | str) -> list[tuple[Member, float]]:
+    """(member, normalised weight) pairs of an ensemble dict."""
+    _check_payload(ckpt, path)
+    return [(Member.from_record(r, f"{path} member {i}"), float(w))
+            for i, (r, w) in enumerate(zip(ckpt["members"], ckpt["weights"], strict=True))]
+
+
+def architecture_groups(members: list[Member]) -> list[list[int]]:
+    """Member indices grouped by identical architecture, in order of first appearance."""
+    groups: OrderedDict[str, list[int]] = OrderedDict()
+    for i, m in enumerate(members):
+        groups.setdefault(m.architecture_key(), []).append(i)
+    return list(groups.values())
+
+
+def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", stack: bool = True,
+                       aggregation: str | None = None) -> EnsembleModel:
+    """EnsembleModel of an ensemble dict; `stack=False` runs every member in sequence (same results)."""
+    pairs = members_of(ckpt, path)
+    members = [m for m, _ in pairs]
+    models = [m.build() for m in members]
+    check_compatible(members, models)  # a hand-edited file gets the same checks as `flows ensemble`
+    agg = dict(ckpt["aggregation"])
+    groups = architecture_groups(members) if stack else None
+    return EnsembleModel(models, [w for _, w in pairs], aggregation or agg.get("method", "nms"), agg.get("nms"),
+                         float(agg.get("merge_tol", 1e-3)), groups)
+
+
+def load_ensemble(path: str | os.PathLike, stack: bool = True) -> EnsembleModule:
+    """Ensemble file -> EnsembleModule in eval mode."""
+    from flows.inference import read_checkpoint
+
+    ckpt = read_checkpoint(path)
+    return EnsembleModule(model_from_payload(ckpt, path, stack), ckpt["inference"]).eval()
+
+
+def predictor_from_ensemble(ckpt: dict[str, Any], path: Path):
+    """The `ensemble` kind's loader for flows.inference.load_predictor."""
+    from flows.inference import Predictor
+
+    module = EnsembleModule(model_from_payload(ckpt, path), ckpt["inference"])
+    meta = {"members": [r["source"] for r in ckpt["members"]], "weights": list(ckpt["weights"]),
+            "aggregation": dict(ckpt["aggregation"]), "data_schema_version": (ckpt.get("data_schema") or {}).get("data_schema_version")}
+    return Predictor(module, dict(ckpt.get("config") or {}), ENSEMBLE_KIND, Path(path), ckpt.get("normalization"), meta)

@@ -1,0 +1,165 @@
+"""Ensemble aggregation on plain tensors: normalisation, weighting, duplicate merging, pooled NMS, clustering."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from flows.ensemble.aggregate import (
+    MemberCandidates,
+    aggregate,
+    merge_duplicates,
+    normalize_weights,
+    pool,
+    select_cluster,
+)
+from flows.model.nms import nms
+
+T = 80
+
+
+def _member(seed: int, B: int = 2, N: int = 3, Q: int = 6) -> MemberCandidates:
+    g = torch.Generator().manual_seed(seed)
+    # Straight lines with random speed and heading so endpoints are spread over tens of metres.
+    speed = torch.rand(B, N, Q, 1, generator=g) * 15 + 1
+    heading = (torch.rand(B, N, Q, 1, generator=g) - 0.5) * 1.5
+    t = torch.arange(1, T + 1).float() / 10
+    traj = torch.stack([speed * t * heading.cos(), speed * t * heading.sin()], -1)  # [B, N, Q, T, 2]
+    return MemberCandidates(traj, torch.randn(B, N, Q, generator=g) * 2, torch.randn(B, N, Q, generator=g) * 2)
+
+
+def _single_model(m: MemberCandidates, nms_args: dict | None = None) -> dict:
+    """What FlowsModel.select does with one model's candidates (contracts §5)."""
+    traj, _, index = nms(m.candidates, m.selection, **(nms_args or {}))
+    return {"trajectory": traj, "score": torch.gather(m.confidence, 2, index).softmax(-1), "index": index}
+
+
+def test_normalize_weights():
+    assert torch.allclose(normalize_weights(None, 4), torch.full((4,), 0.25, dtype=torch.float64))
+    assert torch.allclose(normalize_weights([1, 3], 2), torch.tensor([0.25, 0.75], dtype=torch.float64))
+    with pytest.raises(ValueError, match="expected 3 values"):
+        normalize_weights([1, 2], 3)
+    with pytest.raises(ValueError, match="non-negative"):
+        normalize_weights([1, -1], 2)
+    with pytest.raises(ValueError, match="positive sum"):
+        normalize_weights([0, 0], 2)
+
+
+def test_pool_normalises_per_member_and_weights():
+    a, b = _member(0), _member(1, Q=12)
+    w = torch.tensor([0.3, 0.7], dtype=torch.float64)
+    p = pool([a, b], w)
+    assert p.candidates.shape[2] == 18 and p.member.tolist() == [0] * 6 + [1] * 12
+    assert torch.allclose(p.order[..., :6], 0.3 * a.selection.softmax(-1))
+    assert torch.allclose(p.mass[..., 6:], 0.7 * b.confidence.softmax(-1))
+    # Scores of each target sum to 1 over the pool; each member contributes exactly its weight.
+    assert torch.allclose(p.order.sum(-1), torch.ones(2, 3)) and torch.allclose(p.mass[..., :6].sum(-1), torch.full((2, 3), 0.3))
+    # A member's logits are shift-invariant after its own softmax (calibration offsets do not matter).
+    shifted = MemberCandidates(b.candidates, b.selection + 100.0, b.confidence - 50.0)
+    q = pool([a, shifted], w)
+    assert torch.allclose(q.order, p.order, atol=1e-6) and torch.allclose(q.mass, p.mass, atol=1e-6)
+
+
+def test_ensemble_of_one_equals_single_model_nms():
+    m = _member(3)
+    for nms_args in ({}, {"thr_min": 6.0, "thr_max": 9.0}):  # the second forces padding slots
+        ref = _single_model(m, nms_args)
+        out = aggregate([m], normalize_weights(None, 1), "nms", nms_args)
+        assert torch.equal(out["index"], ref["index"])
+        assert torch.equal(out["trajectory"], ref["trajectory"])
+        assert torch.allclose(out["score"], ref["score"], atol=1e-6)
+
+
+def test_ensemble_of_a_model_with_itself_equals_the_model():
+    m = _member(4)
+    for method in ("nms", "cluster"):
+        for args in ({}, {"thr_min": 6.0, "thr_max": 9.0}):
+            one = aggregate([m], normalize_weights(None, 1), method, args)
+            two = aggregate([m, m], normalize_weights(None, 2), method, args)
+            three = aggregate([m, m, m], normalize_weights([1, 2, 3], 3), method, args)
+            for other in (two, three):
+                assert torch.allclose(other["trajectory"], one["trajectory"], atol=1e-5), (method, args)
+                assert torch.allclose(other["score"], one["score"], atol=1e-6), (method, args)
+
+
+def test_merge_duplicates_conserves_mass_and_copies_the_representative():
+    a, b = _member(5), _member(6)
+    # Member c repeats a's candidate 2 and b's candidate 4 (to within 1e-5 m), the rest are new.
+    c = _member(7)
+    c.candidates[:, :, 0] = a.candidates[:, :, 2] + 1e-5
+    c.candidates[:, :, 1] = b.candidates[:, :, 4]
+    p = pool([a, b, c], normalize_weights(None, 3))
+    m = merge_duplicates(p, tol=1e-3)
+    assert torch.allclose(m.mass.sum(-1), p.mass.sum(-1)) and torch.allclose(m.order.clamp_min(0).sum(-1), p.order.sum(-1))
+    # c's first two candidates are absorbed by a[2] (pool index 2) and b[4] (pool index 10).
+    assert torch.allclose(m.mass[..., 2], p.mass[..., 2] + p.mass[..., 12])
+    assert torch.allclose(m.mass[..., 10], p.mass[..., 10] + p.mass[..., 13])
+    assert (m.mass[..., 12:14] == 0).all() and (m.order[..., 12:14] < 0).all()
+    assert torch.equal(m.candidates[:, :, 12], m.candidates[:, :, 2])
+    # Candidates of the same member are never merged, however close.
+    d = _member(8)
+    d.candidates[:, :, 1] = d.candidates[:, :, 0]
+    md = merge_duplicates(pool([d], normalize_weights(None, 1)))
+    assert torch.equal(md.mass, pool([d], normalize_weights(None, 1)).mass)
+
+
+def test_merge_chains_to_the_first_member():
+    a = _member(9)
+    pooled = pool([a, a, a], normalize_weights(None, 3))
+    m = merge_duplicates(pooled)
+    assert torch.allclose(m.mass[..., :6], a.confidence.softmax(-1), atol=1e-6)
+    assert (m.mass[..., 6:] == 0).all()
+
+
+def test_weights_decide_between_disagreeing_members():
+    a, b = _member(10), _member(11)
+    top_a, top_b = a.selection.argmax(-1), 6 + b.selection.argmax(-1)  # pool indices of each member's best
+    for wa, wb, top in ((0.9, 0.1, top_a), (0.1, 0.9, top_b)):
+        out = aggregate([a, b], normalize_weights([wa, wb], 2), "nms")
+        assert torch.equal(out["index"][..., 0], top)
+    # A zero-weight member carries no probability mass, wherever its candidates end up.
+    out = aggregate([a, b], normalize_weights([1.0, 0.0], 2), "nms")
+    from_b = out["index"] >= 6
+    assert (out["score"][from_b] == 0).all()
+    assert torch.equal(out["index"][..., 0], top_a)
+
+
+def _cluster_case() -> MemberCandidates:
+    """One target, 8 candidates: 3 ending near (30, 0), 2 near (30, 20), 3 isolated."""
+    t = torch.arange(1, T + 1).float() / T
+    ends = torch.tensor([[30.0, 0.0], [30.5, 0.3], [29.6, -0.4], [30.0, 20.0], [30.4, 19.5],
+                         [-20.0, 40.0], [10.0, -40.0], [60.0, 60.0]])
+    traj = t[None, :, None] * ends[:, None, :]  # [8, T, 2]
+    selection = torch.tensor([5.0, 1.0, 0.5, 4.0, 0.2, 0.1, 0.0, -0.1])
+    confidence = torch.tensor([2.0, 1.0, 0.0, 1.5, 1.0, -1.0, -2.0, -3.0])
+    return MemberCandidates(traj[None, None], selection[None, None], confidence[None, None])
+
+
+def test_cluster_weighted_means_and_masses():
+    m = _cluster_case()
+    pooled = merge_duplicates(pool([m], normalize_weights(None, 1)))
+    out = select_cluster(pooled)
+    mass = m.confidence.softmax(-1)[0, 0]
+    cand = m.candidates[0, 0]
+    groups = [[0, 1, 2], [3, 4], [5], [6], [7]]  # seeds in selection order: 0, 3, 5, 6, 7
+    for slot, g in enumerate(groups):
+        w = mass[g]
+        expected = (w[:, None, None] * cand[g]).sum(0) / w.sum()
+        assert torch.allclose(out["trajectory"][0, 0, slot], expected, atol=1e-4)
+    # Sixth slot pads with the best candidate that seeded nothing (index 1), with its own mass.
+    assert out["index"][0, 0].tolist() == [0, 3, 5, 6, 7, 1]
+    assert torch.allclose(out["trajectory"][0, 0, 5], cand[1])
+    masses = torch.stack([mass[g].sum() for g in groups] + [mass[1]])
+    assert torch.allclose(out["score"][0, 0], masses / masses.sum(), atol=1e-6)
+
+
+def test_aggregate_outputs_shapes_and_probabilities():
+    a, b = _member(12), _member(13, Q=12)
+    for method in ("nms", "cluster"):
+        out = aggregate([a, b], normalize_weights([2, 1], 2), method)
+        assert out["trajectory"].shape == (2, 3, 6, T, 2) and out["score"].shape == (2, 3, 6)
+        assert torch.allclose(out["score"].sum(-1), torch.ones(2, 3), atol=1e-5)
+        assert out["candidates"].shape == (2, 3, 18, T, 2)
+        assert torch.allclose(out["candidate_score"].softmax(-1), pool([a, b], normalize_weights([2, 1], 2)).order, atol=1e-6)
+    with pytest.raises(ValueError, match="aggregation"):
+        aggregate([a], normalize_weights(None, 1), "mean")
