@@ -150,32 +150,42 @@ def map_features(points: np.ndarray, point_valid: np.ndarray, pose: np.ndarray, 
     """Per-point map features in each segment's own frame, layout of contracts section 9 (zeros at invalid points)."""
     # points [M, P, 3], pose [M, 3], tl_state [M] -> [M, P, MAP_FEATURE_DIM]
     num, num_points = points.shape[:2]
+    valid = point_valid.astype(np.float32)
     cos = np.cos(pose[:, 2:3])
     sin = np.sin(pose[:, 2:3])
-    x, y = _rotate(points[..., 0] - pose[:, 0:1], points[..., 1] - pose[:, 1:2], cos, sin)
-    x *= point_valid
-    y *= point_valid
+    # Channels first: every write below is contiguous; one transposing copy at the end.
+    buf = np.empty((MAP_FEATURE_DIM, num, num_points), dtype=np.float32)
+    rx = points[..., 0] - pose[:, 0:1]
+    ry = points[..., 1] - pose[:, 1:2]
+    x, y = buf[0], buf[1]
+    np.multiply(cos, rx, out=x)
+    x += sin * ry
+    x *= valid
+    np.multiply(cos, ry, out=y)
+    y -= sin * rx
+    y *= valid
+    np.subtract(points[..., 2], np.float32(z_ref), out=buf[2])
+    buf[2] *= valid
     # Unit vector to the next point, from local differences (a rotation keeps lengths).
-    sx, sy = x[:, 1:] - x[:, :-1], y[:, 1:] - y[:, :-1]
-    norm = np.sqrt(sx * sx + sy * sy)
+    sx = x[:, 1:] - x[:, :-1]
+    sy = y[:, 1:] - y[:, :-1]
     pair = point_valid[:, 1:] & point_valid[:, :-1]
-    inv = np.where(pair & (norm > _EPS), 1.0 / np.maximum(norm, _EPS), 0.0).astype(np.float32)
-    out = np.empty((num, num_points, MAP_FEATURE_DIM), dtype=np.float32)
-    out[..., 0] = x
-    out[..., 1] = y
-    out[..., 2] = (points[..., 2] - z_ref) * point_valid
-    out[:, :-1, 3] = sx * inv
-    out[:, :-1, 4] = sy * inv
-    out[:, -1, 3:5] = 0.0  # the last point has no next point
+    norm2 = sx * sx + sy * sy
+    ok = pair & (norm2 > _EPS**2)
+    inv = np.zeros_like(norm2)
+    np.divide(1.0, np.sqrt(norm2, where=ok, out=np.ones_like(norm2)), out=inv, where=ok)
+    np.multiply(sx, inv, out=buf[3, :, :-1])
+    np.multiply(sy, inv, out=buf[4, :, :-1])
+    buf[3:5, :, -1] = 0.0  # the last point has no next point
     # Previous point; the point itself where there is none (its own offset is then zero).
-    out[:, 0, 5] = x[:, 0]
-    out[:, 0, 6] = y[:, 0]
-    out[:, 1:, 5] = np.where(pair, x[:, :-1], x[:, 1:])
-    out[:, 1:, 6] = np.where(pair, y[:, :-1], y[:, 1:])
-    state = np.clip(tl_state.astype(np.int64), 0, len(_TL_SLOT) - 1)
-    one_hot = (_TL_SLOT[state][:, None] == np.arange(4)[None, :]).astype(np.float32)  # [M, 4]
-    out[..., 7:11] = one_hot[:, None, :] * point_valid[..., None]
-    return out
+    buf[5] = x
+    buf[6] = y
+    np.copyto(buf[5, :, 1:], x[:, :-1], where=pair)
+    np.copyto(buf[6, :, 1:], y[:, :-1], where=pair)
+    slot = _TL_SLOT[np.clip(tl_state.astype(np.int64), 0, len(_TL_SLOT) - 1)]
+    one_hot = (slot[None, :] == np.arange(4)[:, None]).astype(np.float32)  # [4, M]
+    np.multiply(one_hot[:, :, None], valid[None], out=buf[7:11])
+    return np.ascontiguousarray(buf.transpose(1, 2, 0))
 
 
 def to_target_frame(xy: np.ndarray, valid: np.ndarray, pose: np.ndarray) -> np.ndarray:
