@@ -108,13 +108,14 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
     """The run's callbacks, as configured (ModelCheckpoints go last; Lightning orders them so anyway)."""
     from flows.callbacks.export import InferenceExport
     from flows.callbacks.grad_norm import GradNormLogger
+    from flows.callbacks.last_checkpoint import FinalStepCheckpoint
     from flows.callbacks.preemption import PreemptionCheckpoint
     from flows.callbacks.run_record import RunRecord
     from flows.callbacks.step_seed import StepSeed
 
     cb = cfg.callbacks
     paths = run_paths(run_dir)
-    callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed))]
+    callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed)), FinalStepCheckpoint(paths["last"])]
     if cb.metrics and with_validation:
         from flows.callbacks.validation_metrics import ValidationMetrics
 
@@ -261,11 +262,13 @@ def fit(cfg: DictConfig, resume: str | None = None, module: pl.LightningModule |
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except SIGTERMException:
         interrupted = True
+    from flows.callbacks.last_checkpoint import FinalStepCheckpoint
     from flows.callbacks.preemption import PreemptionCheckpoint
 
     preempted = any(isinstance(c, PreemptionCheckpoint) and c.saved for c in callbacks)
+    final_saved = any(isinstance(c, FinalStepCheckpoint) and c.saved for c in callbacks)
     interrupted = interrupted or preempted
-    if not interrupted and not trainer.fast_dev_run:
+    if not interrupted and not final_saved and not trainer.fast_dev_run:
         # the state right after fit: resuming from it with a larger max_steps/max_epochs continues exactly
         trainer.save_checkpoint(str(paths["last"]))
     if interrupted:

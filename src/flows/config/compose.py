@@ -163,7 +163,7 @@ def _node_keys(node: Any) -> list[str]:
     return []
 
 
-def _explain(e: OmegaConfBaseException, cfg: DictConfig, source: str) -> ConfigError:
+def explain_error(e: OmegaConfBaseException, cfg: DictConfig, source: str) -> ConfigError:
     full_key = getattr(e, "full_key", None) or ""
     if isinstance(e, ConfigKeyError) or "not in" in str(e) or "Key '" in str(e) and "not" in str(e):
         parts = full_key.split(".") if full_key else []
@@ -216,12 +216,12 @@ def load_config(config_path: str | os.PathLike, overrides: Sequence[str] = ()) -
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.create(src.content))
         except OmegaConfBaseException as e:
-            raise _explain(e, cfg, src.name) from e
+            raise explain_error(e, cfg, src.name) from e
     for item in dotlist:
         try:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
         except OmegaConfBaseException as e:
-            raise _explain(e, cfg, f"override '{item}'") from e
+            raise explain_error(e, cfg, f"override '{item}'") from e
     return resolve(cfg)
 
 
@@ -241,7 +241,7 @@ def config_from_dict(content: dict[str, Any]) -> DictConfig:
         return OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.create(content))
     except OmegaConfBaseException as e:
         base = OmegaConf.structured(schema)
-        raise _explain(e, base, "stored config") from e
+        raise explain_error(e, base, "stored config") from e
 
 
 def to_dict(cfg: DictConfig) -> dict[str, Any]:

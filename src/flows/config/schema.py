@@ -168,6 +168,7 @@ class FinetuneConfig:
     """`flows finetune`: which parts of the model stay frozen (top-level children of FlowsModel)."""
 
     freeze: list[str] = field(default_factory=list)
+    source: str | None = None  # the checkpoint the weights came from (set by `flows finetune --from`)
 
 
 @dataclass

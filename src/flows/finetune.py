@@ -1,0 +1,79 @@
+"""Finetuning: a new run that starts from another checkpoint's weights (not its optimizer or schedule)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from flows.config import ConfigError, config_from_dict, load_config
+from flows.config.compose import explain_error, resolve
+from flows.inference import CheckpointError, evaluation_weights, load_predictor, load_state_dict_strict
+
+
+def finetune_config(source_config: dict[str, Any], config_path: str | None, overrides: list[str]) -> DictConfig:
+    """`config_path` composed with `overrides`, or else the source run's stored config with `overrides`."""
+    if config_path is not None:
+        cfg = load_config(config_path, overrides)
+        explicit_dir = any(o.startswith("run.dir=") for o in overrides)
+    else:
+        if not source_config:
+            raise ConfigError("the source checkpoint stores no run config: pass --config")
+        cfg = config_from_dict(source_config)
+        for item in overrides:
+            if "=" not in item:
+                raise ConfigError(f"override '{item}': expected key=value")
+            try:
+                cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+            except OmegaConfBaseException as e:
+                raise explain_error(e, cfg, f"override '{item}'") from e
+        cfg = resolve(cfg)
+        explicit_dir = any(o.startswith("run.dir=") for o in overrides)
+    if not explicit_dir:
+        old = Path(str(source_config.get("run", {}).get("dir") or cfg.run.dir))
+        cfg.run.dir = str(old.parent / f"{old.name}-finetune-{time.strftime('%Y%m%d-%H%M%S')}")
+    return cfg
+
+
+def freeze_parts(module: Any, parts: list[str]) -> list[str]:
+    """requires_grad = False for the named children of module.model (and its EMA copy); returns the frozen names."""
+    children = dict(module.model.named_children())
+    unknown = [p for p in parts if p not in children]
+    if unknown:
+        raise ConfigError(f"finetune.freeze: unknown part(s) {unknown}; the model's parts: {', '.join(children)}")
+    for name in parts:
+        if children[name] is None:
+            raise ConfigError(f"finetune.freeze: part '{name}' is disabled in this model")
+        children[name].requires_grad_(False)
+    return list(parts)
+
+
+def build_finetune_module(source: str | os.PathLike, cfg: DictConfig):
+    """A FlowsModule built from `cfg` holding the source checkpoint's evaluation weights (strict), parts frozen."""
+    from flows.train import build_module
+
+    src = load_predictor(source)
+    if not hasattr(src.module, "model"):
+        raise CheckpointError(f"{source}: a {src.kind} checkpoint cannot be finetuned (no single model)")
+    module = build_module(cfg, src.normalization)
+    weights = evaluation_weights(src.module)
+    load_state_dict_strict(module.model, weights, source, what="model of the finetune config")
+    module.ema_model.load_state_dict(weights, strict=True)
+    freeze_parts(module, list(cfg.finetune.freeze))
+    return module, src
+
+
+def finetune(source: str | os.PathLike, config_path: str | None, overrides: list[str]):
+    """Run a finetune (new optimizer and schedule) and return the RunResult."""
+    from flows.train import check_config_for_fit, fit
+
+    src_cfg = load_predictor(source).config
+    cfg = finetune_config(src_cfg, config_path, overrides)
+    cfg.finetune.source = str(source)
+    check_config_for_fit(cfg)
+    module, _ = build_finetune_module(source, cfg)
+    return fit(cfg, module=module)
