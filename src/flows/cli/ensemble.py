@@ -1,0 +1,49 @@
+"""`flows ensemble --out ens.ckpt MEMBER.ckpt ... [--weights w1,w2,...] [--aggregation nms|cluster]`: one ensemble file.
+
+The file holds every member's evaluation weights, resolved config and normalisation statistics;
+every command that takes `--ckpt` accepts it. Members must share the data schema and the
+normalisation statistics (a difference is an error naming the member file).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from flows.cli._common import guarded
+
+
+def _weights(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",") if x.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--weights: expected comma-separated numbers, got {text!r}") from e
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `ensemble` subcommand."""
+    p = subparsers.add_parser("ensemble", help="assemble trained checkpoints into one ensemble checkpoint",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("members", nargs="+", metavar="MEMBER.ckpt", help="training, exported or ensemble checkpoints")
+    p.add_argument("--out", required=True, help="ensemble checkpoint to write (atomically)")
+    p.add_argument("--weights", type=_weights, default=None, metavar="w1,w2,...",
+                   help="one non-negative weight per member file (default: equal)")
+    p.add_argument("--aggregation", choices=("nms", "cluster"), default="nms",
+                   help="pooled candidates -> 6 by adaptive NMS (default) or score-weighted endpoint clustering")
+    p.add_argument("--merge-tol", type=float, default=1e-3,
+                   help="metres (RMS over the trajectory): candidates of different members closer than this are one")
+    p.add_argument("--steps", type=int, default=None, help="inference steps (default: the first member's)")
+    p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the first member's)")
+    p.set_defaults(func=guarded("ensemble", _run))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from flows.ensemble.io import build_from_files, save_ensemble
+
+    payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, merge_tol=args.merge_tol,
+                               steps=args.steps, tau=args.tau)
+    path = save_ensemble(payload, args.out)
+    print(f"ensemble of {len(payload['members'])} members -> {path}")
+    for record, w in zip(payload["members"], payload["weights"], strict=True):
+        print(f"  {w:.4f}  {record['source']}")
+    print(f"aggregation: {payload['aggregation']['method']}, inference: {payload['inference']}")
+    return 0
