@@ -139,13 +139,14 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
         sel = np.nonzero(fast)[0]
         lens = np.array([len(bufs[i]) for i in sel], dtype=np.int64)
         offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
-        u8 = np.frombuffer(b"".join(bufs[i] for i in sel), dtype=np.uint8)
+        joined = b"".join(bufs[i] for i in sel)
+        u8 = np.frombuffer(joined, dtype=np.uint8)
         tags = u8[offsets + firsts_a[sel]]
         # lanes and polygons use different tags; record_bounds checks one tag, so group by it
         for tag in np.unique(tags):
             group = np.nonzero(tags == tag)[0]
             gfirst, gcount = offsets[group] + firsts_a[sel][group], counts_a[sel][group]
-            gv = wire.decode_uniform_points(u8, gfirst, gcount, int(tag))
+            gv = wire.decode_uniform_points(joined, gfirst, gcount, int(tag))
             if gv is None:
                 gb = wire.record_bounds(u8, gfirst, gcount, int(tag))
                 gv = (
@@ -277,10 +278,16 @@ def extract_scene(
         raise SceneError(f"scenario {sid!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
     x0, y0, h0 = states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6])
     c, s = np.cos(h0), np.sin(h0)
-    rot = np.array([[c, s], [-s, c]])  # R(-h0)
+
+    def rotate(v: np.ndarray) -> np.ndarray:
+        """R(-h0) v over the last axis (explicit: matmul on stacked 2-vectors is slow)."""
+        out = np.empty(v.shape)
+        out[..., 0] = c * v[..., 0] + s * v[..., 1]
+        out[..., 1] = c * v[..., 1] - s * v[..., 0]
+        return out
 
     def to_scene_xy(xy: np.ndarray) -> np.ndarray:
-        return (xy - np.array([x0, y0])) @ rot.T
+        return rotate(xy - np.array([x0, y0]))
 
     track_index = np.array([p.track_index for p in scenario.tracks_to_predict], dtype=np.int64)
     if len(track_index) and (track_index.min() < 0 or track_index.max() >= len(tracks)):
@@ -301,7 +308,7 @@ def extract_scene(
         out[..., 0:2] = to_scene_xy(st[..., 0:2])
         out[..., 2:6] = st[..., 2:6]
         out[..., 6] = _wrap(st[..., 6] - h0)
-        out[..., 7:9] = st[..., 7:9] @ rot.T
+        out[..., 7:9] = rotate(st[..., 7:9])
         out[st[..., 9] <= 0.5] = 0.0
         return out
 

@@ -77,19 +77,60 @@ def skip_to_field(buf: bytes, tag: int) -> int:
 def record_bounds(
     u8: np.ndarray, first: np.ndarray, count: np.ndarray, tag: int
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Starts of `count[g]` consecutive length-delimited records (one-byte tag and length) from `first[g]`.
+    """Payload bounds of `count[g]` consecutive length-delimited records (one-byte tag and length) from `first[g]`.
 
     Returns flat int64 (starts, ends) of the payloads (group-major), or None when a tag or length
     byte is not the simple form.
     """
-    groups = len(first)
     total = int(count.sum())
+    if total == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    size = len(u8)
+    # common case: every record has the same length as the first one of its group
+    first = first.astype(np.int64)
+    f0, c0 = int(first[0]), int(count[0])
+    l0 = int(u8[f0 + 1]) + 2 if f0 + 1 < size else 0
+    probe = u8[f0 : f0 + l0 * c0 : l0] if l0 else u8[:0]
+    # common case (checked on the first group before paying for all): equal-length records
+    if first.max() + 1 < size and len(probe) == c0 and (probe == tag).all():
+        rec = u8[first + 1].astype(np.int64) + 2
+        rank = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
+        pos = np.repeat(first, count) + np.repeat(rec, count) * rank
+        if pos.max() + 1 < size and (u8[pos] == tag).all() and (u8[pos + 1].astype(np.int64) + 2
+                                                                == np.repeat(rec, count)).all():
+            ends = pos + np.repeat(rec, count)
+            if ends.max() <= size and not (rec - 2 >= 0x80).any():
+                return pos + 2, ends
+    if len(first) >= 32:
+        return _bounds_stepwise(u8, first, count, tag, total)
+    # few groups: walk the records in a plain loop (cheaper than numpy steps here)
+    buf = u8.tobytes() if not isinstance(u8, bytes) else u8
+    starts = np.empty(total, dtype=np.int64)
+    ends = np.empty(total, dtype=np.int64)
+    k = 0
+    for g in range(len(first)):
+        pos = int(first[g])
+        for _ in range(int(count[g])):
+            if pos + 1 >= size or buf[pos] != tag:
+                return None
+            length = buf[pos + 1]
+            if length & 0x80:
+                return None
+            starts[k] = pos + 2
+            pos += 2 + length
+            ends[k] = pos
+            k += 1
+        if pos > size:
+            return None
+    return starts, ends
+
+
+def _bounds_stepwise(u8, first, count, tag, total):
+    """One numpy step per record position, across all groups at once (fast with many groups)."""
     starts = np.empty(total, dtype=np.int64)
     ends = np.empty(total, dtype=np.int64)
     base = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
-    cur = first.astype(np.int64).copy()
-    if groups == 0 or total == 0:
-        return starts, ends
+    cur = first.copy()
     for k in range(int(count.max())):
         active = np.nonzero(count > k)[0]
         c = cur[active]
@@ -99,48 +140,78 @@ def record_bounds(
         if (length & 0x80).any():
             return None
         starts[base[active] + k] = c + 2
-        ends[base[active] + k] = c + 2 + length
         cur[active] = c + 2 + length
+        ends[base[active] + k] = cur[active]
     if cur.max() > len(u8):
         return None
     return starts, ends
 
 
+def _template(buf: bytes, start: int, end: int, width: np.ndarray, column: np.ndarray):
+    """Field layout of one record: list of (tag offset, tag, column, width), or None."""
+    layout, pos = [], start
+    while pos < end:
+        tag = buf[pos]
+        w = int(width[tag])
+        if w < 0:
+            return None
+        layout.append((pos - start, tag, int(column[tag]), w))
+        pos += 1 + w
+    return layout if pos == end else None
+
+
 def decode_records(
     u8: np.ndarray, starts: np.ndarray, ends: np.ndarray, fields, tables
 ) -> np.ndarray | None:
-    """Decode messages whose payloads are u8[starts:ends] into float64 [R, len(fields)] (absent fields: 0)."""
+    """Decode messages whose payloads are u8[starts:ends] into float64 [R, len(fields)] (absent fields: 0).
+
+    Records are grouped by length; each group must share the field layout of its first record
+    (checked on every record's tag bytes), which is how protobuf writers lay out these messages.
+    """
     width, column = tables
-    n_rec, n_col = len(starts), len(fields)
-    fpos = np.full((n_rec, n_col), -1, dtype=np.int64)
-    pos = starts.astype(np.int64).copy()
-    for _ in range(n_col + 1):
-        active = np.nonzero(pos < ends)[0]
-        if len(active) == 0:
-            break
-        p = pos[active]
-        tag = u8[p]
-        w = width[tag]
-        if (w < 0).any():
+    out = np.zeros((len(starts), len(fields)), dtype=np.float64)
+    if len(starts) == 0:
+        return out
+    lengths = ends - starts
+    buf = u8.data.obj if isinstance(u8.data.obj, bytes) else u8.tobytes()
+    order = np.argsort(lengths, kind="stable")
+    bounds = np.flatnonzero(np.diff(lengths[order])) + 1
+    for rows in np.split(order, bounds):
+        first = int(starts[rows[0]])
+        layout = _template(buf, first, first + int(lengths[rows[0]]), width, column)
+        if layout is None:
             return None
-        fpos[active, column[tag]] = p + 1
-        pos[active] = p + 1 + w
-    if (pos != ends).any():
-        return None
-    out = np.zeros((n_rec, n_col), dtype=np.float64)
-    for col, (_, _, w, dtype) in enumerate(fields):
-        rows = np.nonzero(fpos[:, col] >= 0)[0]
-        if len(rows) == 0:
-            continue
-        raw = u8[fpos[rows, col][:, None] + np.arange(w)]
-        values = np.ascontiguousarray(raw).view(dtype)[:, 0]
-        if dtype == "u1" and (values > 1).any():
-            return None  # a bool varint is one byte 0/1
-        out[rows, col] = values
+        length = int(lengths[rows[0]])
+        block = u8[starts[rows][:, None] + np.arange(length)]  # [R_g, length] bytes of this group
+        tag_off = np.array([t[0] for t in layout], dtype=np.int64)
+        tags = np.array([t[1] for t in layout], dtype=np.uint8)
+        if not (block[:, tag_off] == tags).all():
+            return None
+        names = [f"f{k}" for k in range(len(layout))]
+        view = np.ndarray(
+            shape=(len(rows),), buffer=block,
+            dtype=np.dtype({"names": names, "formats": [fields[t[2]][3] for t in layout],
+                            "offsets": [t[0] + 1 for t in layout], "itemsize": length}),
+        )
+        for name, (_, _, col, _) in zip(names, layout, strict=True):
+            values = view[name]
+            if fields[col][3] == "u1" and (values > 1).any():
+                return None  # a bool varint is one byte 0/1
+            out[rows, col] = values
     return out
 
 
-def decode_uniform_points(u8: np.ndarray, first: np.ndarray, count: np.ndarray, tag: int) -> np.ndarray | None:
+_POINT_RECORD = np.dtype({
+    "names": ["tag", "len", "tx", "x", "ty", "y", "tz", "z"],
+    "formats": ["u1", "u1", "u1", "<f8", "u1", "<f8", "u1", "<f8"],
+    "offsets": [0, 1, 2, 3, 11, 12, 20, 21],
+    "itemsize": 29,
+})
+
+
+def decode_uniform_points(
+    buf: bytes, first: np.ndarray, count: np.ndarray, tag: int
+) -> np.ndarray | None:
     """MapPoints stored as runs of full 29-byte records (tag, 27, x, y, z): float64 [sum(count), 3], or None.
 
     This is how every WOMD map point is written; anything else (a missing z, other field order)
@@ -149,12 +220,11 @@ def decode_uniform_points(u8: np.ndarray, first: np.ndarray, count: np.ndarray, 
     total = int(count.sum())
     if total == 0:
         return np.zeros((0, 3))
-    rank = np.arange(total) - np.repeat(np.cumsum(count) - count, count)
-    pos = np.repeat(first.astype(np.int64), count) + 29 * rank
-    if pos[-1] + 29 > len(u8) or pos.max() + 29 > len(u8):
+    if int((first + 29 * count).max()) > len(buf):
         return None
-    heads = u8[pos[:, None] + np.array([0, 1, 2, 11, 20])]
-    if not (heads == np.array([tag, 27, 0x09, 0x11, 0x19], dtype=np.uint8)).all():
+    runs = b"".join(buf[f : f + 29 * c] for f, c in zip(first.tolist(), count.tolist(), strict=True))
+    rec = np.frombuffer(runs, dtype=_POINT_RECORD)
+    if not ((rec["tag"] == tag).all() and (rec["len"] == 27).all() and (rec["tx"] == 0x09).all()
+            and (rec["ty"] == 0x11).all() and (rec["tz"] == 0x19).all()):
         return None
-    raw = u8[pos[:, None] + (np.array([3, 12, 21])[:, None] + np.arange(8)).reshape(-1)]
-    return np.ascontiguousarray(raw).view("<f8").reshape(total, 3)
+    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1)

@@ -1,0 +1,145 @@
+"""Prep benchmark: ms per scene split into proto parse / feature extraction / shard write, bytes per
+scene on disk, peak RSS, ratio to the bare parse; on the real WOMD sample (parsed repeatedly) and
+on synthetic scenes (`data_prep.synth`, skipped when absent). Also times the whole `run_prep` job
+(TFRecord read with CRC checks + normalisation + manifest). Single process.
+Writes bench/results/prep.json and prints it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+from data_prep.prep import run_prep
+from data_prep.proto import scenario_pb2
+from data_prep.scenario_features import extract_scene
+from data_prep.shards import ShardWriter
+from data_prep.tfrecord import iter_records, write_records
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = (Path(os.environ.get("FLOWS_SHARED_DIR", REPO.parent / "shared")) / "womd_sample"
+          / "motion_data_one_scenario.tfrecord")
+RESULTS = REPO / "bench" / "results" / "prep.json"
+TARGETS = {"prep_ms_per_real_scene_max": 15.0, "bytes_per_real_scene_max": 300_000,
+           "direction_ratio_to_parse": 2.0}
+MTR_REFERENCE = {
+    "note": "reference figures for the MTR pipeline on the same real scenarios and machine kind "
+            "(protobuf upb backend), quoted from issue 2; not measured here",
+    "scenario_fromstring_ms_per_scene": [2.2, 3.4],
+    "mtr_offline_preprocessing_ms_per_scene": [150.0, 165.0],
+    "mtr_pickle_bytes_per_scene": [1_000_000, 1_200_000],
+    "mtr_getitem_ms_per_scene": [24.0, 29.0],
+    "mtr_collate_ms_per_target_agent": 8.0,
+    "mtr_tensor_mb_per_target_agent": 0.8,
+}
+
+
+def _stats(values_s: list[float]) -> dict[str, float]:
+    ms = [v * 1e3 for v in values_s]
+    return {"mean": statistics.fmean(ms), "median": statistics.median(ms), "min": min(ms)}
+
+
+def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict:
+    """Per-stage timings over `payloads` (one shard holds them all)."""
+    parse, extract, write = [], [], []
+    shard = workdir / f"{name}.shard"
+    writer = ShardWriter(shard)
+    for k, data in enumerate(payloads):
+        t0 = time.perf_counter()
+        scenario = scenario_pb2.Scenario.FromString(data)
+        t1 = time.perf_counter()
+        scene = extract_scene(scenario, split)
+        t2 = time.perf_counter()
+        scene["scenario_id"] = f"{scene['scenario_id']}-{k}"
+        writer.add(scene)
+        t3 = time.perf_counter()
+        parse.append(t1 - t0)
+        extract.append(t2 - t1)
+        write.append(t3 - t2)
+    t = time.perf_counter()
+    _, nbytes = writer.close()
+    close_s = time.perf_counter() - t
+    n = len(payloads)
+    write = [w + close_s / n for w in write]  # the footer + fsync, shared by the shard's scenes
+    total = [a + b + c for a, b, c in zip(parse, extract, write, strict=True)]
+    p, e, w, tt = _stats(parse), _stats(extract), _stats(write), _stats(total)
+    return {
+        "scenes": n,
+        "ms_per_scene": {"parse": p, "extract": e, "write": w, "total": tt},
+        "prep_ms_per_scene_excluding_parse_median": e["median"] + w["median"],
+        "ratio_total_to_parse_median": tt["median"] / p["median"],
+        "bytes_per_scene_on_disk": nbytes / n,
+        "payload_bytes_per_scene": statistics.fmean(len(d) for d in payloads),
+    }
+
+
+def end_to_end(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict:
+    """The whole prep job on a TFRecord of the payloads: scenes/s and ms per scene."""
+    src = workdir / f"{name}.tfrecord"
+    write_records(src, payloads)
+    t = time.perf_counter()
+    summary = run_prep(str(src), workdir / f"{name}_out", split, progress=False)
+    elapsed = time.perf_counter() - t
+    man = summary["manifest"]
+    return {"scenes": man["num_scenes"], "seconds": elapsed, "ms_per_scene": 1e3 * elapsed / man["num_scenes"],
+            "scenes_per_s": man["num_scenes"] / elapsed,
+            "bytes_per_scene_on_disk": sum(s["bytes"] for s in man["shards"]) / man["num_scenes"]}
+
+
+def _unique_ids(payload: bytes, n: int) -> list[bytes]:
+    base = scenario_pb2.Scenario.FromString(payload)
+    out = []
+    for k in range(n):
+        base.scenario_id = f"{base.scenario_id.split('#')[0]}#{k}"
+        out.append(base.SerializeToString())
+    return out
+
+
+def main() -> int:
+    """Run the benchmark and write bench/results/prep.json."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=50, help="times the real sample is parsed")
+    parser.add_argument("--synth-scenes", type=int, default=20)
+    args = parser.parse_args()
+    result: dict = {"benchmark": "prep", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                    "note": "2-core machine shared with other jobs: timings are noisy"},
+                    "targets": TARGETS, "mtr_reference": MTR_REFERENCE}
+    with tempfile.TemporaryDirectory(prefix="flows_bench_prep_") as tmp:
+        work = Path(tmp)
+        payload = next(iter_records(SAMPLE)).data
+        extract_scene(scenario_pb2.Scenario.FromString(payload), "val")  # warm-up (imports, caches)
+        real = measure([payload] * args.repeats, "val", work, "real")
+        real["source"] = f"{SAMPLE.name} parsed {args.repeats}x (val split)"
+        real["end_to_end_run_prep"] = end_to_end(_unique_ids(payload, min(args.repeats, 20)), "val", work, "real")
+        real["meets_target_ms"] = real["ms_per_scene"]["total"]["median"] <= TARGETS["prep_ms_per_real_scene_max"]
+        real["meets_target_bytes"] = real["bytes_per_scene_on_disk"] <= TARGETS["bytes_per_real_scene_max"]
+        real["within_direction_ratio"] = real["ratio_total_to_parse_median"] <= TARGETS["direction_ratio_to_parse"]
+        result["real_sample"] = real
+        try:
+            from data_prep.synth.generate import generate_scenario_bytes
+        except ImportError as exc:
+            result["synthetic"] = {"skipped": f"data_prep.synth is not available ({exc})"}
+        else:
+            synth = list(generate_scenario_bytes(args.synth_scenes, 0))
+            s = measure(synth, "val", work, "synth")
+            s["source"] = f"data_prep.synth, {args.synth_scenes} scenes, seed 0 (val split)"
+            s["end_to_end_run_prep"] = end_to_end(synth, "val", work, "synth")
+            result["synthetic"] = s
+    result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    tmp_out = RESULTS.with_name(RESULTS.name + ".tmp")
+    tmp_out.write_text(json.dumps(result, indent=1) + "\n")
+    os.replace(tmp_out, RESULTS)
+    print(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
