@@ -176,6 +176,8 @@ def process_file(
             writer.add(scene)
             timing["write"] += time.perf_counter() - t
             norm.add_scene(scene)
+            if _on_scene is not None:
+                _on_scene()
             entry["num_targets"] += int(len(scene["target_index"]))
             if scenes_per_shard and len(writer) >= scenes_per_shard:
                 finish()
@@ -187,6 +189,19 @@ def process_file(
     entry["normalization_state"] = norm.state()
     entry["num_scenes"] = sum(s["num_scenes"] for s in entry["shards"])
     return entry
+
+
+_on_scene = None  # per-scene progress hook: set in this process (inline) or by _init_worker (pool)
+
+
+def _init_worker(counter) -> None:
+    global _on_scene
+
+    def tick() -> None:
+        with counter.get_lock():
+            counter.value += 1
+
+    _on_scene = tick
 
 
 def _process_star(args: tuple) -> dict[str, Any]:
@@ -274,6 +289,18 @@ def merge_manifests(output: str | os.PathLike, num_shards: int, created_by: dict
     return shards_mod.write_manifest(output, manifest)
 
 
+def _poll(results, bar, counter) -> Iterator[dict[str, Any]]:
+    """Yield pool results while refreshing the bar from the workers' scene counter."""
+    while True:
+        try:
+            yield results.next(timeout=0.5)
+        except StopIteration:
+            return
+        except multiprocessing.TimeoutError:
+            if bar is not None:
+                bar.update(counter.value - bar.n)
+
+
 def run_prep(
     inputs: str | os.PathLike | list,
     output: str | os.PathLike,
@@ -336,12 +363,17 @@ def run_prep(
     t0 = time.perf_counter()
     new_scenes = skipped = finished = 0
     try:
+        global _on_scene
+        counter = None
         if workers <= 1 or len(args) <= 1:
+            _on_scene = (lambda: bar.update(1)) if bar is not None else None
             results = map(_process_star, args)
             pool = None
         else:
-            pool = multiprocessing.get_context("spawn").Pool(min(workers, len(args)))
-            results = pool.imap_unordered(_process_star, args)
+            ctx = multiprocessing.get_context("spawn")
+            counter = ctx.Value("q", 0)
+            pool = ctx.Pool(min(workers, len(args)), initializer=_init_worker, initargs=(counter,))
+            results = _poll(pool.imap_unordered(_process_star, args), bar, counter)
         try:
             for entry in results:
                 entry.update(split=split, scenes_per_shard=scenes_per_shard)
@@ -350,12 +382,14 @@ def run_prep(
                 skipped += len(entry["skipped"])
                 finished += 1
                 if bar is not None:
-                    bar.update(entry["num_scenes"])
+                    if counter is not None:
+                        bar.update(counter.value - bar.n)
                     bar.set_postfix(files=f"{done + finished}/{len(mine)}", skipped=skipped)
                 for sk in entry["skipped"]:
                     print(f"skipped: {sk['file']}: record {sk['record']} at byte offset {sk['offset']}: "
                           f"{sk['error']}", file=sys.stderr)
         finally:
+            _on_scene = None
             if pool is not None:
                 pool.terminate()
                 pool.join()
