@@ -131,7 +131,7 @@ def _trainer(tmp_path: Path, callbacks: list):
     )
 
 
-@pytest.mark.parametrize("step,workers", [(3, 0), (8, 0), (8, 1)])
+@pytest.mark.parametrize("step,workers", [(3, 0), (6, 0), (8, 0), (8, 1)])
 def test_lightning_mid_epoch_resume_continues_the_epoch(tmp_path: Path, step: int, workers: int) -> None:
     """A real Trainer resumed from a mid-epoch checkpoint trains on exactly the batches left."""
     from lightning.pytorch.callbacks import ModelCheckpoint
@@ -147,7 +147,26 @@ def test_lightning_mid_epoch_resume_continues_the_epoch(tmp_path: Path, step: in
     assert len(full) == 12 and [e for e, _ in full] == [0] * 6 + [1] * 6
     assert full[:6] != full[6:]  # a fresh shuffle per epoch
     # resume from the checkpoint written after `step` optimizer steps (mid epoch 0 or 1)
-    ckpt = next(ckpt_dir.glob(f"epoch={step // 6}-step={step}*.ckpt"))
+    ckpt = next(ckpt_dir.glob(f"epoch={(step - 1) // 6}-step={step}*.ckpt"))
     resumed = _Recorder.make()
     _trainer(tmp_path, []).fit(resumed, datamodule=make_dm(), ckpt_path=str(ckpt))
     assert resumed.seen == full[step:]
+
+
+def test_lightning_resume_after_a_finished_fit_starts_the_next_epoch(tmp_path: Path) -> None:
+    """A checkpoint saved after fit (epoch used up) resumes with the next epoch, from its first batch."""
+    _module(tmp_path)
+    make_dm = lambda: FlowsDataModule(str(tmp_path), batch_size=2, num_workers=0, max_agents=8,  # noqa: E731
+                                      max_map=12, seed=5)
+    model = _Recorder.make()
+    _trainer(tmp_path, []).fit(model, datamodule=make_dm())
+    full = model.seen
+    first = _Recorder.make()
+    trainer = _trainer(tmp_path, [])
+    trainer.fit_loop.max_epochs = 1
+    trainer.fit(first, datamodule=make_dm())
+    trainer.save_checkpoint(str(tmp_path / "after_fit.ckpt"))
+    assert first.seen == full[:6]
+    resumed = _Recorder.make()
+    _trainer(tmp_path, []).fit(resumed, datamodule=make_dm(), ckpt_path=str(tmp_path / "after_fit.ckpt"))
+    assert resumed.seen == full[6:]

@@ -181,8 +181,14 @@ class FlowsDataModule(pl.LightningDataModule):
         rank, world = self._world()
         trainer = getattr(self, "trainer", None)
         if trainer is not None:
-            epoch = int(trainer.current_epoch)
-            batches = int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
+            progress = trainer.fit_loop.epoch_progress.current
+            if progress.ready == progress.processed and progress.started == progress.processed:
+                # Lightning's own test for "the last epoch is finished": resume at the next one's start
+                # (e.g. a save after fit, where the batch counter still holds the finished epoch's count).
+                epoch, batches = int(progress.processed), 0
+            else:
+                epoch = int(trainer.current_epoch)
+                batches = int(trainer.fit_loop.epoch_loop.batch_progress.current.ready)
             total = trainer.num_training_batches
             if isinstance(total, int) and total > 0 and batches >= total:
                 # the epoch is used up (saved at its last batch or after it ended): resume at the next one
