@@ -1,0 +1,267 @@
+"""Synthetic WOMD scenes: road network, signals, traffic, pedestrians -> `Scenario` bytes / protos.
+
+Scene `index` of seed `seed` depends only on (seed, index): its random draws come from
+`numpy.random.default_rng([seed, index])` and the batched simulation treats scenes independently,
+so any batching or sharding gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from data_prep.proto import scenario_pb2
+from data_prep.synth import scenario_builder as sb
+from data_prep.synth.behaviour import spawn_agents
+from data_prep.synth.geometry import wrap_angle
+from data_prep.synth.pedestrians import simulate_pedestrians
+from data_prep.synth.road_network import RoadNetwork, build_network
+from data_prep.synth.traffic_lights import signal_plan
+from data_prep.synth.traffic_sim import SimScene, simulate
+
+NUM_STEPS = 91
+CURRENT_INDEX = 10
+WARMUP = 30  # simulated steps before the first recorded one (queues form, speeds settle)
+BATCH = 32
+MAX_TARGETS = 8
+VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+
+
+@dataclass
+class TrackInfo:
+    """Generator ground truth about one track that the proto does not carry."""
+
+    kind: str  # "vehicle" | "cyclist" | "pedestrian"
+    turn: str | None  # route turn of vehicles and cyclists
+    arm: int
+    lane_index: int
+    num_lanes: int
+    to_stop_line: float  # metres along the route from the agent centre to the stop line, current step
+
+
+@dataclass
+class SceneInfo:
+    """Per scene: network layout and per-track ground truth (same order as Scenario.tracks)."""
+
+    layout: str  # "4way" | "T"
+    control: str
+    tracks: list[TrackInfo]
+
+
+@dataclass
+class _Setup:
+    index: int
+    rng: np.random.Generator
+    net: RoadNetwork
+    sim: SimScene
+    feature_ids: Iterator[int]
+
+
+def _setup(seed: int, index: int) -> _Setup:
+    rng = np.random.default_rng([seed, index])
+    ids = itertools.count(int(rng.integers(1, 400)))
+    net = build_network(rng, lambda: next(ids))
+    agents = spawn_agents(rng, net, {})
+    times = (np.arange(WARMUP + NUM_STEPS) - WARMUP) * 0.1
+    peds = simulate_pedestrians(rng, net, times)
+    signal = signal_plan(rng, WARMUP + NUM_STEPS, -WARMUP) if net.control == "signal" else None
+    return _Setup(index, rng, net, SimScene(agents, peds, signal), ids)
+
+
+def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rho: float = 0.9) -> np.ndarray:
+    """Temporally correlated measurement noise along axis 1 (so finite differences stay smooth)."""
+    e = rng.normal(0.0, sigma * np.sqrt(1 - rho**2), size=shape)
+    out = np.empty(shape)
+    out[:, 0] = rng.normal(0.0, sigma, size=(shape[0],) + shape[2:])
+    for t in range(1, shape[1]):
+        out[:, t] = rho * out[:, t - 1] + e[:, t]
+    return out
+
+
+def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo]:
+    rng = np.random.default_rng([seed, setup.index, 1])
+    net, sc = setup.net, setup.sim
+    rec = slice(WARMUP, WARMUP + NUM_STEPS)
+    agents = sc.agents
+    peds = sc.pedestrians
+    nv, npd = len(agents), peds.xy.shape[0]
+    xy = np.concatenate([sim_xy[:, rec], peds.xy[:, rec]])  # [A, 91, 2] local frame
+    heading = np.concatenate([sim_h[:, rec], peds.heading[:, rec]])
+    vel = np.concatenate([sim_vel[:, rec], peds.velocity[:, rec]])
+    s = sim_s[:, rec]
+    valid_v = np.array([(s[i] >= a.route.s_map_start) & (s[i] <= a.route.s_map_end) | a.is_sdc
+                        for i, a in enumerate(agents)]).reshape(nv, NUM_STEPS)
+    valid = np.concatenate([valid_v, peds.valid[:, rec]])
+    size = np.concatenate([np.array([[a.length, a.width, a.height] for a in agents]).reshape(nv, 3), peds.size])
+    types = np.array([VEHICLE if a.kind == "vehicle" else CYCLIST for a in agents] + [PEDESTRIAN] * npd)
+    infos = [TrackInfo(a.kind, a.route.turn, a.route.arm, -1, 0,
+                       float(a.route.s_line - s[i, CURRENT_INDEX])) for i, a in enumerate(agents)]
+    for i, a in enumerate(agents):
+        arm = net.arms[a.route.arm]
+        infos[i].num_lanes = arm.num_lanes
+        infos[i].lane_index = _lane_index(net, a)
+    infos += [TrackInfo("pedestrian", None, -1, -1, 0, float("nan")) for _ in range(npd)]
+
+    # measurement noise: smooth position error, small velocity and heading jitter
+    n = len(types)
+    xy = xy + _ar_noise(rng, (n, NUM_STEPS, 2), 0.02)
+    vel = vel + rng.normal(0.0, 0.02, size=vel.shape)
+    heading = heading + rng.normal(0.0, 0.004, size=heading.shape)
+
+    keep = valid.any(axis=1)
+    sdc_agent = next(i for i, a in enumerate(agents) if a.is_sdc)
+    order = [int(i) for i in rng.permutation(n) if keep[i]]
+    track_ids = rng.choice(np.arange(1, 10000), size=len(order), replace=False)
+
+    # global frame
+    phi = rng.uniform(-np.pi, np.pi)
+    c, si = np.cos(phi), np.sin(phi)
+    rot = np.array([[c, -si], [si, c]])
+    origin = rng.uniform(-8000.0, 8000.0, size=2)
+    z0 = rng.uniform(-200.0, 200.0)
+
+    def to_global(p: np.ndarray) -> np.ndarray:
+        return p @ rot.T + origin
+
+    tracks = []
+    for row, i in enumerate(order):
+        g = to_global(xy[i])
+        v = vel[i] @ rot.T
+        vals = np.zeros((NUM_STEPS, 9))
+        vals[:, 0:2] = g
+        vals[:, 2] = z0 + 0.5 * size[i, 2]
+        vals[:, 3:6] = size[i]
+        vals[:, 6] = wrap_angle(heading[i] + phi)
+        vals[:, 7:9] = v
+        vals[~valid[i]] = 0.0
+        tracks.append(sb.TrackData(int(track_ids[row]), int(types[i]), vals, valid[i]))
+    sdc_row = order.index(sdc_agent)
+
+    targets = _choose_targets(rng, order, valid, types, infos, xy, vel)
+    ttp = [(row, 1 if rng.random() < 0.75 else 2) for row in targets]
+    ooi = []
+    if len(targets) >= 2 and rng.random() < 0.3:
+        ooi = [int(track_ids[r]) for r in rng.choice(targets, size=2, replace=False)]
+
+    data = sb.ScenarioData(
+        scenario_id=rng.bytes(8).hex(),
+        timestamps=np.arange(NUM_STEPS) / 10.0,
+        current_time_index=CURRENT_INDEX,
+        tracks=tracks,
+        sdc_track_index=sdc_row,
+        objects_of_interest=ooi,
+        tracks_to_predict=ttp,
+    )
+    data.map_features, stop_points = _map_features(net, setup.feature_ids, to_global, z0)
+    data.dynamic_states = _dynamic_states(net, sc.signal, stop_points)
+    info = SceneInfo("4way" if len(net.arms) == 4 else "T", net.control, [infos[i] for i in order])
+    return sb.encode_scenario(data), info
+
+
+def _lane_index(net: RoadNetwork, agent) -> int:
+    p = agent.route.path[int(agent.route.s_map_start / 0.5) + 2]
+    best = min(net.approach_lanes(agent.route.arm), key=lambda ln: float(np.linalg.norm(ln.polyline[0] - p)))
+    return best.index
+
+
+def _choose_targets(rng, order, valid, types, infos, xy, vel) -> list[int]:
+    """Up to 8 rows: valid now with long futures; some pedestrians and cyclists, then vehicles near the junction."""
+    future = valid[:, CURRENT_INDEX + 1:].sum(axis=1)
+    rows = {t: [] for t in (VEHICLE, PEDESTRIAN, CYCLIST)}
+    for row, i in enumerate(order):
+        if valid[i, CURRENT_INDEX] and future[i] >= 40:
+            speed = float(np.hypot(*vel[i, CURRENT_INDEX]))
+            ok = valid[i, CURRENT_INDEX:]
+            travel = float(np.linalg.norm(np.diff(xy[i, CURRENT_INDEX:][ok], axis=0), axis=1).sum())
+            near = infos[i].kind != "pedestrian" and 0.0 < infos[i].to_stop_line < 35.0
+            score = future[i] / 80.0 + (2.0 if near else 0.0) + (1.0 if speed > 2.0 else 0.0) + min(travel / 20.0, 2.0) + rng.random()
+            rows[int(types[i])].append((score, row))
+    for t in rows:
+        rows[t].sort(reverse=True)
+    want = int(rng.integers(3, MAX_TARGETS + 1))
+    chosen = [r for _, r in rows[PEDESTRIAN][: int(rng.integers(0, 3))]]
+    chosen += [r for _, r in rows[CYCLIST][: int(rng.integers(1, 3))]]
+    chosen += [r for _, r in rows[VEHICLE]]
+    return chosen[:want] if len(chosen) >= want else chosen[:MAX_TARGETS]
+
+
+def _map_features(net: RoadNetwork, ids, to_global, z0: float) -> tuple[list[bytes], dict[int, np.ndarray]]:
+    def xyz(p: np.ndarray) -> np.ndarray:
+        return np.concatenate([to_global(p), np.full((len(p), 1), z0)], axis=1)
+
+    out = []
+    stop_points = {}
+    for lane in net.lanes.values():
+        pts = xyz(lane.polyline)
+        out.append(sb.encode_lane(lane.id, pts, lane.lane_type, lane.speed_limit_mph, lane.kind == "connector",
+                                  lane.entry, lane.exit))
+        if lane.kind == "connector":
+            stop_points[lane.id] = pts[0]
+    for kind, poly in net.road_lines:
+        out.append(sb.encode_polyline_feature(next(ids), 4, kind, xyz(poly)))
+    for kind, poly in net.road_edges:
+        out.append(sb.encode_polyline_feature(next(ids), 5, kind, xyz(poly)))
+    for _arm, poly in net.crosswalks:
+        out.append(sb.encode_crosswalk(next(ids), xyz(poly)))
+    for fid, pos, lanes in net.stop_signs:
+        out.append(sb.encode_stop_sign(fid, lanes, xyz(pos[None])[0]))
+    return out, stop_points
+
+
+def _dynamic_states(net: RoadNetwork, signal: np.ndarray | None, stop_points) -> list:
+    if signal is None:
+        return [[] for _ in range(NUM_STEPS)]
+    conns = [ln for ln in net.lanes.values() if ln.kind == "connector"]
+    roads = [net.arms[ln.arm].road for ln in conns]
+    return [[(ln.id, int(signal[WARMUP + t, r]), stop_points[ln.id]) for ln, r in zip(conns, roads, strict=True)]
+            for t in range(NUM_STEPS)]
+
+
+def generate_batch(seed: int, indices: list[int]) -> list[tuple[bytes, SceneInfo]]:
+    """Serialised scenes (and their ground-truth info) for the given scene indices of a seed."""
+    setups = [_setup(seed, i) for i in indices]
+    results = simulate([st.sim for st in setups], WARMUP + NUM_STEPS, WARMUP)
+    return [_finish(st, r.xy, r.heading, r.velocity, r.s, seed) for st, r in zip(setups, results, strict=True)]
+
+
+def generate_scenario_bytes(num_scenes: int, seed: int, start: int = 0) -> Iterator[bytes]:
+    """Serialised Scenario protos of scenes start .. start + num_scenes - 1."""
+    for b in range(start, start + num_scenes, BATCH):
+        for payload, _ in generate_batch(seed, list(range(b, min(b + BATCH, start + num_scenes)))):
+            yield payload
+
+
+def generate_scenarios(num_scenes: int, seed: int) -> Iterator[scenario_pb2.Scenario]:
+    """Synthetic WOMD scenarios (parsed protos), deterministic in (num_scenes, seed)."""
+    for payload in generate_scenario_bytes(num_scenes, seed):
+        yield scenario_pb2.Scenario.FromString(payload)
+
+
+def generate_scene(seed: int, index: int) -> tuple[scenario_pb2.Scenario, SceneInfo]:
+    """One scene by index, with its generator ground truth."""
+    payload, info = generate_batch(seed, [index])[0]
+    return scenario_pb2.Scenario.FromString(payload), info
+
+
+def shard_paths(out_dir: str | Path, shards: int) -> list[Path]:
+    """File names of the shards: DIR/synth-00000-of-0000K.tfrecord."""
+    return [Path(out_dir) / f"synth-{k:05d}-of-{shards:05d}.tfrecord" for k in range(shards)]
+
+
+def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1) -> list[Path]:
+    """Write num_scenes scenes split over `shards` TFRecord files (contiguous index ranges), atomically."""
+    from data_prep.tfrecord import write_records
+
+    if num_scenes < 0 or shards < 1:
+        raise ValueError(f"num_scenes must be >= 0 and shards >= 1 (got {num_scenes}, {shards})")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    bounds = np.linspace(0, num_scenes, shards + 1).round().astype(int)
+    paths = shard_paths(out, shards)
+    for k, path in enumerate(paths):
+        write_records(path, generate_scenario_bytes(int(bounds[k + 1] - bounds[k]), seed, int(bounds[k])))
+    return paths

@@ -1,0 +1,208 @@
+"""Synthetic WOMD scenes: determinism, well-formedness, kinematics, multimodality, prep round trip."""
+
+from __future__ import annotations
+
+import collections
+
+import numpy as np
+import pytest
+import torch
+
+from data_prep.proto import scenario_pb2
+from data_prep.synth.generate import CURRENT_INDEX, NUM_STEPS, generate_batch, shard_paths, write_synth
+from data_prep.tfrecord import iter_records
+
+VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+
+
+def _states(track) -> np.ndarray:
+    """[91, 10]: x, y, z, length, width, height, heading, vx, vy, valid."""
+    return np.array([[s.center_x, s.center_y, s.center_z, s.length, s.width, s.height, s.heading, s.velocity_x,
+                      s.velocity_y, s.valid] for s in track.states])
+
+
+def _wrap(a):
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    """96 scenes of seed 7 with the generator's ground truth: [(Scenario, SceneInfo)]."""
+    out = []
+    for start in (0, 32, 64):
+        for payload, info in generate_batch(7, list(range(start, start + 32))):
+            out.append((scenario_pb2.Scenario.FromString(payload), info, payload))
+    return out
+
+
+def test_same_seed_same_bytes_and_sharding_invariant(tmp_path):
+    a = write_synth(tmp_path / "a", 5, seed=11, shards=2)
+    b = write_synth(tmp_path / "b", 5, seed=11, shards=2)
+    c = write_synth(tmp_path / "c", 5, seed=12, shards=2)
+    one = write_synth(tmp_path / "one", 5, seed=11, shards=1)
+    assert [p.name for p in a] == ["synth-00000-of-00002.tfrecord", "synth-00001-of-00002.tfrecord"]
+    assert a == shard_paths(tmp_path / "a", 2)
+    assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]
+    assert [p.read_bytes() for p in a] != [p.read_bytes() for p in c]
+    split = [r.data for p in a for r in iter_records(p)]
+    whole = [r.data for r in iter_records(one[0])]
+    assert split == whole and len(whole) == 5
+    assert not list((tmp_path / "a").glob("*.tmp")) and not list((tmp_path / "a").glob(".*"))
+
+
+def test_bytes_are_canonical_protobuf(dataset):
+    # our hand-laid wire format is exactly what the protobuf runtime would write
+    for scenario, _, payload in dataset[:8]:
+        assert scenario.SerializeToString() == payload
+
+
+def test_scenarios_well_formed(dataset):
+    target_types = collections.Counter()
+    any_interest = any_late = any_signal = any_stop = 0
+    for scenario, info, _ in dataset:
+        assert list(scenario.timestamps_seconds) == pytest.approx(np.arange(NUM_STEPS) / 10.0)
+        assert scenario.current_time_index == CURRENT_INDEX
+        assert len(scenario.scenario_id) == 16
+        ids = [t.id for t in scenario.tracks]
+        assert len(set(ids)) == len(ids) and len(info.tracks) == len(ids)
+        for t in scenario.tracks:
+            assert len(t.states) == NUM_STEPS and t.object_type in (VEHICLE, PEDESTRIAN, CYCLIST)
+            v = np.array([s.valid for s in t.states])
+            assert v.any()
+            any_late |= bool(not v.all())
+        sdc = scenario.tracks[scenario.sdc_track_index]
+        assert sdc.object_type == VEHICLE and all(s.valid for s in sdc.states)
+        ttp = [r.track_index for r in scenario.tracks_to_predict]
+        assert 1 <= len(ttp) <= 8 and len(set(ttp)) == len(ttp)
+        for r in scenario.tracks_to_predict:
+            st = _states(scenario.tracks[r.track_index])
+            assert st[CURRENT_INDEX, 9] == 1 and st[CURRENT_INDEX + 1:, 9].sum() >= 40
+            assert r.difficulty in (1, 2)
+            target_types[scenario.tracks[r.track_index].object_type] += 1
+        assert set(scenario.objects_of_interest) <= set(ids)
+        any_interest |= len(scenario.objects_of_interest) > 0
+
+        kinds = collections.Counter(f.WhichOneof("feature_data") for f in scenario.map_features)
+        fids = [f.id for f in scenario.map_features]
+        assert len(set(fids)) == len(fids)
+        assert kinds["lane"] >= 12 and kinds["road_line"] >= 3 and kinds["road_edge"] >= 3
+        lanes = {f.id: f.lane for f in scenario.map_features if f.HasField("lane")}
+        for lane in lanes.values():
+            assert set(lane.entry_lanes) <= set(lanes) and set(lane.exit_lanes) <= set(lanes)
+            p = np.array([[q.x, q.y] for q in lane.polyline])
+            step = np.linalg.norm(np.diff(p, axis=0), axis=1)
+            assert np.all(np.abs(step[:-1] - 0.5) < 2e-3) and 0.1 < step[-1] <= 0.625 + 1e-9
+        line_types = {f.road_line.type for f in scenario.map_features if f.HasField("road_line")}
+        assert 7 in line_types  # solid double yellow centre line
+        for f in scenario.map_features:
+            if f.HasField("stop_sign"):
+                any_stop = 1
+                assert f.stop_sign.lane and set(f.stop_sign.lane) <= set(lanes)
+            if f.HasField("crosswalk"):
+                assert len(f.crosswalk.polygon) == 4
+        assert len(scenario.dynamic_map_states) == NUM_STEPS
+        if info.control == "signal":
+            any_signal = 1
+            states = np.array([[ls.state for ls in d.lane_states] for d in scenario.dynamic_map_states])
+            assert states.shape[1] > 0 and set(np.unique(states)) <= {4, 5, 6}
+            assert {ls.lane for ls in scenario.dynamic_map_states[0].lane_states} <= set(lanes)
+        else:
+            assert all(len(d.lane_states) == 0 for d in scenario.dynamic_map_states)
+    assert target_types[VEHICLE] > 0 and target_types[PEDESTRIAN] >= 10 and target_types[CYCLIST] >= 10
+    assert any_interest and any_late and any_signal and any_stop
+    layouts = collections.Counter(info.layout for _, info, _ in dataset)
+    assert layouts["4way"] > 10 and layouts["T"] > 10
+
+
+def test_signal_phases_cycle(dataset):
+    # over 9 s some signalised scene shows a road going green -> yellow -> red
+    seen = set()
+    for scenario, info, _ in dataset:
+        if info.control != "signal":
+            continue
+        lane = scenario.dynamic_map_states[0].lane_states[0].lane
+        seq = [next(ls.state for ls in d.lane_states if ls.lane == lane) for d in scenario.dynamic_map_states]
+        changes = [(a, b) for a, b in zip(seq[:-1], seq[1:], strict=True) if a != b]
+        seen.update(changes)
+    assert {(6, 5), (5, 4), (4, 6)} <= seen
+
+
+def test_kinematics(dataset):
+    speed_err, lane_dist = [], []
+    for scenario, _, _ in dataset:
+        lanes = np.concatenate([[[q.x, q.y] for q in f.lane.polyline] for f in scenario.map_features
+                                if f.HasField("lane")])
+        for k, t in enumerate(scenario.tracks):
+            st = _states(t)
+            v = st[:, 9] > 0
+            both = v[1:] & v[:-1]
+            if both.any():
+                moved = np.diff(st[:, :2], axis=0) / 0.1  # [90, 2] finite-difference velocity
+                reported = 0.5 * (st[1:, 7:9] + st[:-1, 7:9])
+                speed_err.append(np.linalg.norm(moved - reported, axis=1)[both].max())
+                assert np.linalg.norm(moved, axis=1)[both].max() < 25.0  # no teleporting
+            size = st[v][0, 3:6]
+            lo, hi = {VEHICLE: ([3.5, 1.6, 1.2], [13, 2.7, 3.6]), PEDESTRIAN: ([0.3, 0.3, 1.2], [1, 1, 2.1]),
+                      CYCLIST: ([1.4, 0.5, 1.3], [2.2, 1.0, 2.1])}[t.object_type]
+            assert np.all(size >= lo) and np.all(size <= hi)
+            if t.object_type == VEHICLE:
+                sp = np.linalg.norm(st[:, 7:9], axis=1)
+                fast = v & (sp > 3.0)
+                course = np.arctan2(st[:, 8], st[:, 7])
+                assert np.all(np.abs(_wrap(course - st[:, 6]))[fast] < 0.35)  # heading follows the motion
+                if k != scenario.sdc_track_index:  # the SDC stays valid after leaving the map
+                    d = torch.cdist(torch.from_numpy(st[v, :2]), torch.from_numpy(lanes)).min(dim=1).values
+                    lane_dist.append(float(d.max()))
+    assert np.percentile(speed_err, 99) < 0.7 and max(speed_err) < 1.5
+    assert np.percentile(lane_dist, 95) < 1.0 and max(lane_dist) < 3.0
+
+
+def _turn_class(st: np.ndarray) -> str:
+    last = np.nonzero(st[:, 9] > 0)[0][-1]
+    dh = _wrap(st[last, 6] - st[CURRENT_INDEX, 6])
+    return "left" if dh > np.pi / 6 else "right" if dh < -np.pi / 6 else "straight"
+
+
+def test_turns_are_multimodal_given_history(dataset):
+    # vehicle targets before the stop line at the current step, grouped by what the history shows:
+    # layout, lane position (index, lane count), distance to the line (10 m bins), speed (3 m/s bins)
+    groups = collections.defaultdict(list)
+    speeds = collections.defaultdict(list)
+    for scenario, info, _ in dataset:
+        for k, t in enumerate(scenario.tracks):
+            ti = info.tracks[k]
+            st = _states(t)
+            if ti.kind != "vehicle" or not (3.0 < ti.to_stop_line < 40.0) or not st[:CURRENT_INDEX + 1, 9].all():
+                continue
+            if st[CURRENT_INDEX + 1:, 9].sum() < 40:
+                continue
+            speed = float(np.linalg.norm(st[CURRENT_INDEX, 7:9]))
+            key = (info.layout, ti.lane_index, ti.num_lanes, int(ti.to_stop_line // 10), int(speed // 3))
+            groups[key].append(_turn_class(st))
+            speeds[ti.turn].append(speed)
+            # the history does not turn: heading over the first 1.1 s changes by < 3 degrees
+            assert abs(_wrap(st[CURRENT_INDEX, 6] - st[0, 6])) < np.radians(3.0)
+    total = sum(len(g) for g in groups.values())
+    ambiguous = 0
+    for g in groups.values():
+        freq = collections.Counter(g)
+        if len(g) >= 3 and sum(1 for c in freq.values() if c / len(g) >= 0.15) >= 2:
+            ambiguous += len(g)
+    assert total > 150
+    assert ambiguous / total > 0.3, (ambiguous, total)
+    # same approach speed whatever the turn (the decision is not visible in the history)
+    for turn in ("left", "right"):
+        assert abs(np.mean(speeds[turn]) - np.mean(speeds["straight"])) < 1.5
+    classes = collections.Counter(c for g in groups.values() for c in g)
+    assert classes["left"] > 0.05 * total and classes["right"] > 0.05 * total
+
+
+def test_cli_rejects_bad_arguments(tmp_path, capsys):
+    from flows.cli import main
+
+    assert main(["synth", "--out", str(tmp_path), "--num-scenes", "0", "--seed", "1"]) == 2
+    assert "--num-scenes" in capsys.readouterr().err
+    assert main(["synth", "--out", str(tmp_path), "--num-scenes", "2", "--seed", "1", "--shards", "3"]) == 2
+    assert main(["synth", "--out", str(tmp_path), "--num-scenes", "2", "--seed", "1", "--shards", "2"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["synth-00000-of-00002.tfrecord",
+                                                          "synth-00001-of-00002.tfrecord"]
