@@ -109,6 +109,7 @@ def main() -> int:
     parser.add_argument("--synth-scenes", type=int, default=20)
     args = parser.parse_args()
     result: dict = {"benchmark": "prep", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                    "load_average_at_start": list(os.getloadavg()),
                     "note": "2-core machine shared with other jobs: timings are noisy"},
                     "targets": TARGETS, "mtr_reference": MTR_REFERENCE}
     with tempfile.TemporaryDirectory(prefix="flows_bench_prep_") as tmp:

@@ -163,3 +163,32 @@ def test_scene_frame_is_invariant_to_rigid_motion(womd_sample_file):
         np.testing.assert_allclose(ra, rb, atol=1e-4)
         np.testing.assert_allclose(np.angle(np.exp(1j * (ha - hb))), 0.0, atol=1e-5)
     np.testing.assert_allclose(a["map_points"], b["map_points"], atol=1e-4)
+
+
+def test_map_segment_budget_keeps_the_nearest(womd_sample_file):
+    s = scenario_pb2.Scenario.FromString(next(iter_records(womd_sample_file)).data)
+    full = sf.extract_scene(s, "val")
+    cut = sf.extract_scene(s, "val", max_map_segments=50)
+    assert len(cut["map_types"]) == 50 < len(full["map_types"])
+    rows = full["target_index"]
+    anchors = full["history"][rows, 10, :2]  # all three targets are valid now
+
+    def dist(scene):
+        d = np.linalg.norm(scene["map_points"][:, :, None, :2] - anchors[None, None], axis=-1).min(-1)
+        return np.where(scene["map_point_valid"], d, np.inf).min(-1)
+
+    d_full, d_cut = dist(full), dist(cut)
+    assert d_cut.max() <= np.sort(d_full)[49] + 1e-4  # exactly the 50 nearest
+    # kept in their original order, unchanged
+    key = [(int(f), tuple(p[0])) for f, p in zip(full["map_feature_ids"], full["map_points"], strict=True)]
+    pos = [key.index((int(f), tuple(p[0]))) for f, p in zip(cut["map_feature_ids"], cut["map_points"], strict=True)]
+    assert pos == sorted(pos)
+
+
+def test_cli_help_explains_prep_and_dump(capsys):
+    from flows.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["prep", "--help"])
+    text = capsys.readouterr().out
+    assert "--input" in text and "--split" in text and "flows prep dump --data DIR --scenario-id ID" in text
