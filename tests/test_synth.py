@@ -206,3 +206,75 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys):
     assert main(["synth", "--out", str(tmp_path), "--num-scenes", "2", "--seed", "1", "--shards", "2"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["synth-00000-of-00002.tfrecord",
                                                           "synth-00001-of-00002.tfrecord"]
+
+
+def _map_raw(feature) -> tuple[str, np.ndarray]:
+    kind = feature.WhichOneof("feature_data")
+    sub = getattr(feature, kind)
+    if kind == "stop_sign":
+        return kind, np.array([[sub.position.x, sub.position.y]])
+    pts = sub.polygon if kind == "crosswalk" else sub.polyline
+    raw = np.array([[q.x, q.y] for q in pts])
+    return kind, np.concatenate([raw, raw[:1]]) if kind == "crosswalk" else raw
+
+
+def test_round_trip_through_prep_and_dump(tmp_path):
+    """Generator ground truth == `flows prep` + `flows prep dump` output, to float32 scene-frame precision."""
+    from flows.cli import main
+
+    raw_dir, prep_dir = tmp_path / "raw", tmp_path / "prep"
+    write_synth(raw_dir, 4, seed=5, shards=2)
+    assert main(["prep", "--input", str(raw_dir / "*.tfrecord"), "--output", str(prep_dir), "--split", "val",
+                 "--no-progress"]) == 0
+    scenarios = [scenario_pb2.Scenario.FromString(r.data) for p in sorted(raw_dir.glob("*.tfrecord"))
+                 for r in iter_records(p)]
+    for scenario in scenarios:
+        out = tmp_path / f"{scenario.scenario_id}.npz"
+        assert main(["prep", "dump", "--data", str(prep_dir), "--scenario-id", scenario.scenario_id,
+                     "--out", str(out)]) == 0
+        d = np.load(out)
+        sdc = _states(scenario.tracks[scenario.sdc_track_index])
+        origin = d["origin"]
+        assert origin[0] == sdc[CURRENT_INDEX, 0] and origin[1] == sdc[CURRENT_INDEX, 1]
+
+        def tol(p: np.ndarray, origin: np.ndarray = origin) -> np.ndarray:
+            # float32 storage in the scene frame: half an ulp of |p_scene| per coordinate, plus 1e-6 m
+            return 1e-6 + np.linalg.norm(p - origin[:2], axis=-1) * 2.0**-23
+
+        by_id = {t.id: (k, t) for k, t in enumerate(scenario.tracks)}
+        expected_ids = {t.id for t in scenario.tracks if any(s.valid for s in t.states[:CURRENT_INDEX + 1])}
+        targets = [scenario.tracks[r.track_index].id for r in scenario.tracks_to_predict]
+        assert set(d["track_ids"].tolist()) == expected_ids | set(targets)
+        assert d["target_track_ids"].tolist() == targets
+        for a, tid in enumerate(d["track_ids"].tolist()):
+            k, t = by_id[tid]
+            st = _states(t)
+            assert d["object_types"][a] == t.object_type and d["is_sdc"][a] == (k == scenario.sdc_track_index)
+            hv = st[:CURRENT_INDEX + 1, 9] > 0
+            assert np.array_equal(d["history_valid"][a], hv)
+            err = np.linalg.norm(d["history_xy"][a][hv] - st[:CURRENT_INDEX + 1][hv, :2], axis=-1)
+            assert np.all(err <= tol(st[:CURRENT_INDEX + 1][hv, :2]))
+        for n, tid in enumerate(targets):
+            st = _states(by_id[tid][1])[CURRENT_INDEX + 1:]
+            fv = st[:, 9] > 0
+            assert np.array_equal(d["future_valid"][n], fv)
+            err = np.linalg.norm(d["future_xy"][n][fv] - st[fv, :2], axis=-1)
+            assert np.all(err <= tol(st[fv, :2]))
+        features = {f.id: _map_raw(f) for f in scenario.map_features}
+        seen: dict[int, set] = collections.defaultdict(set)
+        for m, fid in enumerate(d["map_feature_ids"].tolist()):
+            kind, raw = features[fid]
+            seen[fid].add(-1)
+            pts = d["map_points_xy"][m][d["map_point_valid"][m]]
+            if kind == "crosswalk":  # closed polygon: every corner, then the first again
+                assert len(pts) == len(raw) and np.all(np.linalg.norm(pts - raw, axis=-1) <= tol(pts))
+                seen[fid].update(range(len(raw)))
+                continue
+            dist = np.linalg.norm(pts[:, None] - raw[None], axis=-1)  # [p, n]
+            idx = dist.argmin(axis=1)
+            assert np.all(dist[np.arange(len(pts)), idx] <= tol(pts)), (kind, fid)
+            assert np.all(np.diff(idx) > 0) or kind == "stop_sign"  # points keep their order
+            seen[fid].update(idx.tolist())
+        assert set(seen) == set(features)  # every map feature reaches the prepared scene
+        for fid, (_kind, raw) in features.items():
+            assert {0, len(raw) - 1} <= seen[fid]  # both ends of every polyline survive
