@@ -127,24 +127,24 @@ def record_bounds(
 
 def _bounds_stepwise(u8, first, count, tag, total):
     """One numpy step per record position, across all groups at once (fast with many groups)."""
-    starts = np.empty(total, dtype=np.int64)
-    ends = np.empty(total, dtype=np.int64)
-    base = np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64)
+    size = len(u8)
+    steps = int(count.max())
+    pos = np.empty((steps, len(first)), dtype=np.int64)
     cur = first.copy()
-    for k in range(int(count.max())):
-        active = np.nonzero(count > k)[0]
-        c = cur[active]
-        if c.max() + 1 >= len(u8) or (u8[c] != tag).any():
-            return None
-        length = u8[c + 1].astype(np.int64)
-        if (length & 0x80).any():
-            return None
-        starts[base[active] + k] = c + 2
-        cur[active] = c + 2 + length
-        ends[base[active] + k] = cur[active]
-    if cur.max() > len(u8):
+    last = size - 2
+    for k in range(steps):
+        pos[k] = cur
+        # clipped reads keep indexes in range; the checks below reject anything that needed clipping
+        cur = cur + 2 + u8[np.minimum(cur, last) + 1]
+    # record k of group g exists when k < count[g]; group-major order like the other paths
+    live = (np.arange(steps)[:, None] < count[None, :]).T
+    starts = pos.T[live]
+    if starts.max() > last or (u8[starts] != tag).any() or (u8[starts + 1] & 0x80).any():
         return None
-    return starts, ends
+    ends = starts + 2 + u8[starts + 1].astype(np.int64)
+    if ends.max() > size:
+        return None
+    return starts + 2, ends
 
 
 def _template(buf: bytes, start: int, end: int, width: np.ndarray, column: np.ndarray):
