@@ -176,7 +176,7 @@ class ShardWriter:
             if self._index
             else np.zeros((0, len(fields), 2), dtype="<i8")
         )
-        self._write(memoryview(np.ascontiguousarray(index)).cast("B"))
+        self._write(np.ascontiguousarray(index).tobytes())
         footer = json.dumps(
             {
                 "schema_version": SCHEMA_VERSION,

@@ -344,3 +344,19 @@ def test_shard_writer_reader_round_trip(tmp_path):
         w2.add({**scenes[2], "a": np.zeros((1, 11, 8), np.float32)})
     w2.abort()
     assert sorted(os.listdir(tmp_path)) == ["x.shard"]
+
+
+def test_empty_shard_and_scene_without_map(tmp_path):
+    s = scenario_pb2.Scenario(scenario_id="bare", current_time_index=10, sdc_track_index=0)
+    t = s.tracks.add(id=5, object_type=1)
+    for k in range(91):
+        t.states.add(center_x=float(k), valid=True)
+    scene = sf.extract_scene(s, "train")  # no map, no tracks_to_predict: allowed for train
+    assert scene["map_points"].shape == (0, 20, 3) and scene["future"].shape == (0, 80, 5)
+    with ShardWriter(tmp_path / "one.shard") as w:
+        w.add(scene)
+    back = ShardReader(tmp_path / "one.shard")[0]
+    assert back["map_points"].shape == (0, 20, 3)
+    np.testing.assert_array_equal(back["history"], scene["history"])
+    ShardWriter(tmp_path / "empty.shard").close()
+    assert len(ShardReader(tmp_path / "empty.shard")) == 0
