@@ -1,0 +1,85 @@
+"""`flows analyze KIND --ckpt C --data SPLIT_DIR [--out DIR]`: the paper's analyses of a checkpoint.
+
+KIND: transport (Fig. 4), steps (Fig. 5), scale (Table 5), horizon (Table 6), density (Table 4),
+classes (Table 1). Each writes OUT/KIND.md, OUT/KIND.json and, for transport and steps, OUT/KIND.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from flows.cli._common import device_arg, guarded, pick_device
+
+KINDS = ("transport", "steps", "scale", "horizon", "density", "classes")
+
+
+def _int_list(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add the `analyze` subcommand."""
+    p = subparsers.add_parser("analyze", help="the paper's tables and figures for a checkpoint on a split",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=KINDS)
+    p.add_argument("--ckpt", required=True, help="training or exported checkpoint (a single model)")
+    p.add_argument("--data", required=True, help="prepared split directory with ground truth (e.g. data/val)")
+    p.add_argument("--out", default="analysis", help="output directory (default: ./analysis)")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--max-scenes", type=int, default=None, help="analyse only the first N scenes")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Gaussian draws and anchor noise (default 0)")
+    p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the checkpoint's inference.tau)")
+    p.add_argument("--inference-steps", type=int, default=None,
+                   help="horizon/density/classes: steps of the predictions (default: the checkpoint's inference.steps)")
+    p.add_argument("--steps", type=_int_list, default=[1, 2, 4, 8, 16], help="steps: the step counts (default 1,2,4,8,16)")
+    p.add_argument("--horizons", type=_int_list, default=[1, 3, 5, 8], help="horizon: seconds (default 1,3,5,8)")
+    p.add_argument("--bins", default="1-3,4-5,6+", help="density: agent-count bins (default '1-3,4-5,6+')")
+    p.add_argument("--reference-ckpt", default=None,
+                   help="transport: a second checkpoint (e.g. field only from N(0, I)) whose displacement magnitudes are shown beside")
+    device_arg(p)
+    p.set_defaults(func=guarded("analyze", run))
+
+
+def run_analysis(args: argparse.Namespace):
+    """Load the checkpoint(s), run the chosen analysis, return its AnalysisResult."""
+    from flows.analysis import classes, density, horizon, scale, steps, transport
+    from flows.analysis.common import open_inputs
+
+    if args.max_scenes is not None and args.max_scenes < 1:
+        raise ValueError(f"--max-scenes must be >= 1, got {args.max_scenes}")
+    device = pick_device(args.device)
+    inputs = open_inputs(args.ckpt, args.data, device, args.batch_size, args.max_scenes, args.seed)
+    if args.kind == "transport":
+        ref = None
+        if args.reference_ckpt:
+            ref = open_inputs(args.reference_ckpt, args.data, device, args.batch_size, args.max_scenes, args.seed)
+        return transport.analyze(inputs, args.tau, ref)
+    if args.kind == "steps":
+        return steps.analyze(inputs, args.steps, args.tau)
+    if args.kind == "scale":
+        return scale.analyze(inputs, tau=args.tau)
+    if args.kind == "horizon":
+        return horizon.analyze(inputs, args.horizons, args.inference_steps, args.tau)
+    if args.kind == "density":
+        return density.analyze(inputs, density.parse_bins(args.bins), args.inference_steps, args.tau)
+    return classes.analyze(inputs, args.inference_steps, args.tau)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run, print the table, write the files."""
+    import sys
+
+    from flows.analysis.report import write_result
+
+    try:
+        result = run_analysis(args)
+    except ValueError as e:
+        print(f"flows analyze {args.kind}: error: {e}", file=sys.stderr)
+        return 2
+    print(result.markdown)
+    for what, path in write_result(args.out, result).items():
+        print(f"{what}: {path}")
+    return 0
