@@ -1,0 +1,154 @@
+"""`python -m flows.demo --out runs/demo`: synthesise scenes, prep, train the demo config, validate,
+compare with a constant-velocity baseline on the same validation scenes, write summary.json.
+
+Sizes are flags, each with an environment override so a test can run a shrunk demo end to end:
+--num-train (FLOWS_DEMO_NUM_TRAIN), --num-val (FLOWS_DEMO_NUM_VAL), --minutes (FLOWS_DEMO_MINUTES),
+--max-epochs (FLOWS_DEMO_MAX_EPOCHS), --max-steps (FLOWS_DEMO_MAX_STEPS); extra dotlist overrides for
+the fit go after `--` (or in FLOWS_DEMO_OVERRIDES, space-separated).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+SUMMARY_KEYS = ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "soft_mAP")
+DEMO_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
+
+
+def _env(name: str, default: Any, cast=int) -> Any:
+    value = os.environ.get(name)
+    return cast(value) if value not in (None, "") else default
+
+
+def constant_velocity(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """One trajectory per valid target, x + v t at 10 Hz in the scene frame: [R, 1, 80, 2], score [R, 1]."""
+    current = batch["gt"]["target_current"]  # [B, N, 7] x, y, heading, vx, vy, length, width
+    mask = batch["target_mask"].bool()
+    cur = current[mask].double()  # [R, 7]
+    t = torch.arange(1, 81, dtype=torch.float64, device=cur.device) / 10.0  # [80]
+    traj = cur[:, None, :2] + cur[:, None, 3:5] * t[None, :, None]  # [R, 80, 2]
+    return traj[:, None], torch.ones(traj.shape[0], 1, dtype=torch.float64, device=cur.device)
+
+
+@torch.no_grad()
+def baseline_report(loader) -> dict:
+    """Official metrics of the constant-velocity baseline over `loader` (same code as the model's)."""
+    from flows.metrics.ground_truth import from_batch
+    from flows.metrics.motion_metrics import MotionMetrics
+
+    metric = MotionMetrics()
+    for batch in loader:
+        traj, score = constant_velocity(batch)
+        if traj.shape[0]:
+            metric.update(traj, score, from_batch(batch))
+    return metric.compute()
+
+
+def _averages(report: dict) -> dict[str, float]:
+    return {k: float(report["average"][k]) for k in SUMMARY_KEYS}
+
+
+def _run(cmd: list[str]) -> None:
+    from flows.cli import main
+
+    print("$ flows " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+    rc = main(cmd)
+    if rc != 0:
+        raise SystemExit(f"demo: `flows {' '.join(cmd)}` failed with exit code {rc}")
+
+
+def prepare_data(out: Path, num_train: int, num_val: int, seed: int) -> Path:
+    """Synthesise and prep train/val (skipped when a split's manifest is already there)."""
+    data = out / "data"
+    for split, n, s in (("train", num_train, seed), ("val", num_val, seed + 100_003)):
+        if (data / split / "manifest.json").is_file():
+            print(f"{data / split}: already prepared", flush=True)
+            continue
+        raw = out / "synth" / split
+        shards = max(1, min(8, n // 250))
+        _run(["synth", "--out", str(raw), "--num-scenes", str(n), "--seed", str(s), "--shards", str(shards)])
+        _run(["prep", "--input", str(raw / "*"), "--output", str(data / split), "--split", split,
+              "--workers", str(min(2, shards)), "--no-progress"])
+    return data
+
+
+def write_json_atomic(obj: dict, path: Path) -> None:
+    """JSON, written to a temp name then renamed."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the demo end to end."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra: list[str] = []
+    if "--" in argv:
+        i = argv.index("--")
+        argv, extra = argv[:i], argv[i + 1 :]
+    p = argparse.ArgumentParser(prog="python -m flows.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--num-train", type=int, default=_env("FLOWS_DEMO_NUM_TRAIN", 1800))
+    p.add_argument("--num-val", type=int, default=_env("FLOWS_DEMO_NUM_VAL", 200))
+    p.add_argument("--minutes", type=float, default=_env("FLOWS_DEMO_MINUTES", 10.0, float))
+    p.add_argument("--max-epochs", type=int, default=_env("FLOWS_DEMO_MAX_EPOCHS", 12))
+    p.add_argument("--max-steps", type=int, default=_env("FLOWS_DEMO_MAX_STEPS", -1))
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", default=str(DEMO_CONFIG))
+    args = p.parse_args(argv)
+    extra = extra + shlex.split(os.environ.get("FLOWS_DEMO_OVERRIDES", ""))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    start = time.time()
+
+    data = prepare_data(out, args.num_train, args.num_val, args.seed)
+    run_dir = out / "run"
+    seconds = int(args.minutes * 60)
+    max_time = f"00:{seconds // 3600:02d}:{(seconds % 3600) // 60:02d}:{seconds % 60:02d}"
+    _run(["fit", "--config", args.config, f"data.root={data}", f"run.dir={run_dir}", f"seed={args.seed}",
+          f"trainer.max_epochs={args.max_epochs}", f"trainer.max_steps={args.max_steps}",
+          f"trainer.max_time={max_time}", *extra])
+
+    from flows.inference import eval_loader, evaluate_loader, load_predictor
+    from flows.metrics.report import format_table
+
+    export = run_dir / "export" / "flows.ckpt"
+    predictor = load_predictor(export)
+    loader = eval_loader(predictor, data / "val", num_workers=0)
+    model_report = evaluate_loader(predictor, loader)
+    base_report = baseline_report(loader)
+    summary = {"model": _averages(model_report), "baseline_constant_velocity": _averages(base_report)}
+    write_json_atomic({**summary, "num_train": args.num_train, "num_val": args.num_val,
+                       "seconds": round(time.time() - start, 1)}, out / "summary.json")
+    reports = {"model": model_report, "baseline_constant_velocity": base_report}
+    write_json_atomic(reports, out / "metrics.json")
+
+    print("\nFlowS (demo config) on the synthetic validation scenes:\n" + format_table(model_report))
+    print("\nconstant-velocity baseline, same scenes:\n" + format_table(base_report))
+    print(f"\n{'':<12}" + "".join(f"{k:>12}" for k in SUMMARY_KEYS))
+    for name, row in (("FlowS", summary["model"]), ("const. vel.", summary["baseline_constant_velocity"])):
+        print(f"{name:<12}" + "".join(f"{row[k]:>12.4f}" for k in SUMMARY_KEYS))
+    plots = sorted((run_dir / "plots").glob("*.png"))
+    print("\nplots:\n  " + "\n  ".join(str(p) for p in plots) if plots else "\nplots: none")
+    print(f"exported checkpoint: {export}\nsummary: {out / 'summary.json'}")
+    better = summary["model"]["minADE"] < summary["baseline_constant_velocity"]["minADE"] and \
+        summary["model"]["mAP"] > summary["baseline_constant_velocity"]["mAP"]
+    print("model beats the constant-velocity baseline on minADE and mAP" if better
+          else "note: the model does not beat the baseline on both minADE and mAP (train longer?)")
+    return 0 if np.isfinite(summary["model"]["minADE"]) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
