@@ -160,8 +160,9 @@ def process_file(
                 t1 = time.perf_counter()
                 try:
                     scene = extract_scene(scenario, split, max_map_segments=max_map_segments)
-                except SceneError as exc:
-                    raise TFRecordError(path, item.index, item.offset, str(exc)) from exc
+                except (SceneError, ValueError, IndexError) as exc:
+                    # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
+                    raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc
                 t2 = time.perf_counter()
                 timing["parse"] += t1 - t0
                 timing["extract"] += t2 - t1

@@ -93,11 +93,19 @@ def _points_slow(points) -> np.ndarray:
     return np.array([(p.x, p.y, p.z) for p in points], dtype=np.float64).reshape(-1, 3)
 
 
-def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-    """Raw map geometry: per feature float64 [n, 3] points, type code, feature id, is-polyline flag."""
+def _ranges(offsets: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Concatenation of arange(o, o + c) for each (o, c)."""
+    total = int(counts.sum())
+    return np.repeat(offsets - np.cumsum(counts) + counts, counts) + np.arange(total)
+
+
+def map_geometry(map_features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All features' raw geometry, concatenated: float64 points [n, 3], points per feature [F],
+    type code [F] (-1: no geometry), feature id [F], is-polyline flag [F]."""
     kinds, subs, bufs, firsts, counts = [], [], [], [], []
-    types = np.zeros(len(map_features), dtype=np.int64)
-    ids = np.zeros(len(map_features), dtype=np.int64)
+    n_feat = len(map_features)
+    types = np.zeros(n_feat, dtype=np.int64)
+    ids = np.zeros(n_feat, dtype=np.int64)
     for i, feature in enumerate(map_features):
         kind = feature.WhichOneof("feature_data")
         ids[i] = feature.id
@@ -118,7 +126,7 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
             types[i] = STOP_SIGN
             pts = None
         else:
-            types[i] = -1  # feature without geometry: dropped below
+            types[i] = -1  # feature without geometry: dropped
             pts = None
         kinds.append(kind)
         subs.append(sub)
@@ -130,22 +138,24 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
         else:
             bufs.append(b"")
             firsts.append(-1)
-            counts.append(0)
+            counts.append(1 if kind == "stop_sign" else 0)
     counts_a = np.array(counts, dtype=np.int64)
     firsts_a = np.array(firsts, dtype=np.int64)
-    fast = (counts_a > 0) & (firsts_a >= 0)
-    decoded: dict[int, np.ndarray] = {}
-    if fast.any():
-        sel = np.nonzero(fast)[0]
+    row0 = np.cumsum(counts_a) - counts_a
+    xyz = np.zeros((int(counts_a.sum()), 3))
+    done = np.zeros(n_feat, dtype=bool)
+    sel = np.nonzero(firsts_a >= 0)[0]
+    if len(sel):
         lens = np.array([len(bufs[i]) for i in sel], dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64)
+        offsets = np.cumsum(lens) - lens
         joined = b"".join(bufs[i] for i in sel)
         u8 = np.frombuffer(joined, dtype=np.uint8)
         tags = u8[offsets + firsts_a[sel]]
-        # lanes and polygons use different tags; record_bounds checks one tag, so group by it
+        # lanes and polygons use different tags; the decoders check one tag, so group by it
         for tag in np.unique(tags):
             group = np.nonzero(tags == tag)[0]
-            gfirst, gcount = offsets[group] + firsts_a[sel][group], counts_a[sel][group]
+            feats = sel[group]
+            gfirst, gcount = offsets[group] + firsts_a[feats], counts_a[feats]
             gv = wire.decode_uniform_points(joined, gfirst, gcount, int(tag))
             if gv is None:
                 gb = wire.record_bounds(u8, gfirst, gcount, int(tag))
@@ -155,26 +165,28 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
                 )
             if gv is None:
                 continue  # that group falls back to the attribute path
-            splits = np.cumsum(counts_a[sel][group])[:-1]
-            for j, pts in zip(group, np.split(gv, splits), strict=True):
-                decoded[int(sel[j])] = pts
-    points: list[np.ndarray] = []
-    for i, (kind, sub) in enumerate(zip(kinds, subs, strict=True)):
-        if i in decoded:
-            points.append(decoded[i])
-        elif kind == "stop_sign":
+            xyz[_ranges(row0[feats], gcount)] = gv
+            done[feats] = True
+    for i in np.nonzero(~done & (counts_a > 0))[0]:
+        kind, sub = kinds[i], subs[i]
+        if kind == "stop_sign":
             p = sub.position
-            points.append(np.array([[p.x, p.y, p.z]], dtype=np.float64))
-        elif counts_a[i] > 0:
-            points.append(_points_slow(sub.polygon if kind in _POLYGON_TYPES else sub.polyline))
+            xyz[row0[i]] = (p.x, p.y, p.z)
         else:
-            points.append(np.zeros((0, 3), dtype=np.float64))
+            xyz[row0[i] : row0[i] + counts_a[i]] = _points_slow(
+                sub.polygon if kind in _POLYGON_TYPES else sub.polyline)
     is_polyline = np.array([k in _POLYLINE_TAG for k in kinds], dtype=bool)
-    return points, types, ids, is_polyline
+    return xyz, counts_a, types, ids, is_polyline
+
+
+def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Raw map geometry per feature: float64 [n, 3] points each, type code, feature id, is-polyline flag."""
+    xyz, counts, types, ids, is_polyline = map_geometry(map_features)
+    return np.split(xyz, np.cumsum(counts)[:-1]), types, ids, is_polyline
 
 
 def segment_map(
-    points: list[np.ndarray],
+    points: list[np.ndarray] | tuple[np.ndarray, np.ndarray],
     types: np.ndarray,
     ids: np.ndarray,
     is_polyline: np.ndarray,
@@ -182,19 +194,30 @@ def segment_map(
     gap_m: float = 5.0,
     points_per_segment: int = POINTS_PER_SEGMENT,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cut features into segments: (points [M, P, 3] float64, valid [M, P], feature row [M])."""
+    """Cut features into segments: (points [M, P, 3] float64, valid [M, P], feature row [M]).
+
+    `points` is a list of per-feature arrays, or (concatenated points, points per feature).
+    """
     P = points_per_segment
-    geo = [
-        np.concatenate([p, p[:1]]) if (not is_polyline[i] and len(p) > 2) else p
-        for i, p in enumerate(points)
-    ]  # close polygons
-    lens = np.array([len(p) for p in geo], dtype=np.int64)
+    if isinstance(points, tuple):
+        xyz, lens = points
+    else:
+        lens = np.array([len(p) for p in points], dtype=np.int64)
+        xyz = np.concatenate(points) if len(points) else np.zeros((0, 3))
+    lens = np.asarray(lens, dtype=np.int64)
+    # close polygons: repeat each polygon's first point after its last
+    closing = ~is_polyline & (lens > 2)
+    if closing.any():
+        ends = np.cumsum(lens)
+        xyz = np.insert(xyz, ends[closing], xyz[(ends - lens)[closing]], axis=0)
+        lens = lens + closing
     keep_feat = (lens > 0) & (types >= 0)
-    lens = np.where(keep_feat, lens, 0)
+    if not keep_feat.all():
+        xyz = xyz[np.repeat(keep_feat, lens)]
+        lens = np.where(keep_feat, lens, 0)
     if lens.sum() == 0:
         return np.zeros((0, P, 3)), np.zeros((0, P), dtype=bool), np.zeros(0, dtype=np.int64)
-    xyz = np.concatenate([geo[i] for i in np.nonzero(keep_feat)[0]])
-    feat = np.repeat(np.arange(len(geo)), lens)
+    feat = np.repeat(np.arange(len(lens)), lens)
     n = len(xyz)
     first_of_feat = np.ones(n, dtype=bool)
     first_of_feat[1:] = feat[1:] != feat[:-1]
@@ -328,8 +351,8 @@ def extract_scene(
         box_valid[:] = valid_all[kept][:, BOX_STEPS]
 
     # map
-    pts, types, ids, is_poly = map_polylines(scenario.map_features)
-    seg_pts, seg_valid, seg_feat = segment_map(pts, types, ids, is_poly, spacing_m, gap_m)
+    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features)
+    seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
     seg_xy = to_scene_xy(seg_pts[..., :2])
     seg_xy[~seg_valid] = 0.0
     if len(seg_feat) > max_map_segments:
