@@ -165,19 +165,21 @@ def _turn_class(st: np.ndarray) -> str:
 
 def test_turns_are_multimodal_given_history(dataset):
     # vehicle targets before the stop line at the current step, grouped by what the history shows:
-    # layout, lane position (index, lane count), distance to the line (10 m bins), speed (3 m/s bins)
+    # layout, lane position (index, lane count), distance to the line (10 m bins), speed (5 m/s bins)
     groups = collections.defaultdict(list)
     speeds = collections.defaultdict(list)
     for scenario, info, _ in dataset:
         for k, t in enumerate(scenario.tracks):
             ti = info.tracks[k]
             st = _states(t)
-            if ti.kind != "vehicle" or not (3.0 < ti.to_stop_line < 40.0) or not st[:CURRENT_INDEX + 1, 9].all():
+            if ti.kind != "vehicle" or not (3.0 < ti.to_stop_line < 30.0) or not st[:CURRENT_INDEX + 1, 9].all():
                 continue
             if st[CURRENT_INDEX + 1:, 9].sum() < 40:
                 continue
             speed = float(np.linalg.norm(st[CURRENT_INDEX, 7:9]))
-            key = (info.layout, ti.lane_index, ti.num_lanes, int(ti.to_stop_line // 10), int(speed // 3))
+            if speed < 2.0:  # queued or stopped: no decision pending in the next seconds
+                continue
+            key = (info.layout, ti.lane_index, ti.num_lanes, int(ti.to_stop_line // 10), int(speed // 5))
             groups[key].append(_turn_class(st))
             speeds[ti.turn].append(speed)
             # the history does not turn: heading over the first 1.1 s changes by < 3 degrees

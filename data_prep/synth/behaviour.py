@@ -22,7 +22,7 @@ EXTEND_IN = 50.0  # metres of straight road before the map starts (agents appear
 LATERAL_ACCEL = 2.5  # m/s^2 drivers accept in curves
 PROFILE_DECEL = 2.5  # m/s^2 used to slow ahead of curves
 CONTROL_NONE, CONTROL_SIGNAL, CONTROL_STOP = 0, 1, 2
-BASE_TURN_WEIGHT = {"left": 0.35, "straight": 0.4, "right": 0.3}
+BASE_TURN_WEIGHT = {"left": 0.4, "straight": 0.33, "right": 0.35}
 
 
 @dataclass

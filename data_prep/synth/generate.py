@@ -177,7 +177,7 @@ def _choose_targets(rng, order, valid, types, infos, xy, vel) -> list[int]:
             speed = float(np.hypot(*vel[i, CURRENT_INDEX]))
             ok = valid[i, CURRENT_INDEX:]
             travel = float(np.linalg.norm(np.diff(xy[i, CURRENT_INDEX:][ok], axis=0), axis=1).sum())
-            near = infos[i].kind != "pedestrian" and 0.0 < infos[i].to_stop_line < 35.0
+            near = infos[i].kind != "pedestrian" and 0.0 < infos[i].to_stop_line < 30.0
             score = future[i] / 80.0 + (2.0 if near else 0.0) + (1.0 if speed > 2.0 else 0.0) + min(travel / 20.0, 2.0) + rng.random()
             rows[int(types[i])].append((score, row))
     for t in rows:

@@ -157,7 +157,7 @@ def build_network(rng: np.random.Generator, next_id) -> RoadNetwork:
     if four_way:
         thetas = [k * np.pi / 2 + rng.uniform(-0.12, 0.12) for k in range(4)]
         roads = [0, 1, 0, 1]
-        control = "signal" if rng.random() < 0.6 else "stop_all"
+        control = "signal" if rng.random() < 0.65 else "stop_all"
     else:
         thetas = [rng.uniform(-0.05, 0.05), np.pi / 2 + rng.uniform(-0.2, 0.2), np.pi + rng.uniform(-0.05, 0.05)]
         roads = [0, 1, 0]

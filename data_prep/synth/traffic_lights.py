@@ -15,7 +15,7 @@ ALL_RED_S = 1.0
 
 def signal_plan(rng: np.random.Generator, num_steps: int, start_step: int, dt: float = 0.1) -> np.ndarray:
     """States of the two roads' signals at steps start_step .. start_step + num_steps - 1: [num_steps, 2]."""
-    green = rng.uniform(5.0, 12.0, size=2)
+    green = rng.uniform(6.0, 16.0, size=2)
     # one cycle: road 0 green, yellow, all red, then road 1 green, yellow, all red
     durations = np.array([green[0], YELLOW_S, ALL_RED_S, green[1], YELLOW_S, ALL_RED_S])
     states = np.array([[GO, STOP], [CAUTION, STOP], [STOP, STOP], [STOP, GO], [STOP, CAUTION], [STOP, STOP]])

@@ -30,6 +30,7 @@ from data_prep.synth.pedestrians import PedestrianTracks
 from data_prep.synth.traffic_lights import CAUTION, GO, STOP
 
 DT = 0.1
+PROBE = 1.0 + 3.0 * np.arange(10)  # metres ahead of the front bumper where the path is checked for obstacles
 FUTURE_START = 11  # first recorded step whose motion may depend on the turn taken
 
 
@@ -50,6 +51,12 @@ class SimResult:
     heading: np.ndarray  # [V, T_sim]
     velocity: np.ndarray  # [V, T_sim, 2]
     s: np.ndarray  # [V, T_sim] arc length along the route
+
+
+def _gather(values: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Per-point values [S, V, L, C] at arc lengths s [S, V, K] (nearest point): [S, V, K, C]."""
+    i = np.clip(np.rint(s / PATH_SPACING).astype(np.int64), 0, values.shape[2] - 1)
+    return np.take_along_axis(values, i[..., None], axis=2)
 
 
 def _stack(scenes: list[SimScene], fn, pad, dtype=np.float64) -> np.ndarray:
@@ -114,7 +121,6 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
     stopped_for = np.zeros((S, V))
     released = s + 0.5 * length > s_line
     eye = np.eye(V, dtype=bool)[None]
-    sqrt_ab = np.sqrt(a_max * b_comf)
 
     out_xy = np.zeros((S, V, num_steps, 2))
     out_h = np.zeros((S, V, num_steps))
@@ -131,24 +137,27 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         vlim = np.where(hidden, path_sample(vlim_hist, s), path_sample(vlim_full, s))
         acc = free_road_accel(v, np.minimum(v_des, vlim), a_max)
 
-        # obstacles ahead along the direction to the look-ahead point
-        dirv = target - xy
-        dirv /= np.maximum(np.linalg.norm(dirv, axis=-1, keepdims=True), 1e-6)
-        obs_xy = np.concatenate([xy, ped_xy[:, t]], axis=1)  # [S, V+P, 2]
+        # obstacles on the agent's own path ahead (vehicles, cyclists, pedestrians)
+        ahead = s[..., None] + 0.5 * length[..., None] + PROBE  # [S, V, K]
+        probe = _gather(path, ahead)  # [S, V, K, 2]
+        probe_h = _gather(path_heading[..., None], ahead)[..., 0]  # [S, V, K]
+        obs_xy = np.concatenate([xy, ped_xy[:, t]], axis=1)  # [S, N, 2], N = V + P
         obs_vel = np.concatenate([vel, ped_vel[:, t]], axis=1)
         obs_len = np.concatenate([length, ped_size[..., 0]], axis=1)
         obs_w = np.concatenate([width, ped_size[..., 1]], axis=1)
         obs_ok = np.concatenate([active, ped_ok[:, t]], axis=1)
-        rel = obs_xy[:, None] - xy[:, :, None]  # [S, V, V+P, 2]
-        dx = rel[..., 0] * dirv[..., None, 0] + rel[..., 1] * dirv[..., None, 1]
-        dy = rel[..., 1] * dirv[..., None, 0] - rel[..., 0] * dirv[..., None, 1]
-        conflict = obs_ok[:, None] & (dx > 0) & (dx < 40.0) & (np.abs(dy) < 0.5 * (width[..., None] + obs_w[:, None]) + 0.4)
+        diff = probe[:, :, :, None, :] - obs_xy[:, None, None, :, :]  # [S, V, K, N, 2]
+        dist2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
+        radius = 0.5 * (width[..., None] + obs_w[:, None]) + 0.3  # [S, V, N]
+        hit = dist2 < (radius**2)[:, :, None]
+        conflict = hit.any(axis=2) & obs_ok[:, None]  # [S, V, N]
         conflict[:, :, :V] &= ~eye
         mutual = conflict[:, :, :V] & conflict[:, :, :V].transpose(0, 2, 1)
         conflict[:, :, :V] &= ~(mutual & (priority[..., None] > priority[:, None, :]))
-        ovx, ovy = obs_vel[:, None, :, 0], obs_vel[:, None, :, 1]
-        v_lead = ovx * dirv[..., None, 0] + ovy * dirv[..., None, 1]
-        gap = dx - 0.5 * length[..., None] - 0.5 * obs_len[:, None]
+        first = hit.argmax(axis=2)  # [S, V, N] first probe that touches the obstacle
+        h_first = np.take_along_axis(probe_h, first.reshape(S, V, -1), axis=2)
+        v_lead = obs_vel[:, None, :, 0] * np.cos(h_first) + obs_vel[:, None, :, 1] * np.sin(h_first)
+        gap = PROBE[first] - 0.5 * obs_len[:, None] + 1.0
         inter = idm_interaction(v[..., None], v[..., None] - v_lead, gap, a_max[..., None], b_comf[..., None],
                                 headway[..., None], min_gap[..., None])
         inter = np.where(conflict, inter, 0.0).max(axis=-1)
@@ -167,10 +176,13 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         stopped_for = np.where(stop_sign & (v < 0.3) & (gap_line < 4.0), stopped_for + DT, stopped_for)
         released |= (stopped_for >= stop_wait) | (gap_line < -0.2)
         hold |= stop_sign & ~released
-        line_term = (min_gap * 0.5 + np.maximum(0.0, v * headway + v * v / (2.0 * sqrt_ab))) / np.maximum(gap_line, 0.1)
-        inter = np.maximum(inter, np.where(hold, line_term**2, 0.0))
-
-        acc = np.clip(acc - a_max * inter, -7.0, a_max)
+        # brake for the line like a driver who aims at it: constant deceleration once above 1.2 m/s^2
+        room = np.maximum(gap_line - 0.5 * min_gap, 0.05)
+        need = v * v / (2.0 * room)
+        line_acc = np.where(room <= 0.05, -7.0, np.where(need > 1.2, -1.1 * need, np.inf))
+        acc = acc - a_max * inter
+        acc = np.where(hold, np.minimum(acc, line_acc), acc)
+        acc = np.clip(acc, -7.0, a_max)
         v_new = np.maximum(v + acc * DT, 0.0)
         v_avg = 0.5 * (v + v_new)
         steer = pure_pursuit(xy, heading, target, wheelbase, 0.6)
