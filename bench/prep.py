@@ -47,37 +47,42 @@ def _stats(values_s: list[float]) -> dict[str, float]:
 
 
 def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict:
-    """Per-stage timings over `payloads` (one shard holds them all)."""
-    parse, extract, write = [], [], []
+    """Per-stage wall and CPU (this thread) timings over `payloads` (one shard holds them all)."""
+    wall = {"parse": [], "extract": [], "write": []}
+    cpu = {"parse": [], "extract": [], "write": []}
     shard = workdir / f"{name}.shard"
     writer = ShardWriter(shard)
     for k, data in enumerate(payloads):
-        t0 = time.perf_counter()
+        w0, c0 = time.perf_counter(), time.thread_time()
         scenario = scenario_pb2.Scenario.FromString(data)
-        t1 = time.perf_counter()
-        scene = extract_scene(scenario, split)
-        t2 = time.perf_counter()
+        w1, c1 = time.perf_counter(), time.thread_time()
+        scene = extract_scene(scenario, split, raw=data)
+        w2, c2 = time.perf_counter(), time.thread_time()
         scene["scenario_id"] = f"{scene['scenario_id']}-{k}"
         writer.add(scene)
-        t3 = time.perf_counter()
-        parse.append(t1 - t0)
-        extract.append(t2 - t1)
-        write.append(t3 - t2)
-    t = time.perf_counter()
+        w3, c3 = time.perf_counter(), time.thread_time()
+        for clock, (a, b, c, d) in ((wall, (w0, w1, w2, w3)), (cpu, (c0, c1, c2, c3))):
+            clock["parse"].append(b - a)
+            clock["extract"].append(c - b)
+            clock["write"].append(d - c)
+    w, c = time.perf_counter(), time.thread_time()
     _, nbytes = writer.close()
-    close_s = time.perf_counter() - t
+    close_wall, close_cpu = time.perf_counter() - w, time.thread_time() - c
     n = len(payloads)
-    write = [w + close_s / n for w in write]  # the footer + fsync, shared by the shard's scenes
-    total = [a + b + c for a, b, c in zip(parse, extract, write, strict=True)]
-    p, e, w, tt = _stats(parse), _stats(extract), _stats(write), _stats(total)
-    return {
-        "scenes": n,
-        "ms_per_scene": {"parse": p, "extract": e, "write": w, "total": tt},
-        "prep_ms_per_scene_excluding_parse_median": e["median"] + w["median"],
-        "ratio_total_to_parse_median": tt["median"] / p["median"],
-        "bytes_per_scene_on_disk": nbytes / n,
-        "payload_bytes_per_scene": statistics.fmean(len(d) for d in payloads),
-    }
+    # the footer + fsync are shared by the shard's scenes
+    wall["write"] = [x + close_wall / n for x in wall["write"]]
+    cpu["write"] = [x + close_cpu / n for x in cpu["write"]]
+    out: dict = {"scenes": n}
+    for label, clock in (("ms_per_scene", wall), ("cpu_ms_per_scene", cpu)):
+        clock["total"] = [a + b + c for a, b, c in zip(clock["parse"], clock["extract"], clock["write"], strict=True)]
+        out[label] = {k: _stats(v) for k, v in clock.items()}
+    t, p = out["ms_per_scene"]["total"]["median"], out["ms_per_scene"]["parse"]["median"]
+    ct, cp = out["cpu_ms_per_scene"]["total"]["median"], out["cpu_ms_per_scene"]["parse"]["median"]
+    out["ratio_total_to_parse_median"] = t / p
+    out["cpu_ratio_total_to_parse_median"] = ct / cp
+    out["bytes_per_scene_on_disk"] = nbytes / n
+    out["payload_bytes_per_scene"] = statistics.fmean(len(d) for d in payloads)
+    return out
 
 
 def end_to_end(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict:
@@ -120,6 +125,8 @@ def main() -> int:
         real["source"] = f"{SAMPLE.name} parsed {args.repeats}x (val split)"
         real["end_to_end_run_prep"] = end_to_end(_unique_ids(payload, min(args.repeats, 20)), "val", work, "real")
         real["meets_target_ms"] = real["ms_per_scene"]["total"]["median"] <= TARGETS["prep_ms_per_real_scene_max"]
+        real["meets_target_cpu_ms"] = (real["cpu_ms_per_scene"]["total"]["median"]
+                                       <= TARGETS["prep_ms_per_real_scene_max"])
         real["meets_target_bytes"] = real["bytes_per_scene_on_disk"] <= TARGETS["bytes_per_real_scene_max"]
         real["within_direction_ratio"] = real["ratio_total_to_parse_median"] <= TARGETS["direction_ratio_to_parse"]
         result["real_sample"] = real

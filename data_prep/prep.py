@@ -159,7 +159,7 @@ def process_file(
                 scenario = parse_scenario(path, item, split)
                 t1 = time.perf_counter()
                 try:
-                    scene = extract_scene(scenario, split, max_map_segments=max_map_segments)
+                    scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
                 except (SceneError, ValueError, IndexError) as exc:
                     # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
                     raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc

@@ -71,19 +71,41 @@ def _states_slow(tracks) -> np.ndarray:
     ).reshape(len(tracks), -1, 10)
 
 
-def track_states(tracks, num_steps: int) -> np.ndarray:
-    """All tracks' states as float64 [num_tracks, num_steps, 10]: x, y, z, l, w, h, heading, vx, vy, valid."""
-    bufs = [t.SerializeToString() for t in tracks]
-    firsts = np.array([wire.skip_to_field(b, 0x1A) for b in bufs], dtype=np.int64)
-    if len(bufs) and (firsts >= 0).all():
-        offsets = np.concatenate([[0], np.cumsum([len(b) for b in bufs])[:-1]]).astype(np.int64)
-        u8 = np.frombuffer(b"".join(bufs), dtype=np.uint8)
-        bounds = wire.record_bounds(u8, offsets + firsts, np.full(len(bufs), num_steps), 0x1A)
+def track_states(tracks, num_steps: int, raw: bytes | None = None, ranges=None) -> np.ndarray:
+    """All tracks' states as float64 [num_tracks, num_steps, 10]: x, y, z, l, w, h, heading, vx, vy, valid.
+
+    With `raw` (the serialized Scenario) and `ranges` (each track's byte range in it), the states
+    are decoded from those bytes; otherwise each track is re-serialized first.
+    """
+    if raw is not None and ranges is not None:
+        buf = raw
+        firsts = np.array([wire.skip_to_field(raw, 0x1A, a, b) for a, b in ranges], dtype=np.int64)
+    else:
+        bufs = [t.SerializeToString() for t in tracks]
+        offsets = np.cumsum([len(b) for b in bufs]) - np.array([len(b) for b in bufs])
+        firsts = np.array([wire.skip_to_field(b, 0x1A) for b in bufs], dtype=np.int64)
+        firsts = np.where(firsts >= 0, firsts + offsets, -1)
+        buf = b"".join(bufs)
+    if len(firsts) and (firsts >= 0).all():
+        u8 = np.frombuffer(buf, dtype=np.uint8)
+        bounds = wire.record_bounds(u8, firsts, np.full(len(firsts), num_steps), 0x1A)
         if bounds is not None:
             values = wire.decode_records(u8, bounds[0], bounds[1], wire.STATE_FIELDS, wire._STATE_TABLES)
             if values is not None:
-                return values.reshape(len(bufs), num_steps, 10)
+                return values.reshape(len(firsts), num_steps, 10)
     return _states_slow(tracks)
+
+
+def scenario_ranges(raw: bytes, scenario) -> tuple[list, list] | None:
+    """Byte ranges of the tracks and map features inside `raw`, or None when raw does not match scenario."""
+    fields = wire.field_ranges(raw)
+    if fields is None:
+        return None
+    tracks = [(a, b) for f, a, b in fields if f == 2]
+    features = [(a, b) for f, a, b in fields if f == 8]
+    if len(tracks) != len(scenario.tracks) or len(features) != len(scenario.map_features):
+        return None
+    return tracks, features
 
 
 # ---------------------------------------------------------------- map
@@ -99,10 +121,22 @@ def _ranges(offsets: np.ndarray, counts: np.ndarray) -> np.ndarray:
     return np.repeat(offsets - np.cumsum(counts) + counts, counts) + np.arange(total)
 
 
-def map_geometry(map_features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+_FIELD_OF_KIND = {"lane": 3, "road_line": 4, "road_edge": 5, "stop_sign": 7, "crosswalk": 8,
+                  "speed_bump": 9, "driveway": 10}
+
+
+def map_geometry(
+    map_features, raw: bytes | None = None, ranges=None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All features' raw geometry, concatenated: float64 points [n, 3], points per feature [F],
-    type code [F] (-1: no geometry), feature id [F], is-polyline flag [F]."""
+    type code [F] (-1: no geometry), feature id [F], is-polyline flag [F].
+
+    With `raw` (the serialized Scenario) and `ranges` (each MapFeature's byte range in it), points
+    are decoded from those bytes; otherwise each feature is re-serialized first."""
     kinds, subs, bufs, firsts, counts = [], [], [], [], []
+    sum_len = 0
+    if raw is not None and (ranges is None or len(ranges) != len(map_features)):
+        raw = None
     n_feat = len(map_features)
     types = np.zeros(n_feat, dtype=np.int64)
     ids = np.zeros(n_feat, dtype=np.int64)
@@ -131,12 +165,21 @@ def map_geometry(map_features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
         kinds.append(kind)
         subs.append(sub)
         if pts is not None and len(pts):
-            b = sub.SerializeToString()
-            bufs.append(b)
-            firsts.append(wire.skip_to_field(b, _POLYLINE_TAG.get(kind, _POLYGON_TAG)))
+            tag = _POLYLINE_TAG.get(kind, _POLYGON_TAG)
+            if raw is not None:
+                sub_fields = wire.field_ranges(raw, *ranges[i])
+                first = -1
+                if sub_fields and sub_fields[0][0] == _FIELD_OF_KIND[kind]:
+                    first = wire.skip_to_field(raw, tag, sub_fields[0][1], sub_fields[0][2])
+                firsts.append(first)
+            else:
+                b = sub.SerializeToString()
+                bufs.append(b)
+                first = wire.skip_to_field(b, tag)
+                firsts.append(first + sum_len if first >= 0 else -1)
+                sum_len += len(b)
             counts.append(len(pts))
         else:
-            bufs.append(b"")
             firsts.append(-1)
             counts.append(1 if kind == "stop_sign" else 0)
     counts_a = np.array(counts, dtype=np.int64)
@@ -146,16 +189,14 @@ def map_geometry(map_features) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     done = np.zeros(n_feat, dtype=bool)
     sel = np.nonzero(firsts_a >= 0)[0]
     if len(sel):
-        lens = np.array([len(bufs[i]) for i in sel], dtype=np.int64)
-        offsets = np.cumsum(lens) - lens
-        joined = b"".join(bufs[i] for i in sel)
+        joined = raw if raw is not None else b"".join(bufs)
         u8 = np.frombuffer(joined, dtype=np.uint8)
-        tags = u8[offsets + firsts_a[sel]]
+        tags = u8[firsts_a[sel]]
         # lanes and polygons use different tags; the decoders check one tag, so group by it
         for tag in np.unique(tags):
             group = np.nonzero(tags == tag)[0]
             feats = sel[group]
-            gfirst, gcount = offsets[group] + firsts_a[feats], counts_a[feats]
+            gfirst, gcount = firsts_a[feats], counts_a[feats]
             gv = wire.decode_uniform_points(joined, gfirst, gcount, int(tag))
             if gv is None:
                 gb = wire.record_bounds(u8, gfirst, gcount, int(tag))
@@ -275,8 +316,12 @@ def extract_scene(
     max_map_segments: int = 1024,
     spacing_m: float = 1.0,
     gap_m: float = 5.0,
+    raw: bytes | None = None,
 ) -> dict:
-    """Scene record of one Scenario (contracts section 2); `split` 'test' has no future."""
+    """Scene record of one Scenario (contracts section 2); `split` 'test' has no future.
+
+    `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
+    directly (faster; the result is the same)."""
     sid = scenario.scenario_id
     if split not in ("train", "val", "test"):
         raise ValueError(f"split must be train, val or test, got {split!r}")
@@ -294,7 +339,10 @@ def extract_scene(
                 f"scenario {sid!r}: track {i} (id {t.id}) has {len(t.states)} states; every track needs "
                 f"the same number, at least {need} for the {split} split"
             )
-    states = track_states(tracks, num_steps)  # [T, S, 10] float64 global
+    sections = scenario_ranges(raw, scenario) if raw is not None else None
+    if sections is None:
+        raw = None
+    states = track_states(tracks, num_steps, raw, sections[0] if sections else None)  # [T, S, 10] global
     valid_all = states[..., 9] > 0.5
     sdc = scenario.sdc_track_index
     if not 0 <= sdc < len(tracks) or not valid_all[sdc, cur]:
@@ -351,7 +399,7 @@ def extract_scene(
         box_valid[:] = valid_all[kept][:, BOX_STEPS]
 
     # map
-    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features)
+    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features, raw, sections[1] if sections else None)
     seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
     seg_xy = to_scene_xy(seg_pts[..., :2])
     seg_xy[~seg_valid] = 0.0

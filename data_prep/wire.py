@@ -40,9 +40,20 @@ _STATE_TABLES = _tables(STATE_FIELDS)
 _POINT_TABLES = _tables(POINT_FIELDS)
 
 
-def skip_to_field(buf: bytes, tag: int) -> int:
-    """Byte position of the first occurrence of a one-byte `tag` among the top-level fields of buf (-1: none)."""
-    pos, n = 0, len(buf)
+def _varint(buf: bytes, pos: int) -> tuple[int, int]:
+    value, shift = 0, 0
+    while True:
+        b = buf[pos]
+        pos += 1
+        value |= (b & 0x7F) << shift
+        shift += 7
+        if not b & 0x80:
+            return value, pos
+
+
+def skip_to_field(buf: bytes, tag: int, start: int = 0, end: int | None = None) -> int:
+    """Byte position of the first one-byte `tag` among the fields of buf[start:end] (-1: none)."""
+    pos, n = start, len(buf) if end is None else end
     while pos < n:
         key = buf[pos]
         if key & 0x80:
@@ -60,18 +71,39 @@ def skip_to_field(buf: bytes, tag: int) -> int:
         elif wire_type == 5:
             pos += 4
         elif wire_type == 2:
-            length, shift = 0, 0
-            while pos < n:
-                b = buf[pos]
-                pos += 1
-                length |= (b & 0x7F) << shift
-                shift += 7
-                if not b & 0x80:
-                    break
+            length, pos = _varint(buf, pos)
             pos += length
         else:
             return -1
     return -1
+
+
+def field_ranges(buf: bytes, start: int = 0, end: int | None = None) -> list[tuple[int, int, int]] | None:
+    """(field number, payload start, payload end) of every length-delimited field of buf[start:end].
+
+    None when the bytes do not walk cleanly (unknown wire type, overrun).
+    """
+    out = []
+    pos, n = start, len(buf) if end is None else end
+    try:
+        while pos < n:
+            key, pos = _varint(buf, pos)
+            wire_type = key & 7
+            if wire_type == 2:
+                length, pos = _varint(buf, pos)
+                out.append((key >> 3, pos, pos + length))
+                pos += length
+            elif wire_type == 0:
+                _, pos = _varint(buf, pos)
+            elif wire_type == 1:
+                pos += 8
+            elif wire_type == 5:
+                pos += 4
+            else:
+                return None
+    except IndexError:
+        return None
+    return out if pos == n else None
 
 
 def record_bounds(
@@ -104,7 +136,7 @@ def record_bounds(
     if len(first) >= 32:
         return _bounds_stepwise(u8, first, count, tag, total)
     # few groups: walk the records in a plain loop (cheaper than numpy steps here)
-    buf = u8.tobytes() if not isinstance(u8, bytes) else u8
+    buf = u8.base if isinstance(u8.base, bytes) else u8.tobytes()
     starts = np.empty(total, dtype=np.int64)
     ends = np.empty(total, dtype=np.int64)
     k = 0
@@ -173,16 +205,20 @@ def decode_records(
     if len(starts) == 0:
         return out
     lengths = ends - starts
-    buf = u8.data.obj if isinstance(u8.data.obj, bytes) else u8.tobytes()
-    order = np.argsort(lengths, kind="stable")
-    bounds = np.flatnonzero(np.diff(lengths[order])) + 1
-    for rows in np.split(order, bounds):
+    buf = u8.base if isinstance(u8.base, bytes) else u8.tobytes()  # np.frombuffer(bytes) keeps its bytes
+    windows = None
+    for length in np.flatnonzero(np.bincount(lengths)).tolist():
+        rows = np.flatnonzero(lengths == length)
         first = int(starts[rows[0]])
-        layout = _template(buf, first, first + int(lengths[rows[0]]), width, column)
+        layout = _template(buf, first, first + length, width, column)
         if layout is None:
             return None
-        length = int(lengths[rows[0]])
-        block = u8[starts[rows][:, None] + np.arange(length)]  # [R_g, length] bytes of this group
+        if length == 0:
+            continue
+        if windows is None:
+            windows = np.lib.stride_tricks.sliding_window_view(u8, int(lengths.max()))
+        # [R_g, length] bytes of this group (row copies out of a strided view of the buffer)
+        block = np.ascontiguousarray(_rows(u8, windows, starts[rows], length))
         tag_off = np.array([t[0] for t in layout], dtype=np.int64)
         tags = np.array([t[1] for t in layout], dtype=np.uint8)
         if not (block[:, tag_off] == tags).all():
@@ -193,12 +229,22 @@ def decode_records(
             dtype=np.dtype({"names": names, "formats": [fields[t[2]][3] for t in layout],
                             "offsets": [t[0] + 1 for t in layout], "itemsize": length}),
         )
+        group = np.zeros((len(rows), len(fields)), dtype=np.float64)
         for name, (_, _, col, _) in zip(names, layout, strict=True):
             values = view[name]
             if fields[col][3] == "u1" and (values > 1).any():
                 return None  # a bool varint is one byte 0/1
-            out[rows, col] = values
+            group[:, col] = values
+        out[rows] = group
     return out
+
+
+def _rows(u8: np.ndarray, windows: np.ndarray, starts: np.ndarray, length: int) -> np.ndarray:
+    """u8[s : s + length] for each s in starts, as [len(starts), length]."""
+    safe = starts <= len(u8) - windows.shape[1]
+    if safe.all():
+        return windows[starts, :length]
+    return u8[starts[:, None] + np.arange(length)]
 
 
 _POINT_RECORD = np.dtype({

@@ -192,3 +192,19 @@ def test_cli_help_explains_prep_and_dump(capsys):
         main(["prep", "--help"])
     text = capsys.readouterr().out
     assert "--input" in text and "--split" in text and "flows prep dump --data DIR --scenario-id ID" in text
+
+
+def test_decoding_from_raw_bytes_gives_the_same_scene(womd_sample_file):
+    raw = next(iter_records(womd_sample_file)).data
+    s = scenario_pb2.Scenario.FromString(raw)
+    tiny = _tiny_scenario()
+    for scenario, data in ((s, raw), (tiny, tiny.SerializeToString())):
+        a = sf.extract_scene(scenario, "val")
+        b = sf.extract_scene(scenario, "val", raw=data)
+        assert a.keys() == b.keys()
+        for key in a:
+            if key != "scenario_id":
+                np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    # bytes that do not belong to the scenario are ignored (the object path is used)
+    c = sf.extract_scene(tiny, "val", raw=raw)
+    np.testing.assert_array_equal(c["history"], sf.extract_scene(tiny, "val")["history"])
