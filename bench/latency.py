@@ -1,0 +1,187 @@
+"""Latency of FlowS inference on this machine: per-part split, step sweep, FLOPs and achieved GFLOP/s.
+
+Run: .venv/bin/python bench/latency.py [--repeats N]. Writes bench/results/latency.json and prints it.
+Inputs are synthetic scenes of realistic size (A agents, M map segments of P points, N targets);
+latency does not depend on the values, only on the sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from flows.config.compose import load_config, to_dict
+from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
+from flows.model.flows_model import FlowsModel
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIGS = {"paper": ROOT / "configs" / "experiment" / "flows_womd.yaml", "demo": ROOT / "configs" / "demo.yaml"}
+STEPS = (1, 2, 4, 8, 16)
+
+
+def synthetic_batch(B: int, A: int, M: int, P: int, N: int, T: int = 80, seed: int = 0) -> dict:
+    """A collated batch (contracts §4) of B full scenes: every agent, segment and target valid."""
+    g = torch.Generator().manual_seed(seed)
+
+    def pose(n: int, spread: float) -> torch.Tensor:
+        xy = torch.randn(B, n, 2, generator=g) * spread
+        return torch.cat([xy, (torch.rand(B, n, 1, generator=g) * 2 - 1) * math.pi], -1)
+
+    return {
+        "agent_pose": pose(A, 30.0),
+        "agent_features": torch.randn(B, A, 11, AGENT_FEATURE_DIM, generator=g),
+        "agent_valid": torch.ones(B, A, 11, dtype=torch.bool),
+        "agent_mask": torch.ones(B, A, dtype=torch.bool),
+        "agent_type": torch.randint(1, 4, (B, A), generator=g),
+        "map_pose": pose(M, 60.0),
+        "map_features": torch.randn(B, M, P, MAP_FEATURE_DIM, generator=g),
+        "map_point_valid": torch.ones(B, M, P, dtype=torch.bool),
+        "map_mask": torch.ones(B, M, dtype=torch.bool),
+        "map_type": torch.randint(0, 21, (B, M), generator=g),
+        "target_index": torch.stack([torch.randperm(A, generator=g)[:N] for _ in range(B)]),
+        "target_mask": torch.ones(B, N, dtype=torch.bool),
+        "target_type": torch.randint(1, 4, (B, N), generator=g),
+        "target_future": torch.zeros(B, N, T, 2),
+        "target_future_valid": torch.ones(B, N, T, dtype=torch.bool),
+        "origin": torch.zeros(B, 3, dtype=torch.float64),
+        "target_ids": torch.arange(B * N).reshape(B, N),
+        "scenario_id": [f"s{i}" for i in range(B)],
+    }
+
+
+def timed(fn, repeats: int, warmup: int = 1) -> float:
+    """Minimum wall time of fn() in ms over repeats (warm-up excluded; the minimum is the least load-disturbed)."""
+    return min(timed_interleaved({"f": fn}, repeats, warmup)["f"])
+
+
+def timed_interleaved(fns: dict, repeats: int, warmup: int = 1) -> dict[str, list[float]]:
+    """Wall times (ms) of each fn, interleaved round by round so that load changes hit all of them alike."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """Achieved GFLOP/s of a plain fp32 n x n matmul on this machine."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    ms = timed(lambda: a @ b, repeats, warmup=2)
+    return 2 * n**3 / (ms * 1e-3) / 1e9
+
+
+def count_flops(fn) -> int:
+    """FLOPs counted by torch's FlopCounterMode (matmuls, convolutions, attention)."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+@torch.no_grad()
+def bench_config(name: str, model_cfg: dict, sizes: dict, batches: tuple[int, ...], repeats: int) -> dict:
+    """Per-part and end-to-end latency, step sweep, FLOPs of one model configuration."""
+    torch.manual_seed(0)
+    model = FlowsModel.build(model_cfg).eval()
+    model.encoder.check_inputs = False  # input validation is a host-side check, not model latency
+    result = {"params": sum(p.numel() for p in model.parameters()), "d_model": model.encoder.d_model, "batches": {}}
+    for B in batches:
+        batch = synthetic_batch(B, **sizes)
+        ctx = model.encode(batch)
+        base = model.base(ctx, 0.0)
+        cand = model.refine(base.anchors, base.mode, ctx, 1)
+
+        def scoring_nms(ctx=ctx, base=base, cand=cand, batch=batch):
+            conf, sel = model.score(cand, base.init_logit, ctx)
+            return model.select(model.normalizer.denormalize(cand, batch["target_type"]), conf, sel)
+
+        fns = {
+            "encoder": lambda batch=batch: model.encode(batch),
+            "prior": lambda ctx=ctx: model.base(ctx, 0.0),
+            "field": lambda ctx=ctx, base=base: model.refine(base.anchors, base.mode, ctx, 1),
+            "scoring_nms": scoring_nms,
+        }
+        fns.update({f"steps{n}": (lambda batch=batch, n=n: model.predict(batch, steps=n)) for n in STEPS})
+        times = timed_interleaved(fns, repeats)
+        best = {k: min(v) for k, v in times.items()}
+        median = {k: statistics.median(v) for k, v in times.items()}
+        parts = {k: best[k] for k in ("encoder", "prior", "field", "scoring_nms")}
+        sweep = {str(n): best[f"steps{n}"] for n in STEPS}
+        sum_parts = sum(parts.values())
+        flops = count_flops(lambda batch=batch: model.predict(batch, steps=1))
+        e2e = sweep["1"]
+        result["batches"][str(B)] = {
+            "ms_per_scene_parts": {k: v / B for k, v in parts.items()},
+            "ms_per_scene_sum_of_parts": sum_parts / B,
+            "ms_per_scene_by_steps": {k: v / B for k, v in sweep.items()},
+            "ms_per_scene_median": {k: v / B for k, v in median.items()},
+            "one_step_end_to_end_vs_sum_of_parts": e2e / sum_parts,
+            "steps16_vs_steps1": sweep["16"] / e2e,
+            "gflop_per_scene": flops / B / 1e9,
+            "achieved_gflops": flops / (e2e * 1e-3) / 1e9,
+        }
+        print(f"[{name}] B={B}: e2e {e2e / B:.2f} ms/scene, parts {sum_parts / B:.2f} ms/scene", flush=True)
+    return result
+
+
+def main() -> int:
+    """Runs every configuration and writes bench/results/latency.json."""
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--repeats", type=int, default=4)
+    parser.add_argument("--agents", type=int, default=64)
+    parser.add_argument("--map", type=int, default=256)
+    parser.add_argument("--points", type=int, default=20)
+    parser.add_argument("--targets", type=int, default=8)
+    parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "latency.json")
+    args = parser.parse_args()
+    sizes = {"A": args.agents, "M": args.map, "P": args.points, "N": args.targets}
+    report = {
+        "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads(),
+                    "cpu_count": os.cpu_count(), "device": "cpu",
+                    "note": "shared CPU (2 cores, other jobs running): timings are noisy; figures are the minimum over interleaved repeats (medians beside them)"},
+        "scene_sizes": sizes,
+        "matmul_gflops_fp32_1024": matmul_gflops(),
+        "configs": {},
+    }
+    for name, path in CONFIGS.items():
+        cfg = to_dict(load_config(path))
+        report["configs"][name] = bench_config(name, cfg["model"], sizes, (1, 16), args.repeats)
+    report["matmul_gflops_fp32_1024_after"] = matmul_gflops()
+    mm = max(report["matmul_gflops_fp32_1024"], report["matmul_gflops_fp32_1024_after"])
+    summary = {}
+    for name, res in report["configs"].items():
+        b16 = res["batches"]["16"]
+        summary[name] = {
+            "one_step_vs_sum_of_parts_b1": res["batches"]["1"]["one_step_end_to_end_vs_sum_of_parts"],
+            "one_step_vs_sum_of_parts_b16": b16["one_step_end_to_end_vs_sum_of_parts"],
+            "target_le_1.15": b16["one_step_end_to_end_vs_sum_of_parts"] <= 1.15,
+            "steps16_vs_steps1_b16": b16["steps16_vs_steps1"],
+            "paper_steps16_vs_steps1": 9.5,
+            "achieved_gflops_b16": b16["achieved_gflops"],
+            "fraction_of_matmul_b16": b16["achieved_gflops"] / mm,
+            "target_ge_0.25": b16["achieved_gflops"] / mm >= 0.25,
+        }
+    report["summary"] = summary
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(report, indent=2))
+    os.replace(tmp, args.out)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
