@@ -249,9 +249,13 @@ def segment_map(
     # close polygons: repeat each polygon's first point after its last
     closing = ~is_polyline & (lens > 2)
     if closing.any():
-        ends = np.cumsum(lens)
-        xyz = np.insert(xyz, ends[closing], xyz[(ends - lens)[closing]], axis=0)
-        lens = lens + closing
+        # scatter instead of np.insert: each point moves by the closing points inserted before it
+        shift = np.repeat(np.cumsum(closing) - closing, lens)
+        new_lens = lens + closing
+        closed = np.empty((len(xyz) + int(closing.sum()), 3))
+        closed[np.arange(len(xyz)) + shift] = xyz
+        closed[np.cumsum(new_lens)[closing] - 1] = xyz[(np.cumsum(lens) - lens)[closing]]
+        xyz, lens = closed, new_lens
     keep_feat = (lens > 0) & (types >= 0)
     if not keep_feat.all():
         xyz = xyz[np.repeat(keep_feat, lens)]
@@ -264,7 +268,7 @@ def segment_map(
     first_of_feat[1:] = feat[1:] != feat[:-1]
     poly = is_polyline[feat]
     step = np.zeros(n)
-    step[1:] = np.linalg.norm(xyz[1:, :2] - xyz[:-1, :2], axis=1)
+    step[1:] = np.hypot(np.diff(xyz[:, 0]), np.diff(xyz[:, 1]))
     step[first_of_feat] = 0.0
     start = first_of_feat | (poly & (step > gap_m))
     step[start] = 0.0
@@ -297,12 +301,14 @@ def segment_map(
     M = int(nseg.sum())
     out = np.zeros((M, P, 3))
     valid = np.zeros((M, P), dtype=bool)
-    gseg = seg_base[pid] + seg
-    out[gseg, slot] = xyz
-    valid[gseg, slot] = True
+    flat = (seg_base[pid] + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
+    out_flat, valid_flat = out.reshape(-1, 3), valid.reshape(-1)
+    out_flat[flat] = xyz
+    valid_flat[flat] = True
     dup = (rank > 0) & (rank % stride == 0) & ~is_last  # also the last point of the previous segment
-    out[gseg[dup] - 1, stride] = xyz[dup]
-    valid[gseg[dup] - 1, stride] = True
+    dup_flat = flat[dup] - P + stride
+    out_flat[dup_flat] = xyz[dup]
+    valid_flat[dup_flat] = True
     feat_of_piece = feat[keep][first_idx]
     return out, valid, np.repeat(feat_of_piece, nseg)
 
