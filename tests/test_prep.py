@@ -166,14 +166,13 @@ def test_dump_round_trip_against_raw_proto(val_dir, scenario, tmp_path):
         got = d["map_points_xy"][j][d["map_point_valid"][j]]
         dist = np.linalg.norm(got[:, None] - stored(raw)[None], axis=-1)
         assert dist.min(axis=1).max() <= 1e-6, (j, fid)
-        prev = -1
-        for row in dist <= 1e-6:  # polylines keep their point order (a closed loop repeats a point)
-            cand = np.nonzero(row)[0]
-            if d["map_types"][j] < 18:
-                cand = cand[cand >= prev]
-                assert len(cand), (j, fid)
-            prev = int(cand[0])
-            used_ends.update((int(fid), int(h)) for h in cand)
+        match = dist <= 1e-6
+        first_hit = match.argmax(axis=1)
+        last_hit = match.shape[1] - 1 - match[:, ::-1].argmax(axis=1)
+        if d["map_types"][j] < 18:  # polylines keep their point order (a closed loop ends on its start)
+            order = np.append(first_hit[:-1], last_hit[-1])
+            assert (np.diff(order) >= 0).all(), (j, fid)
+        used_ends.update((int(fid), int(h)) for h in np.concatenate([first_hit, last_hit]))
     for fid, raw in raw_pts.items():
         assert (fid, 0) in used_ends and (fid, len(raw) - 1) in used_ends
     # ~1 m spacing inside lane segments (raw points are ~0.5 m apart)
