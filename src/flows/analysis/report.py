@@ -26,11 +26,14 @@ def fmt(value: Any, digits: int = 4) -> str:
 
 def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[Any]], digits: int = 4) -> str:
     """A GitHub Markdown table."""
-    lines = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    def cell(text: str) -> str:
+        return text.replace("|", "\\|")  # a literal bar (|Y - A|) would split the cell
+
+    lines = ["| " + " | ".join(cell(h) for h in headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
     for row in rows:
         if len(row) != len(headers):
             raise ValueError(f"markdown_table: row {list(row)} has {len(row)} cells, expected {len(headers)}")
-        lines.append("| " + " | ".join(fmt(c, digits) for c in row) + " |")
+        lines.append("| " + " | ".join(cell(fmt(c, digits)) for c in row) + " |")
     return "\n".join(lines)
 
 
@@ -54,6 +57,7 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     """Text written atomically."""
     with atomic_write(path) as f:
         f.write(text.encode())
+    os.chmod(path, 0o644)  # the temp file is created 0600
     return Path(path)
 
 
@@ -68,6 +72,7 @@ def write_png(path: str | os.PathLike, figure: Any) -> Path:
     figure.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     with atomic_write(path) as f:
         f.write(buf.getvalue())
+    os.chmod(path, 0o644)
     return Path(path)
 
 

@@ -129,8 +129,9 @@ def markdown(stats: dict[str, Any], reference_stats: dict[str, Any] | None = Non
     return text
 
 
-def analyze(inputs: AnalysisInputs, tau: float | None = None, reference: AnalysisInputs | None = None) -> AnalysisResult:
-    """`flows analyze transport`: distances, their summaries, Fig. 4 and the table."""
+def analyze(inputs: AnalysisInputs, tau: float | None = None, reference: AnalysisInputs | None = None,
+            labels: tuple[str, str] = ("this checkpoint", "reference")) -> AnalysisResult:
+    """`flows analyze transport`: distances, their summaries, Fig. 4 (labels: this / reference checkpoint) and the table."""
     T = inputs.model.future_steps
     tau = float(inputs.inference.get("tau", 0.0) if tau is None else tau)
     values = collect(inputs, tau)
@@ -142,5 +143,5 @@ def analyze(inputs: AnalysisInputs, tau: float | None = None, reference: Analysi
         ref_values = collect(reference, tau)
         ref_stats = summarize(ref_values, T)
         data["reference"] = {"inputs": describe_inputs(reference), **ref_stats}
-    fig = figure(values, T, ref_values)
+    fig = figure(values, T, ref_values, labels)
     return AnalysisResult("transport", data, markdown(stats, ref_stats), fig, {"values": values})
