@@ -129,7 +129,7 @@ def test_signal_phases_cycle(dataset):
 
 def test_kinematics(dataset):
     speed_err, lane_dist = [], []
-    for scenario, _, _ in dataset:
+    for scenario, info, _ in dataset:
         lanes = np.concatenate([[[q.x, q.y] for q in f.lane.polyline] for f in scenario.map_features
                                 if f.HasField("lane")])
         for k, t in enumerate(scenario.tracks):
@@ -150,7 +150,8 @@ def test_kinematics(dataset):
                 fast = v & (sp > 3.0)
                 course = np.arctan2(st[:, 8], st[:, 7])
                 assert np.all(np.abs(_wrap(course - st[:, 6]))[fast] < 0.35)  # heading follows the motion
-                if k != scenario.sdc_track_index:  # the SDC stays valid after leaving the map
+                # parked cars sit beside the road; the SDC stays valid after leaving the map
+                if k != scenario.sdc_track_index and info.tracks[k].kind == "vehicle":
                     d = torch.cdist(torch.from_numpy(st[v, :2]), torch.from_numpy(lanes)).min(dim=1).values
                     lane_dist.append(float(d.max()))
     assert np.percentile(speed_err, 99) < 0.7 and max(speed_err) < 1.5

@@ -8,6 +8,7 @@ a per-driver threshold.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +33,6 @@ class Route:
     path: np.ndarray  # [PATH_POINTS, 2]
     heading: np.ndarray  # [PATH_POINTS]
     vlim_full: np.ndarray  # [PATH_POINTS] curve-speed profile
-    vlim_hist: np.ndarray  # [PATH_POINTS] same, blind to the connector's curve (used in the history)
     s_line: float  # stop line (end of the approach lane)
     s_exit: float  # end of the connector
     s_map_start: float
@@ -88,8 +88,7 @@ def build_route(net: RoadNetwork, approach_id: int, connector_id: int) -> Route:
     heading = np.arctan2(d[:, 1], d[:, 0])
     lat, decel = np.array(LATERAL_ACCEL), np.array(PROFILE_DECEL)
     vlim_full = speed_limit_profile(heading, lat, decel)
-    vlim_hist = speed_limit_profile(heading, lat, decel, ignore_from=np.array(s_line))
-    return Route(path, heading, vlim_full, vlim_hist, s_line, s_exit, EXTEND_IN, s_map_end, c.turn or "straight", a.arm, a.is_bike)
+    return Route(path, heading, vlim_full, s_line, s_exit, EXTEND_IN, s_map_end, c.turn or "straight", a.arm, a.is_bike)
 
 
 def _length(polyline: np.ndarray) -> float:
@@ -183,12 +182,12 @@ def _cyclist(rng, net, route: Route, s: float) -> AgentSpec:
 def _drop_overlaps(agents: list[AgentSpec]) -> list[AgentSpec]:
     """Remove agents whose spawn point lies on top of an earlier one (different routes can overlap)."""
     kept: list[AgentSpec] = []
-    pts: list[np.ndarray] = []
+    pts: list[tuple[float, float]] = []
     for ag in sorted(agents, key=lambda a: not a.is_sdc):
-        p = ag.route.path[int(ag.s0 / PATH_SPACING)]
-        if all(np.linalg.norm(p - q) > 7.0 for q in pts):
+        x, y = (float(c) for c in ag.route.path[int(ag.s0 / PATH_SPACING)])
+        if all(math.hypot(x - qx, y - qy) > 7.0 for qx, qy in pts):
             kept.append(ag)
-            pts.append(p)
+            pts.append((x, y))
     return kept
 
 

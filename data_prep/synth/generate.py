@@ -19,7 +19,7 @@ from data_prep.synth import scenario_builder as sb
 from data_prep.synth.behaviour import spawn_agents
 from data_prep.synth.geometry import wrap_angle
 from data_prep.synth.pedestrians import simulate_pedestrians
-from data_prep.synth.road_network import RoadNetwork, build_network
+from data_prep.synth.road_network import PARKING_OFFSET, RoadNetwork, build_network
 from data_prep.synth.traffic_lights import signal_plan
 from data_prep.synth.traffic_sim import SimScene, simulate
 
@@ -35,7 +35,7 @@ VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
 class TrackInfo:
     """Generator ground truth about one track that the proto does not carry."""
 
-    kind: str  # "vehicle" | "cyclist" | "pedestrian"
+    kind: str  # "vehicle" | "cyclist" | "pedestrian" | "parked" (a static vehicle)
     turn: str | None  # route turn of vehicles and cyclists
     arm: int
     lane_index: int
@@ -89,15 +89,19 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
     agents = sc.agents
     peds = sc.pedestrians
     nv, npd = len(agents), peds.xy.shape[0]
-    xy = np.concatenate([sim_xy[:, rec], peds.xy[:, rec]])  # [A, 91, 2] local frame
-    heading = np.concatenate([sim_h[:, rec], peds.heading[:, rec]])
-    vel = np.concatenate([sim_vel[:, rec], peds.velocity[:, rec]])
+    park_xy, park_h, park_size = _parked_cars(rng, net)
+    npk = len(park_xy)
+    xy = np.concatenate([sim_xy[:, rec], peds.xy[:, rec], np.repeat(park_xy[:, None], NUM_STEPS, 1)])  # [A, 91, 2]
+    heading = np.concatenate([sim_h[:, rec], peds.heading[:, rec], np.repeat(park_h[:, None], NUM_STEPS, 1)])
+    vel = np.concatenate([sim_vel[:, rec], peds.velocity[:, rec], np.zeros((npk, NUM_STEPS, 2))])
     s = sim_s[:, rec]
     valid_v = np.array([(s[i] >= a.route.s_map_start) & (s[i] <= a.route.s_map_end) | a.is_sdc
                         for i, a in enumerate(agents)]).reshape(nv, NUM_STEPS)
-    valid = np.concatenate([valid_v, peds.valid[:, rec]])
-    size = np.concatenate([np.array([[a.length, a.width, a.height] for a in agents]).reshape(nv, 3), peds.size])
-    types = np.array([VEHICLE if a.kind == "vehicle" else CYCLIST for a in agents] + [PEDESTRIAN] * npd)
+    valid = np.concatenate([valid_v, peds.valid[:, rec], np.ones((npk, NUM_STEPS), dtype=bool)])
+    size = np.concatenate([np.array([[a.length, a.width, a.height] for a in agents]).reshape(nv, 3), peds.size,
+                           park_size])
+    types = np.array([VEHICLE if a.kind == "vehicle" else CYCLIST for a in agents] + [PEDESTRIAN] * npd
+                     + [VEHICLE] * npk)
     infos = [TrackInfo(a.kind, a.route.turn, a.route.arm, -1, 0,
                        float(a.route.s_line - s[i, CURRENT_INDEX])) for i, a in enumerate(agents)]
     for i, a in enumerate(agents):
@@ -105,6 +109,7 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
         infos[i].num_lanes = arm.num_lanes
         infos[i].lane_index = _lane_index(net, a)
     infos += [TrackInfo("pedestrian", None, -1, -1, 0, float("nan")) for _ in range(npd)]
+    infos += [TrackInfo("parked", None, -1, -1, 0, float("nan")) for _ in range(npk)]
 
     # measurement noise: smooth position error, small velocity and heading jitter
     n = len(types)
@@ -162,6 +167,23 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
     return sb.encode_scenario(data), info
 
 
+def _parked_cars(rng: np.random.Generator, net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Static vehicles on the parking strips beside the arms: xy [K, 2], heading [K], size [K, 3]."""
+    xy, heading, size = [], [], []
+    for _ in range(int(rng.choice([0, 0, 1, 2, 3, 4, 6]))):
+        arm = net.arms[int(rng.integers(len(net.arms)))]
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        s = rng.uniform(net.s_stop + 8.0, arm.length - 3.0)
+        p = arm.point(s, side * (arm.half_width + PARKING_OFFSET))
+        # parked with the traffic of its side: inbound on +n, outbound on -n
+        h = arm.theta + (np.pi if side > 0 else 0.0) + rng.normal(0.0, 0.03)
+        if all(np.linalg.norm(p - q) > 6.5 for q in xy):
+            xy.append(p)
+            heading.append(h)
+            size.append([rng.uniform(4.2, 5.3), rng.uniform(1.8, 2.1), rng.uniform(1.4, 1.9)])
+    return np.array(xy).reshape(-1, 2), np.array(heading), np.array(size).reshape(-1, 3)
+
+
 def _lane_index(net: RoadNetwork, agent) -> int:
     p = agent.route.path[int(agent.route.s_map_start / 0.5) + 2]
     best = min(net.approach_lanes(agent.route.arm), key=lambda ln: float(np.linalg.norm(ln.polyline[0] - p)))
@@ -171,6 +193,14 @@ def _lane_index(net: RoadNetwork, agent) -> int:
 def _choose_targets(rng, order, valid, types, infos, xy, vel) -> list[int]:
     """Up to 8 rows: valid now with long futures; some pedestrians and cyclists, then vehicles near the junction."""
     future = valid[:, CURRENT_INDEX + 1:].sum(axis=1)
+    # the first vehicle of each approach lane queue is the one whose turn comes up soonest
+    leaders: dict[tuple[int, int], tuple[float, int]] = {}
+    for i, ti in enumerate(infos):
+        if ti.kind in ("vehicle", "cyclist") and ti.to_stop_line > 0.0:
+            key = (ti.arm, ti.lane_index)
+            if key not in leaders or ti.to_stop_line < leaders[key][0]:
+                leaders[key] = (ti.to_stop_line, i)
+    leader_set = {i for _, i in leaders.values()}
     rows = {t: [] for t in (VEHICLE, PEDESTRIAN, CYCLIST)}
     for row, i in enumerate(order):
         if valid[i, CURRENT_INDEX] and future[i] >= 40:
@@ -178,7 +208,8 @@ def _choose_targets(rng, order, valid, types, infos, xy, vel) -> list[int]:
             ok = valid[i, CURRENT_INDEX:]
             travel = float(np.linalg.norm(np.diff(xy[i, CURRENT_INDEX:][ok], axis=0), axis=1).sum())
             near = infos[i].kind != "pedestrian" and 0.0 < infos[i].to_stop_line < 30.0
-            score = future[i] / 80.0 + (2.0 if near else 0.0) + (1.0 if speed > 2.0 else 0.0) + min(travel / 20.0, 2.0) + rng.random()
+            score = (future[i] / 80.0 + (2.0 if near else 0.0) + (1.0 if speed > 2.0 else 0.0)
+                     + min(travel / 20.0, 2.0) + (1.5 if i in leader_set else 0.0) + rng.random())
             rows[int(types[i])].append((score, row))
     for t in rows:
         rows[t].sort(reverse=True)

@@ -47,12 +47,10 @@ def bicycle_step(xy: np.ndarray, heading: np.ndarray, speed: np.ndarray, steer: 
     return xy, heading, vel
 
 
-def speed_limit_profile(path_heading: np.ndarray, lateral_accel: np.ndarray, decel: np.ndarray,
-                        ignore_from: np.ndarray | None = None) -> np.ndarray:
+def speed_limit_profile(path_heading: np.ndarray, lateral_accel: np.ndarray, decel: np.ndarray) -> np.ndarray:
     """Highest speed at each path point that can still slow for every curve ahead: [..., L].
 
     v(s)^2 = min over s' >= s of (v_curve(s')^2 + 2 b (s' - s)), a reverse running minimum.
-    Points at or after `ignore_from` (arc length) count as straight when given.
     """
     num = path_heading.shape[-1]
     dh = np.diff(path_heading, axis=-1, append=path_heading[..., -1:])
@@ -62,8 +60,6 @@ def speed_limit_profile(path_heading: np.ndarray, lateral_accel: np.ndarray, dec
     smooth = sum(padded[..., k:k + num] for k in range(5)) / 5.0
     kappa = np.abs(smooth) / PATH_SPACING
     s = np.arange(num) * PATH_SPACING
-    if ignore_from is not None:
-        kappa = np.where(s >= ignore_from[..., None], 0.0, kappa)
     v2_curve = lateral_accel[..., None] / np.maximum(kappa, 1e-4)
     key = v2_curve + 2.0 * decel[..., None] * s
     run = np.minimum.accumulate(key[..., ::-1], axis=-1)[..., ::-1]

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from data_prep.synth.geometry import resample
-from data_prep.synth.road_network import RoadNetwork
+from data_prep.synth.road_network import SIDEWALK_OFFSET, RoadNetwork
 
 EXTEND = 40.0  # metres of straight walkway beyond each end of a path (outside the map: invalid)
 
@@ -46,7 +46,7 @@ def _routes(net: RoadNetwork) -> list[tuple[np.ndarray, float | None, np.ndarray
     out = []
     for a, _b, path in net.sidewalk_corners:
         arm = net.arms[a]
-        off = arm.half_width + 2.0
+        off = arm.half_width + SIDEWALK_OFFSET
         p_cross = arm.point(net.s_crosswalk, off)
         i = int(np.argmin(np.linalg.norm(path - p_cross, axis=1)))
         s_cross = float(_arc(path)[i])

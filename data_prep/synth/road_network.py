@@ -24,6 +24,8 @@ MPH = 0.44704  # m/s per mph
 CROSSWALK_WIDTH = 3.5
 CROSSWALK_GAP = 0.5  # between the box edge (s = R) and the crosswalk
 STOP_LINE_GAP = 1.0  # between the crosswalk and the stop line
+PARKING_OFFSET = 1.2  # parked cars: centre this far outside the road edge
+SIDEWALK_OFFSET = 3.2  # sidewalk centre line beyond the road edge (past the parking strip)
 
 
 @dataclass
@@ -249,7 +251,8 @@ def _add_lines_and_edges(net: RoadNetwork) -> None:
         arm_a, arm_b = net.arms[a], net.arms[b]
         edge = _around_corner(net, arm_a, arm_b, arm_a.half_width, arm_b.half_width, net.box)
         net.road_edges.append((RoadEdgeType.TYPE_ROAD_EDGE_BOUNDARY, resample(edge)))
-        walk = _around_corner(net, arm_a, arm_b, arm_a.half_width + 2.0, arm_b.half_width + 2.0, net.s_crosswalk)
+        walk = _around_corner(net, arm_a, arm_b, arm_a.half_width + SIDEWALK_OFFSET, arm_b.half_width + SIDEWALK_OFFSET,
+                              net.s_crosswalk)
         net.sidewalk_corners.append((a, b, resample(walk)))
 
 

@@ -53,12 +53,6 @@ class SimResult:
     s: np.ndarray  # [V, T_sim] arc length along the route
 
 
-def _gather(values: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Per-point values [S, V, L, C] at arc lengths s [S, V, K] (nearest point): [S, V, K, C]."""
-    i = np.clip(np.rint(s / PATH_SPACING).astype(np.int64), 0, values.shape[2] - 1)
-    return np.take_along_axis(values, i[..., None], axis=2)
-
-
 def _stack(scenes: list[SimScene], fn, pad, dtype=np.float64) -> np.ndarray:
     vmax = max(len(sc.agents) for sc in scenes)
     out = np.full((len(scenes), vmax), pad, dtype=dtype)
@@ -79,13 +73,12 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
     path = np.zeros((S, V, num_pts, 2))
     path_heading = np.zeros((S, V, num_pts))
     vlim_full = np.ones((S, V, num_pts))
-    vlim_hist = np.ones((S, V, num_pts))
     s_line = np.full((S, V), 1e9)
     for i, sc in enumerate(scenes):
         for j, ag in enumerate(sc.agents):
             r = ag.route
             path[i, j], path_heading[i, j], s_line[i, j] = r.path, r.heading, r.s_line
-            vlim_full[i, j], vlim_hist[i, j] = r.vlim_full, r.vlim_hist
+            vlim_full[i, j] = r.vlim_full
         # padding agents sit far away on a dummy path
         path[i, len(sc.agents):] = 1e6 + np.arange(num_pts)[:, None] * PATH_SPACING * np.array([1.0, 0.0])
     is_bike = _stack(scenes, lambda a: a.kind == "cyclist", False, bool)
@@ -112,6 +105,8 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         if sc.signal is not None:
             signal[i] = sc.signal
 
+    obs_len = np.concatenate([length, ped_size[..., 0]], axis=1)  # [S, N]
+    obs_w = np.concatenate([width, ped_size[..., 1]], axis=1)
     s = g("s0", 0.0)
     v = g("v_init", 0.0)
     xy = path_sample(path, s)
@@ -134,33 +129,42 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         target = path_sample(path, s + lookahead)
         # the connector's curve is only anticipated once the future has begun (turn hidden in history)
         hidden = (rec < FUTURE_START) & (s < s_line - 1.0)
-        vlim = np.where(hidden, path_sample(vlim_hist, s), path_sample(vlim_full, s))
+        # (the approach lane itself is straight, so before the line no curve limits the speed)
+        vlim = np.where(hidden, np.inf, path_sample(vlim_full, s))
         acc = free_road_accel(v, np.minimum(v_des, vlim), a_max)
 
         # obstacles on the agent's own path ahead (vehicles, cyclists, pedestrians)
-        ahead = s[..., None] + 0.5 * length[..., None] + PROBE  # [S, V, K]
-        probe = _gather(path, ahead)  # [S, V, K, 2]
-        probe_h = _gather(path_heading[..., None], ahead)[..., 0]  # [S, V, K]
         obs_xy = np.concatenate([xy, ped_xy[:, t]], axis=1)  # [S, N, 2], N = V + P
         obs_vel = np.concatenate([vel, ped_vel[:, t]], axis=1)
-        obs_len = np.concatenate([length, ped_size[..., 0]], axis=1)
-        obs_w = np.concatenate([width, ped_size[..., 1]], axis=1)
         obs_ok = np.concatenate([active, ped_ok[:, t]], axis=1)
-        diff = probe[:, :, :, None, :] - obs_xy[:, None, None, :, :]  # [S, V, K, N, 2]
-        dist2 = diff[..., 0] ** 2 + diff[..., 1] ** 2
-        radius = 0.5 * (width[..., None] + obs_w[:, None]) + 0.3  # [S, V, N]
-        hit = dist2 < (radius**2)[:, :, None]
-        conflict = hit.any(axis=2) & obs_ok[:, None]  # [S, V, N]
-        conflict[:, :, :V] &= ~eye
+        rel = obs_xy[:, None] - xy[:, :, None]  # [S, V, N, 2]
+        reach = PROBE[-1] + 0.5 * length + 4.0
+        cand = obs_ok[:, None] & (rel[..., 0] ** 2 + rel[..., 1] ** 2 < (reach**2)[..., None])
+        cand[:, :, :V] &= ~eye
+        si, vi, ni = np.nonzero(cand)  # only pairs within reach are probed
+        ahead = s[si, vi, None] + 0.5 * length[si, vi, None] + PROBE  # [n, K]
+        idx = np.clip(np.rint(ahead / PATH_SPACING).astype(np.int64), 0, num_pts - 1)
+        probe = path[si[:, None], vi[:, None], idx]  # [n, K, 2]
+        d = probe - obs_xy[si, ni][:, None]
+        radius = 0.5 * (width[si, vi] + obs_w[si, ni]) + 0.3
+        hit = d[..., 0] ** 2 + d[..., 1] ** 2 < (radius**2)[:, None]
+        first = hit.argmax(axis=1)
+        conflict = np.zeros((S, V, V + P), dtype=bool)
+        conflict[si, vi, ni] = hit.any(axis=1)
         mutual = conflict[:, :, :V] & conflict[:, :, :V].transpose(0, 2, 1)
         conflict[:, :, :V] &= ~(mutual & (priority[..., None] > priority[:, None, :]))
-        first = hit.argmax(axis=2)  # [S, V, N] first probe that touches the obstacle
-        h_first = np.take_along_axis(probe_h, first.reshape(S, V, -1), axis=2)
-        v_lead = obs_vel[:, None, :, 0] * np.cos(h_first) + obs_vel[:, None, :, 1] * np.sin(h_first)
-        gap = PROBE[first] - 0.5 * obs_len[:, None] + 1.0
-        inter = idm_interaction(v[..., None], v[..., None] - v_lead, gap, a_max[..., None], b_comf[..., None],
-                                headway[..., None], min_gap[..., None])
-        inter = np.where(conflict, inter, 0.0).max(axis=-1)
+        keep = conflict[si, vi, ni]
+        si, vi, ni, first = si[keep], vi[keep], ni[keep], first[keep]
+        h_first = path_heading[si, vi, idx[keep, first]]
+        ov = obs_vel[si, ni]
+        v_lead = ov[:, 0] * np.cos(h_first) + ov[:, 1] * np.sin(h_first)
+        gap = PROBE[first] - 0.5 * obs_len[si, ni] + 1.0
+        vp = v[si, vi]
+        pair = idm_interaction(vp, vp - v_lead, gap, a_max[si, vi], b_comf[si, vi], headway[si, vi],
+                               min_gap[si, vi])
+        inter_all = np.zeros((S, V, V + P))
+        inter_all[si, vi, ni] = pair
+        inter = inter_all.max(axis=-1)
 
         # stop line: red light, stop-at-yellow, or stop sign not yet served
         gap_line = s_line - s - 0.5 * length
