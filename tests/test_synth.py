@@ -169,6 +169,8 @@ def test_turns_are_multimodal_given_history(dataset):
     # layout, lane position (index, lane count), distance to the line (10 m bins), speed (5 m/s bins)
     groups = collections.defaultdict(list)
     speeds = collections.defaultdict(list)
+    lateral = collections.defaultdict(list)
+    accel = collections.defaultdict(list)
     for scenario, info, _ in dataset:
         for k, t in enumerate(scenario.tracks):
             ti = info.tracks[k]
@@ -178,6 +180,10 @@ def test_turns_are_multimodal_given_history(dataset):
             if st[CURRENT_INDEX + 1:, 9].sum() < 40:
                 continue
             speed = float(np.linalg.norm(st[CURRENT_INDEX, 7:9]))
+            h0 = st[CURRENT_INDEX, 6]
+            d0 = st[0, :2] - st[CURRENT_INDEX, :2]
+            lateral[ti.turn].append(-np.sin(h0) * d0[0] + np.cos(h0) * d0[1])  # where the history started
+            accel[ti.turn].append(speed - float(np.linalg.norm(st[CURRENT_INDEX - 5, 7:9])))
             if speed < 2.0:  # queued or stopped: no decision pending in the next seconds
                 continue
             key = (info.layout, ti.lane_index, ti.num_lanes, int(ti.to_stop_line // 10), int(speed // 5))
@@ -196,6 +202,8 @@ def test_turns_are_multimodal_given_history(dataset):
     # same approach speed whatever the turn (the decision is not visible in the history)
     for turn in ("left", "right"):
         assert abs(np.mean(speeds[turn]) - np.mean(speeds["straight"])) < 1.5
+        assert abs(np.mean(accel[turn]) - np.mean(accel["straight"])) < 0.3  # no early braking for turns
+        assert abs(np.mean(lateral[turn]) - np.mean(lateral["straight"])) < 0.05  # no drift to the turn side
     classes = collections.Counter(c for g in groups.values() for c in g)
     assert classes["left"] > 0.05 * total and classes["right"] > 0.05 * total
 

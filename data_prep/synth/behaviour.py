@@ -66,8 +66,11 @@ class AgentSpec:
     is_sdc: bool = False
 
 
-def build_route(net: RoadNetwork, approach_id: int, connector_id: int) -> Route:
-    """Concatenate approach, connector and exit lane, extend straight at both ends, resample."""
+def build_route(net: RoadNetwork, approach_id: int, connector_id: int, offset: float = 0.0) -> Route:
+    """Concatenate approach, connector and exit lane, extend straight at both ends, resample.
+
+    `offset` shifts the path to the right of the direction of travel (cyclists keep to the kerb).
+    """
     a = net.lanes[approach_id]
     c = net.lanes[connector_id]
     x = net.lanes[c.exit[0]]
@@ -80,7 +83,12 @@ def build_route(net: RoadNetwork, approach_id: int, connector_id: int) -> Route:
     s_line = EXTEND_IN + _length(a.polyline)
     s_exit = s_line + _length(c.polyline)
     s_map_end = s_exit + _length(x.polyline)
-    pts = resample(np.concatenate(chain))
+    pts = np.concatenate(chain)
+    if offset:
+        d = np.gradient(pts, axis=0)
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        pts = pts + offset * np.stack([d[:, 1], -d[:, 0]], axis=1)
+    pts = resample(pts)
     missing = PATH_POINTS - len(pts)
     tail = pts[-1] + d_out * PATH_SPACING * np.arange(1, missing + 1)[:, None]
     path = np.concatenate([pts, tail])[:PATH_POINTS]
@@ -114,11 +122,11 @@ def spawn_agents(rng: np.random.Generator, net: RoadNetwork, routes: dict) -> li
     density = rng.uniform(0.8, 3.0)  # vehicles per approach lane
     agents: list[AgentSpec] = []
 
-    def route_for(lane_id: int) -> Route:
+    def route_for(lane_id: int, offset: float = 0.0) -> Route:
         cid = choose_connector(rng, net, lane_id, bias)
-        key = (lane_id, cid)
+        key = (lane_id, cid, offset)
         if key not in routes:
-            routes[key] = build_route(net, lane_id, cid)
+            routes[key] = build_route(net, lane_id, cid, offset)
         return routes[key]
 
     car_lanes = [ln for ln in net.approach_lanes() if not ln.is_bike and ln.exit]
@@ -144,7 +152,9 @@ def spawn_agents(rng: np.random.Generator, net: RoadNetwork, routes: dict) -> li
         lane = pool[int(rng.integers(len(pool)))]
         arm = net.arms[lane.arm]
         s = float(rng.uniform(EXTEND_IN - 10.0, EXTEND_IN + arm.length - net.s_stop))
-        agents.append(_cyclist(rng, net, route_for(lane.id), s))
+        # without a bike lane a cyclist rides at the kerb side of the outer lane
+        offset = 0.0 if lane.is_bike else 0.5 * arm.lane_width - 0.6
+        agents.append(_cyclist(rng, net, route_for(lane.id, offset), s))
     return _drop_overlaps(agents)
 
 

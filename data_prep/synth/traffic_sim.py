@@ -148,6 +148,8 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         d = probe - obs_xy[si, ni][:, None]
         radius = 0.5 * (width[si, vi] + obs_w[si, ni]) + 0.3
         hit = d[..., 0] ** 2 + d[..., 1] ** 2 < (radius**2)[:, None]
+        # while the turn is hidden, conflicts beyond the stop line (on the chosen connector) are not seen
+        hit &= ~hidden[si, vi, None] | (ahead <= s_line[si, vi, None])
         first = hit.argmax(axis=1)
         conflict = np.zeros((S, V, V + P), dtype=bool)
         conflict[si, vi, ni] = hit.any(axis=1)
