@@ -170,7 +170,7 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
 def _parked_cars(rng: np.random.Generator, net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Static vehicles on the parking strips beside the arms: xy [K, 2], heading [K], size [K, 3]."""
     xy, heading, size = [], [], []
-    for _ in range(int(rng.choice([0, 0, 1, 2, 3, 4, 6]))):
+    for _ in range(int(rng.choice([0, 1, 2, 3, 4, 6, 8, 10]))):
         arm = net.arms[int(rng.integers(len(net.arms)))]
         side = 1.0 if rng.random() < 0.5 else -1.0
         s = rng.uniform(net.s_stop + 8.0, arm.length - 3.0)

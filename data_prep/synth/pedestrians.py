@@ -61,7 +61,7 @@ def _routes(net: RoadNetwork) -> list[tuple[np.ndarray, float | None, np.ndarray
 def simulate_pedestrians(rng: np.random.Generator, net: RoadNetwork, times: np.ndarray) -> PedestrianTracks:
     """Draw and move this scene's pedestrians at the given times (s; 0 = first recorded step)."""
     routes = _routes(net)
-    count = int(rng.poisson(5.0)) + 1
+    count = int(rng.poisson(6.0)) + 1
     xs, hs, vs, oks, sizes = [], [], [], [], []
     for _ in range(count):
         path, s_cross, cont = routes[int(rng.integers(len(routes)))]
