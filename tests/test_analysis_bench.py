@@ -1,0 +1,60 @@
+"""bench/paper.py helpers: seed aggregation, row means and the claim checks of issue 7."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "bench" / "paper.py"
+
+
+@pytest.fixture(scope="module")
+def paper():
+    spec = importlib.util.spec_from_file_location("bench_paper", BENCH)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _h(mAP, ade, rng=None, best_minus_1=None, red=None):
+    h = {"mAP": mAP, "minADE": ade}
+    if rng is not None:
+        h.update(steps_mAP_range=rng, steps_mAP_best_minus_1=best_minus_1)
+    if red is not None:
+        h.update(transport_reduction=red, transport_reduction_vs_min_q=red - 0.05)
+    return h
+
+
+def test_aggregate_mean_std(paper):
+    agg = paper.aggregate([{"mAP": 0.1, "steps_mAP": {1: 0.1, 2: 0.3}}, {"mAP": 0.3, "steps_mAP": {1: 0.3, 2: 0.5}}])
+    assert agg["mAP"]["mean"] == pytest.approx(0.2) and agg["mAP"]["std"] == pytest.approx(0.1) and agg["mAP"]["n"] == 2
+    assert agg["steps_mAP"][2]["mean"] == pytest.approx(0.4)
+
+
+def test_mean_rows_keeps_counts_and_keys(paper):
+    rows = paper.mean_rows([[{"bin": "1-3", "targets": 5, "minADE": 1.0, "t": 0.25}],
+                            [{"bin": "1-3", "targets": 5, "minADE": 3.0, "t": 0.25}]])
+    assert rows == [{"bin": "1-3", "targets": 5, "minADE": 2.0, "t": 0.25}]
+
+
+def test_claims_hold_and_fail(paper):
+    def agg_of(runs):
+        return {n: paper.aggregate([h]) for n, h in runs.items()}
+
+    good = agg_of({"gaussian_cfm": _h(0.40, 0.60, 0.03, 0.03), "field_only": _h(0.42, 0.59, 0.005, 0.004),
+                   "prior_only": _h(0.43, 0.58, 0.02, 0.01), "prior_field": _h(0.45, 0.57, 0.004, 0.002, red=0.36)})
+    assert [c["holds"] for c in paper.claims(good)] == [True, True, True, True]
+    bad = agg_of({"gaussian_cfm": _h(0.46, 0.60, 0.003, 0.003), "field_only": _h(0.42, 0.56, 0.005, 0.004),
+                  "prior_only": _h(0.43, 0.58, 0.02, 0.01), "prior_field": _h(0.45, 0.57, 0.02, 0.02, red=0.2)})
+    verdicts = paper.claims(bad)
+    assert [c["holds"] for c in verdicts] == [False, False, False, False]
+    assert verdicts[0]["numbers"]["best_other_mAP (gaussian_cfm)"] == pytest.approx(0.46)
+
+
+def test_sizes_scale_and_floor(paper):
+    full, small = paper.sizes(1.0), paper.sizes(0.01)
+    assert full["max_steps"] == paper.MAX_STEPS and small["max_steps"] == 20 and small["train_scenes"] == 32
+    with pytest.raises(SystemExit):
+        paper.sizes(0.0)
