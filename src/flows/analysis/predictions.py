@@ -20,10 +20,12 @@ def _sync(device: torch.device) -> None:
 
 
 def predicted_batches(inputs: AnalysisInputs, steps: int | None = None, tau: float | None = None,
-                      timed: bool = False) -> Iterator[tuple[dict, dict, float]]:
+                      timed: bool = False, repeats: int = 1) -> Iterator[tuple[dict, dict, float]]:
     """(batch, predict output, seconds of the predict call) for every batch; steps/tau default to the checkpoint's.
 
-    With `timed`, the first batch is predicted once untimed first (warm-up: kernels, allocator).
+    With `timed`, the first batch is predicted once untimed first (warm-up: kernels, allocator), and
+    each batch's time is the minimum over `repeats` calls (the least noisy estimate on a shared
+    machine); the output kept is always the first call's, so the metrics do not depend on `repeats`.
     """
     model = inputs.model
     steps = int(inputs.inference.get("steps", 1) if steps is None else steps)
@@ -38,7 +40,13 @@ def predicted_batches(inputs: AnalysisInputs, steps: int | None = None, tau: flo
         t0 = time.perf_counter()
         out = model.predict(batch, steps=steps, tau=tau, generator=gen)
         _sync(inputs.device)
-        yield batch, out, time.perf_counter() - t0
+        best = time.perf_counter() - t0
+        for r in range(1, repeats if timed else 1):
+            t0 = time.perf_counter()
+            model.predict(batch, steps=steps, tau=tau, generator=inputs.generator(-1 - r))
+            _sync(inputs.device)
+            best = min(best, time.perf_counter() - t0)
+        yield batch, out, best
 
 
 def gt_present(batch: dict) -> None:
@@ -48,11 +56,11 @@ def gt_present(batch: dict) -> None:
 
 
 def metrics_pass(inputs: AnalysisInputs, steps: int | None = None, tau: float | None = None,
-                 timed: bool = False) -> dict[str, Any]:
+                 timed: bool = False, repeats: int = 1) -> dict[str, Any]:
     """Official metrics report of one predict pass plus `seconds`, `scenes`, `ms_per_scene`."""
     metric = MotionMetrics().to(inputs.device)
     seconds, scenes, targets = 0.0, 0, 0
-    for batch, out, dt in predicted_batches(inputs, steps, tau, timed):
+    for batch, out, dt in predicted_batches(inputs, steps, tau, timed, repeats):
         gt_present(batch)
         trajectory, score = predictions_in_scene_frame(out, batch)
         if trajectory.shape[0]:

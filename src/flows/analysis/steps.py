@@ -2,7 +2,7 @@
 
 For each n in `steps`, `FlowsModel.predict(batch, steps=n)` (n equal Euler steps of the
 displacement field with d = 1/n, then scoring and NMS) is timed per batch (after one warm-up
-call, CUDA synchronised) and scored with the official WOMD metrics. ms/scene is the predict
+call, CUDA synchronised, minimum over `repeats` calls) and scored with the official WOMD metrics. ms/scene is the predict
 wall time (encoder included, data loading excluded) divided by the scenes.
 """
 
@@ -35,7 +35,8 @@ def figure(rows: list[dict[str, Any]]):
     return fig
 
 
-def analyze(inputs: AnalysisInputs, steps: Sequence[int] = DEFAULT_STEPS, tau: float | None = None) -> AnalysisResult:
+def analyze(inputs: AnalysisInputs, steps: Sequence[int] = DEFAULT_STEPS, tau: float | None = None,
+            repeats: int = 3) -> AnalysisResult:
     """`flows analyze steps`: official metrics and latency for every step count."""
     if not inputs.model.field_enabled:
         raise ValueError(f"{inputs.ckpt}: the checkpoint has no displacement field (field.enabled false): "
@@ -44,7 +45,7 @@ def analyze(inputs: AnalysisInputs, steps: Sequence[int] = DEFAULT_STEPS, tau: f
     for n in steps:
         if int(n) < 1:
             raise ValueError(f"--steps: every value must be >= 1, got {n}")
-        rep = metrics_pass(inputs, int(n), tau, timed=True)
+        rep = metrics_pass(inputs, int(n), tau, timed=True, repeats=repeats)
         avg = rep["average"]
         rows.append({"steps": int(n), "mAP": avg["mAP"], "soft_mAP": avg["soft_mAP"], "minADE": avg["minADE"],
                      "minFDE": avg["minFDE"], "MissRate": avg["MissRate"], "ms_per_scene": rep["ms_per_scene"],
@@ -52,7 +53,7 @@ def analyze(inputs: AnalysisInputs, steps: Sequence[int] = DEFAULT_STEPS, tau: f
     maps = [r["mAP"] for r in rows]
     data = {"kind": "steps", "inputs": describe_inputs(inputs), "rows": rows,
             "mAP_range": float(max(maps) - min(maps)),
-            "timing_note": "wall clock of FlowsModel.predict per batch; noisy on a shared machine",
+            "timing_note": f"wall clock of FlowsModel.predict per batch, minimum over {repeats} calls; noisy on a shared machine",
             "paper_womd": PAPER}
     if rows[0]["steps"] == 1 and rows[-1]["ms_per_scene"] > 0:
         data["slowdown_last_vs_first"] = float(rows[-1]["ms_per_scene"] / max(rows[0]["ms_per_scene"], 1e-12))

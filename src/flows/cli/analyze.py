@@ -35,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--inference-steps", type=int, default=None,
                    help="horizon/density/classes: steps of the predictions (default: the checkpoint's inference.steps)")
     p.add_argument("--steps", type=_int_list, default=[1, 2, 4, 8, 16], help="steps: the step counts (default 1,2,4,8,16)")
+    p.add_argument("--timing-repeats", type=int, default=3, help="steps: time each batch this often, keep the minimum (default 3)")
     p.add_argument("--horizons", type=_int_list, default=[1, 3, 5, 8], help="horizon: seconds (default 1,3,5,8)")
     p.add_argument("--bins", default="1-3,4-5,6+", help="density: agent-count bins (default '1-3,4-5,6+')")
     p.add_argument("--reference-ckpt", default=None,
@@ -58,7 +59,9 @@ def run_analysis(args: argparse.Namespace):
             ref = open_inputs(args.reference_ckpt, args.data, device, args.batch_size, args.max_scenes, args.seed)
         return transport.analyze(inputs, args.tau, ref)
     if args.kind == "steps":
-        return steps.analyze(inputs, args.steps, args.tau)
+        if args.timing_repeats < 1:
+            raise ValueError(f"--timing-repeats must be >= 1, got {args.timing_repeats}")
+        return steps.analyze(inputs, args.steps, args.tau, args.timing_repeats)
     if args.kind == "scale":
         return scale.analyze(inputs, tau=args.tau)
     if args.kind == "horizon":
