@@ -158,6 +158,41 @@ def test_kinematics(dataset):
     assert np.percentile(lane_dist, 95) < 1.0 and max(lane_dist) < 3.0
 
 
+def _in_rectangle(p: np.ndarray, rect: np.ndarray, margin: float) -> np.ndarray:
+    """Whether points p [n, 2] lie in the rectangle with corners rect [4, 2] (grown by margin metres)."""
+    u, w = rect[1] - rect[0], rect[3] - rect[0]
+    a = (p - rect[0]) @ u / (u @ u)
+    b = (p - rect[0]) @ w / (w @ w)
+    mu, mw = margin / np.linalg.norm(u), margin / np.linalg.norm(w)
+    return (a > -mu) & (a < 1 + mu) & (b > -mw) & (b < 1 + mw)
+
+
+def test_pedestrians_use_sidewalks_and_crosswalks(dataset):
+    crossing = waiting_then_walking = 0
+    for scenario, _, _ in dataset:
+        lanes = np.concatenate([[[q.x, q.y] for q in f.lane.polyline] for f in scenario.map_features
+                                if f.HasField("lane")])
+        crosswalks = [np.array([[q.x, q.y] for q in f.crosswalk.polygon]) for f in scenario.map_features
+                      if f.HasField("crosswalk")]
+        for t in scenario.tracks:
+            if t.object_type != PEDESTRIAN:
+                continue
+            st = _states(t)
+            v = st[:, 9] > 0
+            p = st[v, :2]
+            on_lane = torch.cdist(torch.from_numpy(p), torch.from_numpy(lanes)).min(dim=1).values.numpy() < 1.0
+            on_crosswalk = np.zeros(len(p), dtype=bool)
+            for cw in crosswalks:
+                on_crosswalk |= _in_rectangle(p, cw, 0.5)
+            assert not np.any(on_lane & ~on_crosswalk)  # never in a traffic lane outside a crosswalk
+            crossing += bool(np.any(on_lane & on_crosswalk))
+            speed = np.linalg.norm(st[v, 7:9], axis=1)
+            still = speed < 0.2
+            waiting_then_walking += bool(still[:10].all() and (speed[10:] > 0.8).any())
+            assert speed.max() < 2.5
+    assert crossing >= 10 and waiting_then_walking >= 3
+
+
 def _turn_class(st: np.ndarray) -> str:
     last = np.nonzero(st[:, 9] > 0)[0][-1]
     dh = _wrap(st[last, 6] - st[CURRENT_INDEX, 6])

@@ -26,7 +26,7 @@ from data_prep.synth.traffic_sim import SimScene, simulate
 NUM_STEPS = 91
 CURRENT_INDEX = 10
 WARMUP = 30  # simulated steps before the first recorded one (queues form, speeds settle)
-BATCH = 32
+BATCH = 16
 MAX_TARGETS = 8
 VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
 
