@@ -207,3 +207,50 @@ def test_invalid_future_steps_change_no_loss_term():
             assert torch.allclose(ref[name], got[name], rtol=1e-5, atol=1e-6), (pairing, name)
     assert all(torch.isfinite(v) for v in ref.values())
     assert ref["cons"].item() > 0 and ref["flow"].item() > 0
+
+
+def _pairing_case():
+    from flows.model.flows_model import BaseSample
+    from flows.model.prior import PriorOutput
+
+    K, S, T = 3, 2, 4
+    a = torch.arange(K * S, dtype=torch.float32).reshape(1, 1, K * S, 1, 1).expand(1, 1, K * S, T, 2).clone()
+    mode = torch.arange(K).repeat_interleave(S).reshape(1, 1, K * S)
+    prior = PriorOutput(torch.zeros(1, 1, K, T, 2), torch.zeros(1, 1, K, T, 2), torch.zeros(1, 1, K))
+    base = BaseSample(a, mode, torch.zeros(1, 1, K * S), prior)
+    nll = torch.tensor([[[5.0, 1.0, 3.0]]])  # mode 1 wins by NLL
+    dist = torch.tensor([[[0.1, 0.2, 4.0, 3.0, 0.05, 7.0]]])  # its nearer sample is candidate 3
+    return base, nll, dist
+
+
+def test_pairing_choices():
+    base, nll, dist = _pairing_case()
+    model = FlowsModel.build(tiny_config()["model"])
+    obj = FlowsObjective()
+    pa, pm = obj._pair(model, base, nll, dist, None, None)
+    assert pm.tolist() == [[[1]]] and torch.equal(pa[0, 0, 0], base.anchors[0, 0, 3])  # wta: winner mode, nearest sample
+    model.pairing = "uniform"
+    pa, pm = obj._pair(model, base, nll, dist, None, None)
+    assert torch.equal(pa, base.anchors) and torch.equal(pm, base.mode)
+    model.pairing, model.tau_pair = "posterior", 1.0
+    g = torch.Generator().manual_seed(0)
+    counts = torch.zeros(6)
+    for _ in range(3000):
+        pa, _ = obj._pair(model, base, nll, dist, None, g)
+        counts[int(pa[0, 0, 0, 0, 0])] += 1
+    assert torch.allclose(counts / 3000, torch.softmax(-dist[0, 0], 0), atol=0.03)
+
+
+def test_student_teacher_context_gives_same_terms_when_teacher_is_student():
+    batch = random_batch(seed=4)
+    torch.manual_seed(0)
+    model = FlowsModel.build(tiny_config()["model"])
+    torch.nn.init.normal_(model.field.out.weight, std=0.05)
+    model.eval()
+    out = {}
+    for mode in ("ema", "student"):
+        torch.manual_seed(1)
+        out[mode] = FlowsObjective(consistency_fraction=0.5, teacher_context=mode)(model, batch, teacher=model)
+    for name in (*LOSS_NAMES, "total"):
+        assert torch.allclose(out["ema"][name], out["student"][name], atol=1e-6), name
+    assert out["ema"]["cons"].item() > 0

@@ -66,6 +66,7 @@ loss:
   consistency_fraction: 0.25
   consistency_levels: 3    # d in {1/2, 1/4, 1/8}
   rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
+  teacher_context: ema     # ema: EMA encoder + field as teacher; student: EMA field on the student's context (cheaper)
 optim:
   name: adamw              # adamw | adam
   lr: 1.0e-4

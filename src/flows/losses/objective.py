@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 import torch
 
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
@@ -14,9 +16,14 @@ from flows.losses.prior_losses import (
     responsibilities,
 )
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
+from flows.model.context import SceneContext
 from flows.model.flows_model import FlowsModel
 
 LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
+
+
+def _detached(ctx: SceneContext) -> SceneContext:
+    return SceneContext(**{f.name: getattr(ctx, f.name).detach() for f in fields(ctx)})
 
 
 class FlowsObjective:
@@ -37,7 +44,10 @@ class FlowsObjective:
         consistency_fraction: float = 0.25,
         consistency_levels: int = 3,
         rank_top_m: int | None = None,
+        teacher_context: str = "ema",
     ) -> None:
+        if teacher_context not in ("ema", "student"):
+            raise ValueError(f"loss.teacher_context: expected 'ema' or 'student', got {teacher_context!r}")
         if tau_mix <= 0 or div_margin <= 0:
             raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
         self.weights = {
@@ -47,6 +57,9 @@ class FlowsObjective:
         self.tau_mix, self.div_margin = tau_mix, div_margin
         self.consistency_fraction, self.consistency_levels = consistency_fraction, consistency_levels
         self.rank_top_m = rank_top_m
+        # 'ema': the teacher is the whole EMA network (its own encoder pass); 'student': the EMA
+        # field on the student's (detached) context, which saves one encoder pass per step.
+        self.teacher_context = teacher_context
 
     def _pair(self, model: FlowsModel, base, nll, dist_m, sup, generator):
         """Which anchors carry L_flow / L_cons (DESIGN §9.1) -> (anchors [B, N, P, T, 2], mode [B, N, P])."""
@@ -115,7 +128,7 @@ class FlowsObjective:
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
             if use_cons:
                 with torch.no_grad():
-                    tctx = teacher.encode(batch)
+                    tctx = teacher.encode(batch) if self.teacher_context == "ema" else _detached(ctx)
                     target = consistency_target(
                         lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half
                     )
