@@ -324,3 +324,53 @@ def test_round_trip_through_prep_and_dump(tmp_path):
         assert set(seen) == set(features)  # every map feature reaches the prepared scene
         for fid, (_kind, raw) in features.items():
             assert {0, len(raw) - 1} <= seen[fid]  # both ends of every polyline survive
+
+
+TO_LINE = 45.0  # metres from the probe vehicle's start to the stop line
+
+
+def _single_vehicle(control: str, state: int, to_line: float, wait: float = 1.0):
+    """One vehicle approaching a straight connector of a fresh network with the given control."""
+    import itertools
+
+    from data_prep.synth.behaviour import CONTROL_SIGNAL, CONTROL_STOP, AgentSpec, build_route
+    from data_prep.synth.pedestrians import PedestrianTracks
+    from data_prep.synth.road_network import build_network
+    from data_prep.synth.traffic_sim import SimScene, simulate
+
+    for seed in range(100):
+        ids = itertools.count(1)
+        net = build_network(np.random.default_rng(seed), lambda ids=ids: next(ids))
+        if net.control == {"signal": "signal", "stop": "stop_all"}[control]:
+            break
+    lane = next(ln for ln in net.approach_lanes() if not ln.is_bike
+                and (control != "stop" or ln.arm in net.stop_controlled_arms)
+                and any(c.turn == "straight" for c in net.connectors_from(ln.id)))
+    conn = next(c for c in net.connectors_from(lane.id) if c.turn == "straight")
+    route = build_route(net, lane.id, conn.id)
+    code = CONTROL_SIGNAL if control == "signal" else CONTROL_STOP
+    spec = AgentSpec("vehicle", route, route.s_line - to_line, 12.0, 12.0, 2.0, 2.5, 1.4, 2.0, 4.8, 1.9, 1.6, code,
+                     net.arms[lane.arm].road, 0.5, wait, 0.0)
+    steps = 121
+    peds = PedestrianTracks(np.zeros((0, steps, 2)), np.zeros((0, steps)), np.zeros((0, steps, 2)),
+                            np.zeros((0, steps), dtype=bool), np.zeros((0, 3)))
+    signal = np.full((steps, 2), state) if control == "signal" else None
+    res = simulate([SimScene([spec], peds, signal)], steps, 0)[0]
+    front_gap = route.s_line - res.s[0] - 0.5 * spec.length  # [T] metres from the front bumper to the line
+    speed = np.linalg.norm(res.velocity[0], axis=-1)
+    return front_gap, speed
+
+
+def test_vehicle_stops_at_red_and_goes_at_green():
+    gap, speed = _single_vehicle("signal", 4, to_line=TO_LINE)
+    assert gap.min() > -0.2 and speed[-1] < 0.1  # stopped at (not past) the line
+    assert gap[-1] < 4.0  # and close to it, not far back
+    gap, speed = _single_vehicle("signal", 6, to_line=TO_LINE)
+    assert gap[-1] < -20.0 and speed[-20:].min() > 5.0  # green: through without stopping
+
+
+def test_vehicle_serves_stop_sign_then_proceeds():
+    gap, speed = _single_vehicle("stop", 0, to_line=TO_LINE, wait=1.0)
+    at_line = (gap > -0.2) & (gap < 4.0) & (speed < 0.3)
+    assert at_line.sum() >= 10  # a full stop of at least the 1 s wait at the line
+    assert gap[-1] < -5.0  # then drives on

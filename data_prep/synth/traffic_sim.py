@@ -182,10 +182,10 @@ def simulate(scenes: list[SimScene], num_steps: int, warmup: int) -> list[SimRes
         stopped_for = np.where(stop_sign & (v < 0.3) & (gap_line < 4.0), stopped_for + DT, stopped_for)
         released |= (stopped_for >= stop_wait) | (gap_line < -0.2)
         hold |= stop_sign & ~released
-        # brake for the line like a driver who aims at it: constant deceleration once above 1.2 m/s^2
+        # brake for the line like a driver who aims at it: constant deceleration once it needs 0.8 b_comf
         room = np.maximum(gap_line - 0.5 * min_gap, 0.05)
         need = v * v / (2.0 * room)
-        line_acc = np.where(room <= 0.05, -7.0, np.where(need > 1.2, -1.1 * need, np.inf))
+        line_acc = np.where(room <= 0.05, -7.0, np.where(need > 0.8 * b_comf, -1.1 * need, np.inf))
         acc = acc - a_max * inter
         acc = np.where(hold, np.minimum(acc, line_acc), acc)
         acc = np.clip(acc, -7.0, a_max)
