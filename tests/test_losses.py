@@ -254,3 +254,18 @@ def test_student_teacher_context_gives_same_terms_when_teacher_is_student():
     for name in (*LOSS_NAMES, "total"):
         assert torch.allclose(out["ema"][name], out["student"][name], atol=1e-6), name
     assert out["ema"]["cons"].item() > 0
+
+
+def test_consistency_target_token_override():
+    x = torch.randn(3, 4, 2, dtype=torch.float64)
+    t = torch.tensor([0.0, 0.2, 0.5], dtype=torch.float64)
+    d = torch.tensor([0.125, 0.25, 0.125], dtype=torch.float64)
+    tok = torch.tensor([0.0, 0.25, 0.0], dtype=torch.float64)
+
+    def f(x, t, dd):  # the token changes the output; the update size must stay d
+        return (1 + 3 * dd + t)[:, None, None] * x
+
+    s1 = (1 + 3 * tok + t)[:, None, None] * x
+    x_mid = x + d[:, None, None] * s1
+    s2 = (1 + 3 * tok + t + d)[:, None, None] * x_mid
+    assert torch.allclose(consistency_target(f, x, t, d, tok), 0.5 * (s1 + s2))

@@ -65,6 +65,7 @@ loss:
   div_margin: 3.0          # metres (paper: m in [3, 6])
   consistency_fraction: 0.25
   consistency_levels: 3    # d in {1/2, 1/4, 1/8}
+  consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 14 literally
   rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
   teacher_context: ema     # ema: EMA encoder + field as teacher; student: EMA field on the student's context (cheaper)
 optim:

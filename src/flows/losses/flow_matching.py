@@ -24,11 +24,18 @@ def velocity_target(a: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return y - a
 
 
-def consistency_target(field: Field, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
-    """Eq. 14: s_target = 1/2 s(X_t, t, d) + 1/2 s(X_t + d s(X_t, t, d), t + d, d). Call under no_grad with the EMA field."""
-    s1 = field(x_t, t, d)
+def consistency_target(
+    field: Field, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, d_token: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 14: s_target = 1/2 s(X_t, t, d) + 1/2 s(X_t + d s(X_t, t, d), t + d, d). Call under no_grad with the EMA field.
+
+    d_token, when given, is the step token the field is queried with (the update still moves by d):
+    0 at the smallest level grounds the recursion on the trained velocity v = s(., 0).
+    """
+    tok = d if d_token is None else d_token
+    s1 = field(x_t, t, tok)
     x_mid = x_t + d[..., None, None] * s1
-    s2 = field(x_mid, t + d, d)
+    s2 = field(x_mid, t + d, tok)
     return 0.5 * (s1 + s2)
 
 

@@ -45,7 +45,10 @@ class FlowsObjective:
         consistency_levels: int = 3,
         rank_top_m: int | None = None,
         teacher_context: str = "ema",
+        consistency_base: str = "velocity",
     ) -> None:
+        if consistency_base not in ("velocity", "field"):
+            raise ValueError(f"loss.consistency_base: expected 'velocity' or 'field', got {consistency_base!r}")
         if teacher_context not in ("ema", "student"):
             raise ValueError(f"loss.teacher_context: expected 'ema' or 'student', got {teacher_context!r}")
         if tau_mix <= 0 or div_margin <= 0:
@@ -60,6 +63,10 @@ class FlowsObjective:
         # 'ema': the teacher is the whole EMA network (its own encoder pass); 'student': the EMA
         # field on the student's (detached) context, which saves one encoder pass per step.
         self.teacher_context = teacher_context
+        # 'velocity': at the smallest level d = 1/2^m the teacher is queried with the d = 0 token
+        # (two Euler steps of v), so the bootstrap rests on the flow-matched field; 'field': eq. 14
+        # literally, s(., d) at every level (the smallest d is then never trained directly).
+        self.consistency_base = consistency_base
 
     def _pair(self, model: FlowsModel, base, nll, dist_m, sup, generator):
         """Which anchors carry L_flow / L_cons (DESIGN §9.1) -> (anchors [B, N, P, T, 2], mode [B, N, P])."""
@@ -129,8 +136,12 @@ class FlowsObjective:
             if use_cons:
                 with torch.no_grad():
                     tctx = teacher.encode(batch) if self.teacher_context == "ema" else _detached(ctx)
+                    d_token = steps.d_half
+                    if self.consistency_base == "velocity":
+                        smallest = 0.5**self.consistency_levels
+                        d_token = torch.where(steps.d_half <= smallest, torch.zeros_like(d_token), d_token)
                     target = consistency_target(
-                        lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half
+                        lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half, d_token
                     )
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, pair_sup & steps.is_consistency)
