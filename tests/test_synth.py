@@ -329,8 +329,11 @@ def test_round_trip_through_prep_and_dump(tmp_path):
 TO_LINE = 45.0  # metres from the probe vehicle's start to the stop line
 
 
-def _single_vehicle(control: str, state: int, to_line: float, wait: float = 1.0):
-    """One vehicle approaching a straight connector of a fresh network with the given control."""
+def _single_vehicle(control: str, state, to_line: float, wait: float = 1.0, yellow_u: float = 0.5):
+    """One vehicle approaching a straight connector of a fresh network with the given control.
+
+    `state`: the signal state of every step, or an array of states per step [121].
+    """
     import itertools
 
     from data_prep.synth.behaviour import CONTROL_SIGNAL, CONTROL_STOP, AgentSpec, build_route
@@ -350,11 +353,11 @@ def _single_vehicle(control: str, state: int, to_line: float, wait: float = 1.0)
     route = build_route(net, lane.id, conn.id)
     code = CONTROL_SIGNAL if control == "signal" else CONTROL_STOP
     spec = AgentSpec("vehicle", route, route.s_line - to_line, 12.0, 12.0, 2.0, 2.5, 1.4, 2.0, 4.8, 1.9, 1.6, code,
-                     net.arms[lane.arm].road, 0.5, wait, 0.0)
+                     net.arms[lane.arm].road, yellow_u, wait, 0.0)
     steps = 121
     peds = PedestrianTracks(np.zeros((0, steps, 2)), np.zeros((0, steps)), np.zeros((0, steps, 2)),
                             np.zeros((0, steps), dtype=bool), np.zeros((0, 3)))
-    signal = np.full((steps, 2), state) if control == "signal" else None
+    signal = np.broadcast_to(np.asarray(state)[..., None], (steps, 2)).copy() if control == "signal" else None
     res = simulate([SimScene([spec], peds, signal)], steps, 0)[0]
     front_gap = route.s_line - res.s[0] - 0.5 * spec.length  # [T] metres from the front bumper to the line
     speed = np.linalg.norm(res.velocity[0], axis=-1)
@@ -367,6 +370,17 @@ def test_vehicle_stops_at_red_and_goes_at_green():
     assert gap[-1] < 4.0  # and close to it, not far back
     gap, speed = _single_vehicle("signal", 6, to_line=TO_LINE)
     assert gap[-1] < -20.0 and speed[-20:].min() > 5.0  # green: through without stopping
+
+
+def test_yellow_light_stop_or_go_depends_on_the_driver():
+    # yellow when the car (12 m/s) is ~30 m from the line: stopping needs ~2.4 m/s^2, a real choice
+    plan = np.full(121, 6)
+    plan[12:42], plan[42:] = 5, 4
+    gap_go, _ = _single_vehicle("signal", plan, to_line=TO_LINE, yellow_u=0.05)
+    gap_stop, speed_stop = _single_vehicle("signal", plan, to_line=TO_LINE, yellow_u=0.95)
+    assert 25.0 < gap_go[12] < 35.0
+    assert gap_go[-1] < -20.0  # drove through on yellow
+    assert gap_stop.min() > -0.2 and speed_stop[-1] < 0.1  # stopped at the line
 
 
 def test_vehicle_serves_stop_sign_then_proceeds():
