@@ -1,4 +1,16 @@
-"""Synthetic WOMD-format scenes (the built-in demo data): `generate_scenarios`, `write_synth`."""
+"""Synthetic WOMD-format scenes (the built-in demo data).
+
+`flows synth --out DIR --num-scenes N --seed S [--shards K]` writes `DIR/synth-0000k-of-0000K.tfrecord`
+files of real `Scenario` protos that go through `flows prep` like WOMD. Python API:
+`generate_scenarios(num_scenes, seed)` yields parsed protos, `generate_scene(seed, index)` gives one
+scene and its generator ground truth (`SceneInfo`), `write_synth(out, num_scenes, seed, shards)`.
+Scene `index` depends only on (seed, index), so sharding and batching never change the bytes.
+
+Files, one concept each: `road_network` (4-way / T intersections, lanes, lines, edges, crosswalks,
+stop signs), `traffic_lights` (signal plan), `behaviour` (routes, turn choice, IDM terms, yellow
+choice), `kinematics` (bicycle model, pure pursuit, curve-speed profile), `traffic_sim` (lock-step
+simulation), `pedestrians`, `scenario_builder` (wire format), `generate` (scenes, shards).
+"""
 
 from data_prep.synth.generate import generate_scenarios, generate_scene, write_synth
 
