@@ -102,12 +102,8 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
                            park_size])
     types = np.array([VEHICLE if a.kind == "vehicle" else CYCLIST for a in agents] + [PEDESTRIAN] * npd
                      + [VEHICLE] * npk)
-    infos = [TrackInfo(a.kind, a.route.turn, a.route.arm, -1, 0,
+    infos = [TrackInfo(a.kind, a.route.turn, a.route.arm, _lane_index(net, a), net.arms[a.route.arm].num_lanes,
                        float(a.route.s_line - s[i, CURRENT_INDEX])) for i, a in enumerate(agents)]
-    for i, a in enumerate(agents):
-        arm = net.arms[a.route.arm]
-        infos[i].num_lanes = arm.num_lanes
-        infos[i].lane_index = _lane_index(net, a)
     infos += [TrackInfo("pedestrian", None, -1, -1, 0, float("nan")) for _ in range(npd)]
     infos += [TrackInfo("parked", None, -1, -1, 0, float("nan")) for _ in range(npk)]
 
