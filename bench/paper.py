@@ -88,6 +88,17 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return p.parse_args(argv)
 
 
+def git_state() -> str:
+    """HEAD commit, with ' (dirty)' when tracked files differ from it (the bench's code provenance)."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + (" (dirty)" if dirty else "")
+
+
 def sizes(scale_: float) -> dict[str, int]:
     """Scene counts and steps of one budget scale."""
     if scale_ <= 0:
@@ -299,7 +310,7 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
                   "works end to end; its numbers are too small-scale and too few seeds to confirm or refute "
                   "anything. The full run (`.venv/bin/python bench/paper.py`, 3 seeds, budget scale 1) is still to be done.", ""]
     lines += [f"Settings: {json.dumps(s['sizes'])}; threads {s['threads']}; machine: {s['machine']}; "
-              f"total {result['seconds_total']:.0f} s. Timings were taken on a shared, loaded machine (noisy).", ""]
+              f"code {s['git']}; total {result['seconds_total']:.0f} s (checkpoints reused from --work are not retrained). Timings were taken on a shared, loaded machine (noisy).", ""]
 
     lines += ["## Claims (issue 7 item 3)", ""]
     for c in result["claims"]:
@@ -444,6 +455,7 @@ def main(argv: list[str] | None = None) -> int:
                          "seed_list": list(range(args.seeds)), "sizes": sz, "threads": args.threads,
                          "model_overrides": SMALL_MODEL, "runs": {n: RUNS[n] for n in names},
                          "machine": f"{platform.machine()} {os.cpu_count()} cpus (shared, loaded)",
+                         "git": git_state(),
                          "data": "synthetic scenes (flows synth seeds 1 train / 2 val), flows prep"},
             "claims": claims(agg),
             "best_pairing": max(pair, key=pair.get) if pair else None,
