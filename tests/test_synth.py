@@ -40,6 +40,8 @@ def test_same_seed_same_bytes_and_sharding_invariant(tmp_path):
     b = write_synth(tmp_path / "b", 5, seed=11, shards=2)
     c = write_synth(tmp_path / "c", 5, seed=12, shards=2)
     one = write_synth(tmp_path / "one", 5, seed=11, shards=1)
+    parallel = write_synth(tmp_path / "par", 5, seed=11, shards=2, workers=2)
+    assert [p.read_bytes() for p in parallel] == [p.read_bytes() for p in a]
     assert [p.name for p in a] == ["synth-00000-of-00002.tfrecord", "synth-00001-of-00002.tfrecord"]
     assert a == shard_paths(tmp_path / "a", 2)
     assert [p.read_bytes() for p in a] == [p.read_bytes() for p in b]

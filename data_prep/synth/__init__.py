@@ -1,9 +1,9 @@
 """Synthetic WOMD-format scenes (the built-in demo data).
 
-`flows synth --out DIR --num-scenes N --seed S [--shards K]` writes `DIR/synth-0000k-of-0000K.tfrecord`
+`flows synth --out DIR --num-scenes N --seed S [--shards K] [--workers W]` writes `DIR/synth-0000k-of-0000K.tfrecord`
 files of real `Scenario` protos that go through `flows prep` like WOMD. Python API:
 `generate_scenarios(num_scenes, seed)` yields parsed protos, `generate_scene(seed, index)` gives one
-scene and its generator ground truth (`SceneInfo`), `write_synth(out, num_scenes, seed, shards)`.
+scene and its generator ground truth (`SceneInfo`), `write_synth(out, num_scenes, seed, shards, workers)`.
 Scene `index` depends only on (seed, index), so sharding and batching never change the bytes.
 
 Files, one concept each: `road_network` (4-way / T intersections, lanes, lines, edges, crosswalks,

@@ -279,16 +279,31 @@ def shard_paths(out_dir: str | Path, shards: int) -> list[Path]:
     return [Path(out_dir) / f"synth-{k:05d}-of-{shards:05d}.tfrecord" for k in range(shards)]
 
 
-def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1) -> list[Path]:
-    """Write num_scenes scenes split over `shards` TFRecord files (contiguous index ranges), atomically."""
+def _write_shard(path: Path, count: int, seed: int, start: int) -> int:
     from data_prep.tfrecord import write_records
 
-    if num_scenes < 0 or shards < 1:
-        raise ValueError(f"num_scenes must be >= 0 and shards >= 1 (got {num_scenes}, {shards})")
+    return write_records(path, generate_scenario_bytes(count, seed, start))
+
+
+def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1, workers: int = 1) -> list[Path]:
+    """Write num_scenes scenes split over `shards` TFRecord files (contiguous index ranges), atomically.
+
+    `workers` > 1 writes shards in parallel processes; the bytes are the same either way.
+    """
+    if num_scenes < 0 or shards < 1 or workers < 1:
+        raise ValueError(f"num_scenes must be >= 0, shards and workers >= 1 (got {num_scenes}, {shards}, {workers})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bounds = np.linspace(0, num_scenes, shards + 1).round().astype(int)
     paths = shard_paths(out, shards)
-    for k, path in enumerate(paths):
-        write_records(path, generate_scenario_bytes(int(bounds[k + 1] - bounds[k]), seed, int(bounds[k])))
+    jobs = [(path, int(bounds[k + 1] - bounds[k]), seed, int(bounds[k])) for k, path in enumerate(paths)]
+    if workers == 1 or shards == 1:
+        for job in jobs:
+            _write_shard(*job)
+    else:
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=min(workers, shards)) as pool:
+            for _ in pool.map(_write_shard, *zip(*jobs, strict=True)):
+                pass
     return paths

@@ -19,6 +19,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--num-scenes", type=int, required=True, help="number of scenes")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--shards", type=int, default=1, help="number of output files (default 1)")
+    p.add_argument("--workers", type=int, default=1, help="processes writing shards in parallel (default 1)")
     p.set_defaults(func=run)
 
 
@@ -32,11 +33,14 @@ def run(args: argparse.Namespace) -> int:
     if args.shards < 1 or args.shards > args.num_scenes:
         print(f"flows synth: --shards must be in 1..num-scenes (got {args.shards})", file=sys.stderr)
         return 2
+    if args.workers < 1:
+        print(f"flows synth: --workers must be >= 1 (got {args.workers})", file=sys.stderr)
+        return 2
     if args.seed < 0:
         print(f"flows synth: --seed must be >= 0 (got {args.seed})", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    paths = write_synth(args.out, args.num_scenes, args.seed, args.shards)
+    paths = write_synth(args.out, args.num_scenes, args.seed, args.shards, args.workers)
     dt = time.perf_counter() - t0
     print(f"wrote {args.num_scenes} scenes to {len(paths)} file(s) in {args.out} "
           f"({dt:.1f} s, {args.num_scenes / max(dt, 1e-9):.0f} scenes/s)")
