@@ -118,14 +118,18 @@ def test_tiny_model_overfits_a_handful_of_scenes():
         return err.min(-1).values[batch["target_mask"]].mean().item()
 
     start = min_ade()
-    opt = torch.optim.Adam(mod.model.parameters(), lr=1e-3)
-    for _ in range(100):
+    steps = 120
+    opt = torch.optim.Adam(mod.model.parameters(), lr=2e-3)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, make_lr_lambda("cosine", 10, steps, steps, (), 0.5, 0.01))
+    for _ in range(steps):
         mod.model.train()
         loss = mod.objective(mod.model, batch, teacher=mod.ema_model)["total"]
         opt.zero_grad()
         loss.backward()
         opt.step()
+        sched.step()
         ema_update(mod.ema_model, mod.model, 0.9)
     end = min_ade()
     assert start > 2.0  # untrained: metres off
-    assert end < 0.5, f"minADE after overfitting {end:.3f} m (start {start:.3f} m)"
+    print(f"overfit minADE {start:.3f} -> {end:.3f}")
+    assert end < 0.3, f"minADE after overfitting {end:.3f} m (start {start:.3f} m)"
