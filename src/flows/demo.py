@@ -3,8 +3,8 @@ compare with a constant-velocity baseline on the same validation scenes, write s
 
 Sizes are flags, each with an environment override so a test can run a shrunk demo end to end:
 --num-train (FLOWS_DEMO_NUM_TRAIN), --num-val (FLOWS_DEMO_NUM_VAL), --minutes (FLOWS_DEMO_MINUTES),
---max-epochs (FLOWS_DEMO_MAX_EPOCHS), --max-steps (FLOWS_DEMO_MAX_STEPS); extra dotlist overrides for
-the fit go after `--` (or in FLOWS_DEMO_OVERRIDES, space-separated).
+--max-epochs (FLOWS_DEMO_MAX_EPOCHS), --max-steps (FLOWS_DEMO_MAX_STEPS), --threads (FLOWS_DEMO_THREADS;
+0 = auto); extra dotlist overrides for the fit go after `--` (or in FLOWS_DEMO_OVERRIDES, space-separated).
 """
 
 from __future__ import annotations
@@ -58,6 +58,20 @@ def _averages(report: dict) -> dict[str, float]:
     return {k: float(report["average"][k]) for k in SUMMARY_KEYS}
 
 
+def auto_threads(max_threads: int = 2) -> int:
+    """Intra-op threads for this run: up to max_threads, fewer when other processes already keep the cores busy.
+
+    On an oversubscribed CPU every extra intra-op thread waits at each op's barrier for a core;
+    measured on the shared 2-core machine (load 8) a training step took 5x longer with 2 threads than with 1.
+    """
+    cpus = os.cpu_count() or 1
+    try:
+        busy = os.getloadavg()[0]
+    except OSError:  # not available on this platform
+        busy = 0.0
+    return max(1, min(max_threads, cpus, int(cpus - busy + 0.5)))
+
+
 def _run(cmd: list[str]) -> None:
     from flows.cli import main
 
@@ -105,12 +119,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-epochs", type=int, default=_env("FLOWS_DEMO_MAX_EPOCHS", 12))
     p.add_argument("--max-steps", type=int, default=_env("FLOWS_DEMO_MAX_STEPS", -1))
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=_env("FLOWS_DEMO_THREADS", 0),
+                   help="torch intra-op threads (0: 2, or 1 when the machine is already busy)")
     p.add_argument("--config", default=str(DEMO_CONFIG))
     args = p.parse_args(argv)
     extra = extra + shlex.split(os.environ.get("FLOWS_DEMO_OVERRIDES", ""))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+    threads = args.threads if args.threads > 0 else auto_threads()
+    torch.set_num_threads(threads)
+    print(f"demo: {threads} torch thread(s)", flush=True)
     start = time.time()
 
     data = prepare_data(out, args.num_train, args.num_val, args.seed)
