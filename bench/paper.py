@@ -85,6 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--only", default=None, help="comma-separated run names (default: all)")
     p.add_argument("--results", default=str(RESULTS / "paper.json"))
     p.add_argument("--doc", default=str(DOC))
+    p.add_argument("--from-json", action="store_true",
+                   help="only re-render --doc from an existing --results JSON (no training, no analyses)")
     return p.parse_args(argv)
 
 
@@ -284,7 +286,9 @@ def pm(s: dict[str, Any] | None, digits: int = 4) -> str:
     """'mean ± std (n)'."""
     if not s or s.get("mean") is None:
         return "-"
-    return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f}" + (f" (n={s['n']})" if s["n"] != 1 else "")
+    if s["n"] == 1:
+        return f"{s['mean']:.{digits}f}"  # one seed: no spread to show
+    return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f} (n={s['n']})"
 
 
 def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> None:
@@ -403,6 +407,13 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
 def main(argv: list[str] | None = None) -> int:
     """Run the bench."""
     args = parse_args(argv)
+    if args.from_json:
+        result = json.loads(Path(args.results).read_text())
+        fig_dir = Path(args.results).parent / "paper_figures"
+        figures = {k: fig_dir / f"{k}_prior_field.png" for k in ("transport", "steps") if (fig_dir / f"{k}_prior_field.png").is_file()}
+        write_doc(Path(args.doc), result, figures)
+        print(f"wrote {args.doc} from {args.results}")
+        return 0
     t_start = time.perf_counter()
     torch.set_num_threads(args.threads)
     sz = sizes(args.budget_scale)
