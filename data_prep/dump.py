@@ -28,8 +28,10 @@ Keys of the npz (A agents, N targets, M map segments, P = 20 points; invalid ent
 | `map_types`, `map_tl_state` | int8 | [M] | codes of contracts section 1, traffic-light state |
 | `map_feature_ids` | int64 | [M] | `MapFeature.id` |
 
-Positions are stored as float32 in the scene frame, so a global position comes back within
-float32 rounding of the scene-frame value (about |p_scene| * 6e-8 m, e.g. 6e-6 m at 100 m).
+Scene-frame x, y are stored as int32 micrometres (`data_prep.shards`) and read back exactly
+(`SplitReader.get(i, exact=True)`), so a global x, y comes back within 0.5e-6 m per scene-frame
+coordinate of the raw proto value (at most 0.71e-6 m in distance). z, headings, velocities and
+sizes are stored as float32.
 """
 
 from __future__ import annotations
@@ -43,7 +45,8 @@ from data_prep import shards as shards_mod
 
 
 def scene_to_global(scene: dict) -> dict[str, np.ndarray]:
-    """The dump arrays of one scene record (see the module docstring)."""
+    """The dump arrays of one scene record (see the module docstring); give it float64 positions
+    (`ShardReader.get(i, exact=True)`) for the exact global x, y."""
     x0, y0, h0 = (float(v) for v in scene["origin"])
     c, s = np.cos(h0), np.sin(h0)
     rot = np.array([[c, -s], [s, c]])  # R(h0): scene -> global
@@ -109,7 +112,7 @@ def dump_scene(data_dir: str | os.PathLike, scenario_id: str, out_npz: str | os.
         raise shards_mod.ShardError(
             f"{split.shards[shard_no].path}: sha256 mismatch: manifest expects {entry['sha256']}, file has {actual}"
         )
-    arrays = scene_to_global(split[index])
+    arrays = scene_to_global(split.get(index, exact=True))
     out = Path(out_npz)
     if out.suffix != ".npz":
         out = out.with_name(out.name + ".npz")  # np.savez would append it to the temp name otherwise

@@ -1,8 +1,14 @@
 """WOMD Scenario -> scene record (docs/contracts.md section 2), vectorised with numpy.
 
 Frames: origin at the SDC's position at the current step, x along its heading;
-`p_scene = R(-h0) (p_global - xy0)` computed in float64, stored as float32. z stays in the global
-frame (the origin holds only x0, y0, h0). Invalid steps hold zeros and are flagged invalid.
+`p_scene = R(-h0) (p_global - xy0)` computed in float64. z stays in the global frame (the origin
+holds only x0, y0, h0). Invalid steps hold zeros and are flagged invalid.
+
+Scene-frame x, y are rounded once, from float64, to whole micrometres (int32, the shards' fixed
+point, `data_prep.shards`): the record carries those integers as `history_xy_um`, `future_xy_um`,
+`box_future_xy_um`, `map_points_xy_um`, and its float32 x, y are `shards.xy_to_float32` of them, so
+a shard gives back exactly these float32 arrays and `flows prep dump` the float64 positions to
+0.5e-6 m. A scene-frame x or y beyond +-2147.48 m is a SceneError (names scenario, field, value).
 
 Map segments (P = 20 points): WOMD polylines are sampled about every 0.5 m. Lane centres, road
 lines and road edges are cut into pieces where two consecutive points are more than `gap_m`
@@ -22,7 +28,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from data_prep import wire
+from data_prep import shards, wire
 from data_prep.proto import scenario_pb2
 
 NUM_STEPS = 91
@@ -324,7 +330,8 @@ def extract_scene(
     gap_m: float = 5.0,
     raw: bytes | None = None,
 ) -> dict:
-    """Scene record of one Scenario (contracts section 2); `split` 'test' has no future.
+    """Scene record of one Scenario (contracts section 2, with the `*_xy_um` extra keys);
+    `split` 'test' has no future.
 
     `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
     directly (faster; the result is the same)."""
@@ -389,19 +396,35 @@ def extract_scene(
         out[st[..., 9] <= 0.5] = 0.0
         return out
 
+    def fixed_xy(xy: np.ndarray, field: str) -> np.ndarray:
+        """float64 scene-frame x, y -> int32 micrometres (SceneError when out of range)."""
+        try:
+            return shards.quantize_xy(xy, f"scenario {sid!r} field {field!r}")
+        except shards.ShardError as exc:
+            raise SceneError(str(exc)) from exc
+
     hist = frame_states(states[kept, :HISTORY_STEPS])  # [A, 11, 9]
     hist_valid = valid_all[kept, :HISTORY_STEPS]
+    hist_um = fixed_xy(hist[..., :2], "history")  # [A, 11, 2]
+    history = hist.astype(np.float32)
+    history[..., :2] = shards.xy_to_float32(hist_um)
     n_t = len(track_index)
     future = np.zeros((n_t, FUTURE_STEPS, 5), dtype=np.float32)
+    future_um = np.zeros((n_t, FUTURE_STEPS, 2), dtype=np.int32)
     future_valid = np.zeros((n_t, FUTURE_STEPS), dtype=bool)
     box = np.zeros((len(kept), len(BOX_STEPS), 5), dtype=np.float32)
+    box_um = np.zeros((len(kept), len(BOX_STEPS), 2), dtype=np.int32)
     box_valid = np.zeros((len(kept), len(BOX_STEPS)), dtype=bool)
     if split != "test":
         fut = frame_states(states[track_index, cur + 1 : cur + 1 + FUTURE_STEPS])
+        future_um[:] = fixed_xy(fut[..., :2], "future")
         future[:] = fut[..., [0, 1, 6, 7, 8]]
+        future[..., :2] = shards.xy_to_float32(future_um)
         future_valid[:] = valid_all[track_index, cur + 1 : cur + 1 + FUTURE_STEPS]
         bx = frame_states(states[kept][:, BOX_STEPS])
+        box_um[:] = fixed_xy(bx[..., :2], "box_future")
         box[:] = bx[..., [0, 1, 3, 4, 6]]
+        box[..., :2] = shards.xy_to_float32(box_um)
         box_valid[:] = valid_all[kept][:, BOX_STEPS]
 
     # map
@@ -422,8 +445,9 @@ def extract_scene(
         d = np.where(seg_valid, d, np.inf).min(axis=1)
         sel = np.sort(np.argpartition(d, max_map_segments - 1)[:max_map_segments])
         seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
+    map_um = fixed_xy(seg_xy, "map_points")
     map_points = np.zeros(seg_pts.shape, dtype=np.float32)
-    map_points[..., :2] = seg_xy
+    map_points[..., :2] = shards.xy_to_float32(map_um)
     map_points[..., 2] = np.where(seg_valid, seg_pts[..., 2], 0.0)
 
     # traffic lights at the current step, per lane id
@@ -443,7 +467,7 @@ def extract_scene(
         "object_types": obj_types[kept],
         "is_sdc": kept == sdc,
         "is_interest": np.array([int(track_ids[k]) in interest for k in kept], dtype=bool),
-        "history": hist.astype(np.float32),
+        "history": history,
         "history_valid": hist_valid,
         "target_index": row_of[track_index],
         "target_difficulty": np.array([p.difficulty for p in scenario.tracks_to_predict], dtype=np.int8),
@@ -456,4 +480,9 @@ def extract_scene(
         "map_types": types[seg_feat].astype(np.int8),
         "map_feature_ids": ids[seg_feat],
         "map_tl_state": tl,
+        # int32 micrometres of the x, y above (module docstring); stored by data_prep.shards
+        "history_xy_um": hist_um,
+        "future_xy_um": future_um,
+        "box_future_xy_um": box_um,
+        "map_points_xy_um": map_um,
     }

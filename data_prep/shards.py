@@ -14,6 +14,19 @@ keys, one list per key). Arrays are written scene by scene while the writer stre
 needs no more memory than one scene; reading scene i is O(1): one index lookup per field and
 `np.frombuffer` views on the map (read-only). Every field's shape is `[lead, *trailing_shape]`,
 with `lead` free per scene (A, N, M ...) and the trailing shape fixed across the shard.
+
+Fixed-point positions (schema 2). The scene-frame x, y (columns 0, 1 of the last axis) of
+`history`, `future`, `box_future` and `map_points` are stored as int32 micrometres, exact to
+0.5e-6 m over +-2147.48 m from the SDC (float32 would give only |p| * 2^-24, 6e-6 m at 100 m).
+A scene record carries them as the extra keys `<field>_xy_um` (int32 [..., 2], written by
+`extract_scene`, which derives the float32 x, y from the same integers with `xy_to_float32`).
+The writer then stores two fields per position array: `<field>_xy_um` and `<field>.rest`
+(float32, the other columns), and lists the array in the footer's `xy_fixed_point_um`; it
+refuses a scene whose float32 x, y disagree with its `_xy_um` integers (edited after extraction).
+`ShardReader[i]` reassembles the contract's float32 arrays (`xy_to_float32`: bit-identical to what
+`extract_scene` returned); `ShardReader.get(i, exact=True)` returns them as float64 with x, y =
+micrometres / 1e6 (what `flows prep dump` writes). A scene without the `_xy_um` keys (one built
+by hand) has its float32 arrays stored whole, as in schema 1; the first scene of a shard decides.
 """
 
 from __future__ import annotations
@@ -29,12 +42,17 @@ from typing import Any
 
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: fixed-point scene-frame x, y (module docstring)
 MAGIC = b"FLOWSHD1"
 ALIGN = 64
 MANIFEST_NAME = "manifest.json"
 SHARD_SUFFIX = ".shard"
 TEMP_SUFFIX = ".tmp"
+FIXED_POINT_FIELDS = ("box_future", "future", "history", "map_points")  # x, y = last-axis columns 0, 1
+XY_SUFFIX = "_xy_um"  # scene key / shard field of a position array's int32 micrometres
+REST_SUFFIX = ".rest"  # shard field of its other columns
+UM_PER_M = 1e6
+FIXED_POINT_LIMIT_UM = 2**31 - 1  # int32: +-2147.483647 m
 
 
 class ShardError(ValueError):
@@ -90,6 +108,57 @@ def read_manifest(directory: str | os.PathLike) -> dict[str, Any]:
     return manifest
 
 
+def quantize_xy(xy: np.ndarray, context: str) -> np.ndarray:
+    """float64 metres [..., 2] -> int32 micrometres (round half to even); ShardError naming
+    `context` (scenario, field) and the value when one is outside +-2147.48 m or not finite."""
+    um = np.rint(np.asarray(xy, dtype=np.float64) * UM_PER_M)
+    inside = np.abs(um) <= FIXED_POINT_LIMIT_UM  # False for NaN too
+    if not inside.all():
+        bad = np.asarray(xy, dtype=np.float64)[~inside][0]
+        raise ShardError(
+            f"{context}: scene-frame x/y value {float(bad)!r} m is outside the shard's fixed-point range "
+            f"+-{FIXED_POINT_LIMIT_UM / UM_PER_M} m from the SDC (or not finite)"
+        )
+    return um.astype(np.int32)
+
+
+def xy_to_float32(um: np.ndarray) -> np.ndarray:
+    """int32 micrometres -> float32 metres, the one rounding used by extract_scene and ShardReader."""
+    return (um * 1e-6).astype(np.float32)
+
+
+def xy_exact(um: np.ndarray) -> np.ndarray:
+    """int32 micrometres -> float64 metres (correctly rounded: within 1e-12 m of the grid value)."""
+    return um / UM_PER_M
+
+
+def _storage_arrays(path: Path, scene: dict[str, Any]) -> dict[str, Any]:
+    """The arrays of a scene as stored: each position array with `_xy_um` split into xy + rest."""
+    arrays = {k: v for k, v in scene.items() if not isinstance(v, str)}
+    sid = scene["scenario_id"]
+    for name in FIXED_POINT_FIELDS:
+        um_key = name + XY_SUFFIX
+        if um_key not in arrays:
+            continue
+        if name not in arrays:
+            raise ShardError(f"{path}: scene {sid!r} has {um_key!r} but no {name!r}")
+        arr, um = np.asarray(arrays.pop(name)), np.asarray(arrays[um_key])
+        if um.dtype != np.int32 or arr.ndim < 2 or um.shape != arr.shape[:-1] + (2,):
+            raise ShardError(
+                f"{path}: scene {sid!r} field {um_key!r} is {um.dtype}{list(um.shape)}, expected "
+                f"int32{list(arr.shape[:-1]) + [2]} (the x, y of {name!r} {arr.dtype}{list(arr.shape)})"
+            )
+        xy = xy_to_float32(um)
+        # column by column: numpy copies/compares a strided 2-wide slice several times slower
+        if not ((xy[..., 0] == arr[..., 0]).all() and (xy[..., 1] == arr[..., 1]).all()):
+            raise ShardError(
+                f"{path}: scene {sid!r} field {name!r}: x, y disagree with {um_key!r} "
+                "(edited after extract_scene? drop the _xy_um keys to store float32 as given)"
+            )
+        arrays[name + REST_SUFFIX] = arr[..., 2:]
+    return arrays
+
+
 class ShardWriter:
     """Streams scene dicts into one shard; the file appears under its name only on `close()`."""
 
@@ -125,7 +194,7 @@ class ShardWriter:
         """Append one scene record (arrays + `scenario_id` and any other str values)."""
         if "scenario_id" not in scene or not isinstance(scene["scenario_id"], str):
             raise ShardError(f"{self.path}: scene {len(self)} has no str 'scenario_id'")
-        arrays = {k: v for k, v in scene.items() if not isinstance(v, str)}
+        arrays = _storage_arrays(self.path, scene)
         strings = sorted(k for k, v in scene.items() if isinstance(v, str) and k != "scenario_id")
         sid = scene["scenario_id"]
         if self._fields is None:
@@ -182,6 +251,9 @@ class ShardWriter:
                 "schema_version": SCHEMA_VERSION,
                 "num_scenes": len(self._scenario_ids),
                 "fields": fields,
+                "xy_fixed_point_um": [
+                    n for n in FIXED_POINT_FIELDS if any(f["name"] == n + XY_SUFFIX for f in fields)
+                ],
                 "index_offset": index_offset,
                 "scenario_ids": self._scenario_ids,
                 "strings": self._strings,
@@ -255,6 +327,13 @@ class ShardReader:
         self._row_elems = [int(np.prod(t, dtype=np.int64)) for t in self._trailing]
         self.scenario_ids: list[str] = footer["scenario_ids"]
         self._strings: dict[str, list[str]] = footer["strings"]
+        names = [f["name"] for f in self.fields]
+        self._fixed: list[tuple[str, int, int]] = []  # (array name, field of its um, field of its rest)
+        for name in footer.get("xy_fixed_point_um", []):
+            if name + XY_SUFFIX not in names or name + REST_SUFFIX not in names:
+                raise ShardError(f"{self.path}: footer lists {name!r} as fixed-point but lacks its fields")
+            self._fixed.append((name, names.index(name + XY_SUFFIX), names.index(name + REST_SUFFIX)))
+        self._plain = [j for j in range(len(names)) if all(j not in (a, b) for _, a, b in self._fixed)]
         n = footer["num_scenes"]
         self._index = np.frombuffer(
             mm, dtype="<i8", count=n * len(self.fields) * 2, offset=footer["index_offset"]
@@ -263,24 +342,45 @@ class ShardReader:
     def __len__(self) -> int:
         return len(self.scenario_ids)
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        """Scene i as a dict of read-only numpy views into the map (plus str values)."""
+    def _field(self, rows: np.ndarray, j: int) -> np.ndarray:
+        offset, lead = int(rows[j, 0]), int(rows[j, 1])
+        arr = np.frombuffer(self._mm, dtype=self._dtypes[j], count=lead * self._row_elems[j], offset=offset)
+        return arr.reshape((lead, *self._trailing[j]))
+
+    def get(self, i: int, exact: bool = False) -> dict[str, Any]:
+        """Scene i (contracts section 2). Plain arrays are read-only views into the map; the
+        position arrays are rebuilt from their fixed-point x, y: float32, or with `exact` float64
+        (x, y = micrometres / 1e6, other columns widened from float32)."""
         n = len(self.scenario_ids)
         if not -n <= i < n:
             raise IndexError(f"{self.path}: scene index {i} out of range (shard has {n})")
         i %= n
         if self._mm is None:
             self._open()
-        mm = self._mm
         out: dict[str, Any] = {"scenario_id": self.scenario_ids[i]}
         rows = self._index[i]
-        for j, spec in enumerate(self.fields):
-            offset, lead = int(rows[j, 0]), int(rows[j, 1])
-            arr = np.frombuffer(mm, dtype=self._dtypes[j], count=lead * self._row_elems[j], offset=offset)
-            out[spec["name"]] = arr.reshape((lead, *self._trailing[j]))
+        for j in self._plain:
+            out[self.fields[j]["name"]] = self._field(rows, j)
+        for name, j_um, j_rest in self._fixed:
+            um, rest = self._field(rows, j_um), self._field(rows, j_rest)
+            arr = np.empty(rest.shape[:-1] + (2 + rest.shape[-1],), dtype=np.float64 if exact else np.float32)
+            xy = xy_exact(um) if exact else xy_to_float32(um)
+            arr[..., 0] = xy[..., 0]  # column by column: a strided 2-wide slice copies several times slower
+            arr[..., 1] = xy[..., 1]
+            arr[..., 2:] = rest
+            arr.flags.writeable = False  # read-only like the views, whichever array a caller gets
+            out[name] = arr
+        if exact:
+            for name in FIXED_POINT_FIELDS:
+                if name in out and out[name].dtype != np.float64:  # stored whole as float32
+                    out[name] = out[name].astype(np.float64)
         for key, values in self._strings.items():
             out[key] = values[i]
         return out
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        """Scene i as the contract's dict (float32 position arrays; see `get`)."""
+        return self.get(i)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         for i in range(len(self)):
@@ -347,6 +447,11 @@ class SplitReader:
     def __getitem__(self, i: int) -> dict[str, Any]:
         s, j = self.locate(i)
         return self.shards[s][j]
+
+    def get(self, i: int, exact: bool = False) -> dict[str, Any]:
+        """Global scene i; `exact` gives float64 position arrays (see `ShardReader.get`)."""
+        s, j = self.locate(i)
+        return self.shards[s].get(j, exact=exact)
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         for shard in self.shards:

@@ -16,7 +16,7 @@ from data_prep.tfrecord import encode_record, iter_records, write_records
 from flows.cli import main as flows_main
 
 SID = "637f20cafde22ff8"
-F32 = 2.0**-23  # float32 relative spacing: the storage bound of scene-frame positions
+POS_TOL = 1e-6  # m, issue 2: dumped global positions vs the raw proto values
 
 CONTRACT = {  # key: (dtype, trailing shape), contracts section 2
     "origin": ("float64", ()), "track_ids": ("int64", ()), "object_types": ("int8", ()),
@@ -59,12 +59,13 @@ def test_scene_record_matches_contract(val_dir):
         assert arr.dtype == np.dtype(dtype), key
         first = lead.get(key, m if key.startswith("map_") else a)
         assert arr.shape == (first, *trailing), key
-    assert not scene["history"].flags.writeable  # a read-only view into the memory map
+    assert not scene["history_valid"].flags.writeable  # a read-only view into the memory map
+    assert not scene["history"].flags.writeable  # rebuilt from fixed point, read-only too
 
 
 def test_manifest_contents(val_dir, womd_sample_file):
     manifest = json.loads((val_dir / "manifest.json").read_text())
-    assert manifest["schema_version"] == 1
+    assert manifest["schema_version"] == 2  # 2: fixed-point scene-frame x, y
     assert manifest["split"] == "val"
     assert manifest["num_scenes"] == 1 and manifest["num_targets"] == 3
     assert manifest["num_skipped_records"] == 0 and manifest["skipped"] == []
@@ -121,14 +122,6 @@ def test_dump_round_trip_against_raw_proto(val_dir, scenario, tmp_path):
     x0, y0, h0 = d["origin"]
     sdc = scenario.tracks[82].states[10]
     assert (x0, y0) == (sdc.center_x, sdc.center_y)
-    c, s = np.cos(h0), np.sin(h0)
-
-    def stored(g):  # global -> float32 scene frame -> global, computed here from the raw values
-        rel = g - np.array([x0, y0])
-        sc = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
-        sc = sc.astype(np.float32).astype(np.float64)
-        return np.stack([c * sc[..., 0] - s * sc[..., 1], s * sc[..., 0] + c * sc[..., 1]], -1) + [x0, y0]
-
     id_to_track = {t.id: t for t in scenario.tracks}
     for r, tid in enumerate(d["track_ids"]):
         st = id_to_track[int(tid)].states
@@ -136,11 +129,7 @@ def test_dump_round_trip_against_raw_proto(val_dir, scenario, tmp_path):
         valid = np.array([q.valid for q in st[:11]])
         np.testing.assert_array_equal(d["history_valid"][r], valid)
         got = d["history_xy"][r][valid]
-        # exact up to the float32 storage of the scene-frame value ...
-        np.testing.assert_allclose(got, stored(raw[valid]), rtol=0, atol=1e-6)
-        # ... which is within |p_scene| * 2^-23 of the raw float64 position
-        bound = 1e-6 + F32 * np.abs(raw[valid] - [x0, y0]).max(initial=0.0) * 2
-        assert np.abs(got - raw[valid]).max(initial=0.0) <= bound
+        assert np.linalg.norm(got - raw[valid], axis=-1).max(initial=0.0) <= POS_TOL
         np.testing.assert_array_equal(d["history_xy"][r][~valid], 0.0)
         np.testing.assert_allclose(
             d["history_heading"][r][valid],
@@ -151,8 +140,8 @@ def test_dump_round_trip_against_raw_proto(val_dir, scenario, tmp_path):
         raw = np.array([(q.center_x, q.center_y) for q in st])
         valid = np.array([q.valid for q in st])
         np.testing.assert_array_equal(d["future_valid"][k], valid)
-        np.testing.assert_allclose(d["future_xy"][k][valid], stored(raw[valid]), rtol=0, atol=1e-6)
-    # map: every dumped point is one of its feature's raw points (to float32 storage), ends included
+        assert np.linalg.norm(d["future_xy"][k][valid] - raw[valid], axis=-1).max(initial=0.0) <= POS_TOL
+    # map: every dumped point is one of its feature's raw points (to 1e-6 m), ends included
     raw_pts = {}
     for m in scenario.map_features:
         kind = m.WhichOneof("feature_data")
@@ -164,9 +153,9 @@ def test_dump_round_trip_against_raw_proto(val_dir, scenario, tmp_path):
     for j, fid in enumerate(d["map_feature_ids"]):
         raw = raw_pts[int(fid)]
         got = d["map_points_xy"][j][d["map_point_valid"][j]]
-        dist = np.linalg.norm(got[:, None] - stored(raw)[None], axis=-1)
-        assert dist.min(axis=1).max() <= 1e-6, (j, fid)
-        match = dist <= 1e-6
+        dist = np.linalg.norm(got[:, None] - raw[None], axis=-1)
+        assert dist.min(axis=1).max() <= POS_TOL, (j, fid)
+        match = dist <= POS_TOL
         first_hit = match.argmax(axis=1)
         last_hit = match.shape[1] - 1 - match[:, ::-1].argmax(axis=1)
         if d["map_types"][j] < 18:  # polylines keep their point order (a closed loop ends on its start)
@@ -359,3 +348,72 @@ def test_empty_shard_and_scene_without_map(tmp_path):
     np.testing.assert_array_equal(back["history"], scene["history"])
     ShardWriter(tmp_path / "empty.shard").close()
     assert len(ShardReader(tmp_path / "empty.shard")) == 0
+
+
+def test_fixed_point_positions_from_raw_proto(scenario, val_dir):
+    """Scene-frame x, y are whole micrometres of the float64 value; shards give back the same arrays."""
+    scene = sf.extract_scene(scenario, "val")
+    x0, y0, h0 = scene["origin"]
+    c, s = np.cos(h0), np.sin(h0)
+    tracks = [scenario.tracks[int(i)] for i in range(len(scenario.tracks))]
+    kept = {t.id: t for t in tracks}
+    raw = np.array([[(q.center_x, q.center_y) for q in kept[int(tid)].states[:11]] for tid in scene["track_ids"]])
+    valid = scene["history_valid"]
+    rel = raw - [x0, y0]
+    want = np.stack([c * rel[..., 0] + s * rel[..., 1], c * rel[..., 1] - s * rel[..., 0]], -1) * 1e6
+    um = scene["history_xy_um"]
+    assert um.dtype == np.int32 and um.shape == scene["history"].shape[:2] + (2,)
+    assert np.abs(um[valid] - want[valid]).max() <= 0.5 + 1e-6 and not um[~valid].any()
+    for name in ("history", "future", "box_future", "map_points"):
+        xy_um = scene[name + "_xy_um"]
+        np.testing.assert_array_equal(scene[name][..., :2], (xy_um * 1e-6).astype(np.float32))
+    stored = open_split(val_dir)
+    assert stored.manifest["schema_version"] == 2
+    back, exact = stored[0], stored.get(0, exact=True)
+    for key, value in back.items():
+        if key != "scenario_id":
+            assert value.dtype == scene[key].dtype and np.array_equal(value, scene[key]), key
+    for name in ("history", "future", "box_future", "map_points"):
+        assert exact[name].dtype == np.float64
+        np.testing.assert_array_equal(exact[name][..., :2], scene[name + "_xy_um"] / 1e6)
+        np.testing.assert_array_equal(exact[name][..., 2:], back[name][..., 2:])
+    assert stored.shards[0].footer["xy_fixed_point_um"] == ["box_future", "future", "history", "map_points"]
+
+
+def test_position_out_of_fixed_point_range_is_a_scene_error():
+    s = scenario_pb2.Scenario(scenario_id="far", current_time_index=10, sdc_track_index=0)
+    for tid, x in ((1, 100.0), (2, 100.0 + 2148.0)):
+        t = s.tracks.add(id=tid, object_type=1)
+        for _ in range(91):
+            t.states.add(center_x=x, valid=True)
+    with pytest.raises(sf.SceneError, match=r"'far'.*'history'.*2148\.0 m is outside"):
+        sf.extract_scene(s, "train")
+    s.tracks[1].states[3].valid = False  # only the future is far now
+    for k in range(11):
+        s.tracks[1].states[k].center_x = 150.0
+    s.tracks_to_predict.add(track_index=1)
+    with pytest.raises(sf.SceneError, match=r"'far'.*'future'"):
+        sf.extract_scene(s, "val")
+    for k in range(91):
+        s.tracks[1].states[k].center_x = 150.0
+    lane = s.map_features.add(id=7).lane
+    lane.polyline.add(x=100.0, y=-2200.0)
+    with pytest.raises(sf.SceneError, match=r"'far'.*'map_points'.*-2200\.0 m"):
+        sf.extract_scene(s, "val")
+
+
+def test_writer_refuses_positions_edited_after_extraction(scenario, tmp_path):
+    scene = sf.extract_scene(scenario, "val")
+    edited = {**scene, "history": scene["history"] + np.float32(0.25)}
+    with pytest.raises(ShardError, match=r"'history'.*history_xy_um"):
+        with ShardWriter(tmp_path / "bad.shard") as w:
+            w.add(edited)
+    assert not (tmp_path / "bad.shard").exists()
+    # without the _xy_um keys the float32 arrays are stored as given
+    hand = {k: v for k, v in edited.items() if not k.endswith("_xy_um")}
+    with ShardWriter(tmp_path / "hand.shard") as w:
+        w.add(hand)
+    r = ShardReader(tmp_path / "hand.shard")
+    assert r.footer["xy_fixed_point_um"] == []
+    np.testing.assert_array_equal(r[0]["history"], edited["history"])
+    assert r.get(0, exact=True)["history"].dtype == np.float64

@@ -267,7 +267,7 @@ def _map_raw(feature) -> tuple[str, np.ndarray]:
 
 
 def test_round_trip_through_prep_and_dump(tmp_path):
-    """Generator ground truth == `flows prep` + `flows prep dump` output, to float32 scene-frame precision."""
+    """Generator ground truth == `flows prep` + `flows prep dump` output, positions to 1e-6 m."""
     from flows.cli import main
 
     raw_dir, prep_dir = tmp_path / "raw", tmp_path / "prep"
@@ -285,9 +285,9 @@ def test_round_trip_through_prep_and_dump(tmp_path):
         origin = d["origin"]
         assert origin[0] == sdc[CURRENT_INDEX, 0] and origin[1] == sdc[CURRENT_INDEX, 1]
 
-        def tol(p: np.ndarray, origin: np.ndarray = origin) -> np.ndarray:
-            # float32 storage in the scene frame: half an ulp of |p_scene| per coordinate, plus 1e-6 m
-            return 1e-6 + np.linalg.norm(p - origin[:2], axis=-1) * 2.0**-23
+        def tol(p: np.ndarray) -> float:
+            # the issue's bound, flat: fixed-point micrometre storage keeps every position within it
+            return 1e-6
 
         by_id = {t.id: (k, t) for k, t in enumerate(scenario.tracks)}
         expected_ids = {t.id for t in scenario.tracks if any(s.valid for s in t.states[:CURRENT_INDEX + 1])}
