@@ -158,7 +158,9 @@ def main() -> int:
     }
     for name, path in CONFIGS.items():
         cfg = to_dict(load_config(path))
-        report["configs"][name] = bench_config(name, cfg["model"], sizes, (1, 16), args.repeats)
+        # the demo model is cheap: more repeats make its minimum less load-dependent at little cost
+        repeats = args.repeats * (3 if name == "demo" else 1)
+        report["configs"][name] = bench_config(name, cfg["model"], sizes, (1, 16), repeats)
     report["matmul_gflops_fp32_1024_after"] = matmul_gflops()
     mm = max(report["matmul_gflops_fp32_1024"], report["matmul_gflops_fp32_1024_after"])
     summary = {}
