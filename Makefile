@@ -7,7 +7,7 @@ FLOWS := $(VENV)/bin/flows
 DEMO_DIR ?= runs/demo
 
 .DEFAULT_GOAL := help
-.PHONY: help setup demo test bench lint proto
+.PHONY: help setup demo test bench paper paper-shrunk lint proto
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  %-8s %s\n", $$1, $$2}'
@@ -32,8 +32,14 @@ demo: setup ## synthesise scenes, prep, train the demo config, validate against 
 test: setup ## run the test suite (CPU)
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
 
-bench: setup ## run every benchmark under bench/ (figures in bench/results/)
-	@for b in bench/*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+bench: setup ## run the benchmarks under bench/ except paper.py (figures in bench/results/)
+	@for b in bench/*.py; do [ "$$b" = bench/paper.py ] && continue; echo "== $$b"; $(PY) $$b || exit 1; done
+
+paper: setup ## the synthetic reproduction of the paper's ablations (about an hour on 2 free cores)
+	$(PY) bench/paper.py
+
+paper-shrunk: setup ## a shrunk pass of bench/paper.py (minutes; far too small to decide the claims)
+	$(PY) bench/paper.py --budget-scale 0.2 --seeds 1
 
 lint: setup ## ruff check
 	$(VENV)/bin/ruff check src data_prep tests bench
