@@ -13,12 +13,15 @@ run:
   name: demo
   dir: runs/demo/run
 
+# Sized for many optimiser steps in ~10 minutes on a busy 2-core CPU (measured: ~1.5-3.5 steps/s):
+# batch 8, the 96 map segments nearest the targets (the map polyline encoder dominates the step),
+# 32 agents (synthetic scenes hold <= 34).
 data:
-  batch_size: 16
+  batch_size: 8
   eval_batch_size: 32
   num_workers: 1
-  max_agents: 48
-  max_map: 160
+  max_agents: 32
+  max_map: 96
 
 model:
   encoder:
@@ -30,6 +33,7 @@ model:
     num_neighbors: 12
     memory_size: 16
   prior:
+    num_modes: 12          # 12 anchors, NMS keeps 6: with K = 6 NMS has nothing to choose from
     hidden_dim: 64
     dropout: 0.1
     decoder_channels: 32
@@ -48,6 +52,7 @@ optim:
   weight_decay: 0.01
   schedule: cosine
   warmup_steps: 50
+  total_steps: 1500        # cosine length in steps: the demo stops on time (--minutes), not on epochs
   ema_decay: 0.99
 
 trainer:

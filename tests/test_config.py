@@ -18,7 +18,7 @@ def test_demo_composes_groups_and_self():
     assert cfg.logger.wandb.enabled is False  # logger/csv.yaml
     assert cfg.model.encoder.d_model == 64  # _self_ beats model/flows.yaml (256)
     assert cfg.model.encoder.num_heads == 4
-    assert cfg.model.prior.num_modes == 6  # untouched keys come from model/flows.yaml
+    assert cfg.model.prior.num_waypoints == 16  # untouched keys come from model/flows.yaml
 
 
 def test_paper_recipe():
