@@ -26,7 +26,9 @@ class SceneEncoder(nn.Module):
     `memory_size` Km tokens kept per target in `memory`; polyline encoders with
     `agent_polyline_layers` x `agent_polyline_dim` (None: d_model) and `map_polyline_layers` x
     `map_polyline_dim`; `pose_hidden_dim` width of the relative-pose embedding; `attention_backend`
-    "sdpa" (torch scaled_dot_product_attention) or "math" (explicit softmax, same result);
+    "factored" (default: pose terms applied in the pose-embedding space, no [B, L, k, 2D] keys/values
+    materialised), "sdpa" (materialised keys/values through torch scaled_dot_product_attention) or
+    "math" (materialised, explicit softmax); all three compute the same function;
     `check_inputs` validates shapes, codes and target rows (one host sync per forward).
     """
 
@@ -48,7 +50,7 @@ class SceneEncoder(nn.Module):
         map_polyline_dim: int = 64,
         pose_hidden_dim: int = 64,
         num_agent_types: int = NUM_AGENT_TYPES,
-        attention_backend: str = "sdpa",
+        attention_backend: str = "factored",
         check_inputs: bool = True,
     ) -> None:
         super().__init__()
@@ -135,8 +137,9 @@ class SceneEncoder(nn.Module):
         nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, self.num_neighbors)
         nbr_pose = gather_tokens(token_pose, nbr_index)  # [B, L, k, 3]
         pose_feat = self.neighbor_pose(relative_pose(token_pose[:, :, None, :], nbr_pose))  # [B, L, k, H_pose]
+        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
         for layer in self.layers:
-            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, token_mask)
+            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, token_mask, pose_act=pose_act)
         tokens = self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
 
         target_mask = batch["target_mask"]  # [B, N]

@@ -8,11 +8,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-ATTENTION_BACKENDS = ("sdpa", "math")
+ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
 # token is its own attention batch here, so long inputs are split into chunks of this size.
 _SDPA_MAX_BATCH = 32768
+# Elements of one gathered key/value block of the factored attention (4 MiB of float32).
+_GATHER_CHUNK_ELEMENTS = 1 << 20
 
 
 def nearest_valid(
@@ -40,11 +42,21 @@ def nearest_valid(
     return index, valid
 
 
+def flat_token_index(index: torch.Tensor, num_tokens: int) -> torch.Tensor:
+    """index [B, Lq, k] into a per-scene axis of length L -> [B * Lq * k] into the flattened [B * L] axis."""
+    B = index.shape[0]
+    offset = torch.arange(B, device=index.device, dtype=index.dtype) * num_tokens
+    return (index + offset[:, None, None]).reshape(-1)
+
+
 def gather_tokens(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     """x [B, L, C], index [B, Lq, k] -> [B, Lq, k, C]."""
     B, Lq, k = index.shape
-    flat = index.reshape(B, Lq * k, 1).expand(B, Lq * k, x.shape[-1])
-    return torch.gather(x, 1, flat).reshape(B, Lq, k, x.shape[-1])
+    L, C = x.shape[1], x.shape[-1]
+    # Row copies by index_select on the flattened token axis move whole C-vectors at once;
+    # torch.gather with an expanded index reads one index per element and was ~3x slower.
+    flat = flat_token_index(index, L)
+    return x.reshape(B * L, C).index_select(0, flat).reshape(B, Lq, k, C)
 
 
 def neighbour_attention(
@@ -91,7 +103,7 @@ def neighbour_attention(
         weights = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)
         out = weights @ v4
     else:
-        raise ValueError(f"neighbour_attention: backend must be one of {ATTENTION_BACKENDS}, got {backend!r}")
+        raise ValueError(f"neighbour_attention: backend must be 'sdpa' or 'math', got {backend!r}")
     out = out.reshape(B, L, H * dh)
     return out * any_valid.to(out.dtype)
 
@@ -110,7 +122,7 @@ class LocalAttentionLayer(nn.Module):
         ffn_dim: int,
         dropout: float,
         pose_dim: int,
-        attention_backend: str = "sdpa",
+        attention_backend: str = "factored",
     ) -> None:
         super().__init__()
         if d_model % num_heads != 0:
@@ -127,7 +139,7 @@ class LocalAttentionLayer(nn.Module):
         self.out_proj = nn.Linear(d_model, d_model)
         self.norm_ffn = nn.LayerNorm(d_model)
         self.ffn = nn.Sequential(
-            nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+            nn.Linear(d_model, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
         )
         self.drop = nn.Dropout(dropout)
 
@@ -138,16 +150,36 @@ class LocalAttentionLayer(nn.Module):
         nbr_valid: torch.Tensor,
         pose_feat: torch.Tensor,
         token_mask: torch.Tensor,
+        pose_act: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D]."""
-        B, L, D = x.shape
-        H = self.num_heads
+        """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D].
+
+        `pose_act`, if given, must be relu(pose_feat) (the start of pose_proj): callers that share
+        pose_feat across layers compute it once.
+        """
         h = self.norm_attn(x)
+        if self.attention_backend == "factored":
+            if pose_act is None:
+                pose_act = torch.relu(pose_feat)
+            attn = self._factored_attention(h, nbr_index, nbr_valid, pose_act)
+        else:
+            attn = self._materialised_attention(h, nbr_index, nbr_valid, pose_feat)
+        x = x + self.drop(self.out_proj(attn))
+        x = x + self.drop(self.ffn(self.norm_ffn(x)))
+        # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
+        return x * token_mask[..., None].to(x.dtype)
+
+    def _materialised_attention(
+        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_feat: torch.Tensor
+    ) -> torch.Tensor:
+        """Keys/values built per neighbour as gathered projection + projected pose: [B, L, D]."""
+        B, L, D = h.shape
+        H = self.num_heads
         q = self.q_proj(h).reshape(B, L, H, D // H)
         kv = gather_tokens(self.kv_proj(h), nbr_index) + self.pose_proj(pose_feat)  # [B, L, k, 2D]
         key, value = kv.chunk(2, dim=-1)
         n = nbr_index.shape[-1]
-        attn = neighbour_attention(
+        return neighbour_attention(
             q,
             key.reshape(B, L, n, H, D // H),
             value.reshape(B, L, n, H, D // H),
@@ -155,7 +187,64 @@ class LocalAttentionLayer(nn.Module):
             dropout_p=self.dropout if self.training else 0.0,
             backend=self.attention_backend,
         )
-        x = x + self.drop(self.out_proj(attn))
-        x = x + self.drop(self.ffn(self.norm_ffn(x)))
-        # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
-        return x * token_mask[..., None].to(x.dtype)
+
+    def _factored_attention(
+        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor
+    ) -> torch.Tensor:
+        """The same attention without materialising the [B, L, k, 2D] pose-augmented keys/values: [B, L, D].
+
+        With p_j = pose_act_j = relu(pose_feat_j) and the pose projection W = [W_k; W_v], b = [b_k; b_v]:
+        q . (k_j + W_k p_j + b_k) = q . k_j + (W_k^T q) . p_j + const (the constant q . b_k cancels
+        in the softmax), and sum_j w_j (v_j + W_v p_j + b_v) = sum_j w_j v_j + W_v (sum_j w_j p_j)
+        + (sum_j w_j) b_v. The pose terms then live in the pose_dim space (64) instead of 2D (512).
+        """
+        B, L, D = h.shape
+        H = self.num_heads
+        dh = D // H
+        k = nbr_index.shape[-1]
+        n = B * L
+        P = pose_act.shape[-1]
+        weight = self.pose_proj[1].weight  # [2D, P]
+        w_key = weight[:D].reshape(H, dh, P)
+        w_value = weight[D:].reshape(H, dh, P)
+        b_value = self.pose_proj[1].bias[D:].reshape(H, dh)
+        pose = pose_act.reshape(n, k, P)  # [n, k, P]
+        q = (self.q_proj(h) * (1.0 / math.sqrt(dh))).reshape(n, H, dh)
+        q_pose = torch.einsum("nhd,hdp->nhp", q, w_key)  # [n, H, P]: W_k^T q per head
+        kv = self.kv_proj(h).reshape(n * 2 * H, dh)  # row (token, key/value, head)
+        flat = flat_token_index(nbr_index, L).reshape(n, k)  # [n, k] into the n tokens
+        valid = nbr_valid.reshape(n, k)
+        any_valid = valid.any(dim=-1)  # [n]
+        # An all-False row would give NaN; let it see slot 0 (finite) and zero its output below.
+        mask = valid.clone()
+        mask[:, 0] |= ~any_valid
+        part = torch.arange(2 * H, device=flat.device, dtype=flat.dtype).reshape(2, 1, H, 1)  # key/value, head
+        dropout_p = self.dropout if self.training else 0.0
+
+        # Token chunks keep each gathered block small (cache-resident, and below the allocator's
+        # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
+        chunk = max(1, _GATHER_CHUNK_ELEMENTS // (k * 2 * D))
+        outs, mixes = [], []
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            c = e - s
+            rows = flat[s:e].reshape(1, c, 1, k) * (2 * H) + part  # [2, c, H, k]
+            kv_nbr = kv.index_select(0, rows.reshape(-1)).reshape(2, c * H, k, dh)
+            scores = torch.bmm(q[s:e].reshape(c * H, 1, dh), kv_nbr[0].transpose(1, 2)).reshape(c, H, k)
+            scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
+            scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
+            weights = torch.softmax(scores, dim=-1)
+            weights = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)  # [c, H, k]
+            outs.append(torch.bmm(weights.reshape(c * H, 1, k), kv_nbr[1]).reshape(c, H, dh))
+            mix = torch.bmm(weights, pose[s:e])  # [c, H, P]: sum_j w_j p_j
+            if dropout_p > 0.0:
+                mix = torch.cat([mix, weights.sum(dim=-1, keepdim=True)], dim=-1)  # with sum_j w_j
+            mixes.append(mix)
+        out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)  # [n, H, dh]
+        mix = mixes[0] if len(mixes) == 1 else torch.cat(mixes, dim=0)
+        if dropout_p > 0.0:
+            out = out + torch.einsum("nhp,hdp->nhd", mix[..., :P], w_value) + mix[..., P:] * b_value
+        else:
+            out = out + torch.einsum("nhp,hdp->nhd", mix, w_value) + b_value
+        out = out.reshape(B, L, D)
+        return out * any_valid.reshape(B, L, 1).to(out.dtype)

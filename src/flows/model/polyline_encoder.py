@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -54,7 +55,12 @@ class PolylineEncoder(nn.Module):
         x = self.pre(x)  # [B, S, P, H]
         if len(self.post) > 0:
             pooled = masked_max(x, valid)  # [B, S, H]
-            x = torch.cat([x, pooled[..., None, :].expand_as(x)], dim=-1)
-            x = self.post(x)
+            # Linear(cat[x, pooled]) = W_x x + (W_p pooled + b): the pooled half is projected once
+            # per polyline instead of once per element, and the [B, S, P, 2H] concat is never built.
+            first = self.post[0]
+            w = first[0].weight  # [H, 2H]
+            hidden = x.shape[-1]
+            x = F.linear(x, w[:, :hidden]) + F.linear(pooled, w[:, hidden:], first[0].bias)[..., None, :]
+            x = self.post[1:](first[1:](x))
         token = self.out(masked_max(x, valid))  # [B, S, out_dim]
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)
