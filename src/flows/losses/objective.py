@@ -26,6 +26,20 @@ def _detached(ctx: SceneContext) -> SceneContext:
     return SceneContext(**{f.name: getattr(ctx, f.name).detach() for f in fields(ctx)})
 
 
+def _select_scenes(batch: dict, scenes: torch.Tensor, num_scenes: int) -> dict:
+    """The sub-batch of the given scene rows: every per-scene tensor or list (leading dim num_scenes) is indexed."""
+    rows = scenes.tolist()
+    out = {}
+    for key, value in batch.items():
+        if torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == num_scenes:
+            out[key] = value.index_select(0, scenes.to(value.device))
+        elif isinstance(value, (list, tuple)) and len(value) == num_scenes:
+            out[key] = [value[i] for i in rows]
+        else:
+            out[key] = value
+    return out
+
+
 class FlowsObjective:
     """Computes every loss term on a batch; the weights are the `loss` config section."""
 
@@ -89,6 +103,63 @@ class FlowsObjective:
         pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
         return pa, torch.gather(mode, 2, idx)
 
+    @torch.no_grad()
+    def consistency_target(
+        self,
+        teacher: FlowsModel,
+        batch: dict,
+        ctx: SceneContext,
+        x_t: torch.Tensor,
+        steps,
+        pmode: torch.Tensor,
+        cons_pairs: torch.Tensor,
+        s: torch.Tensor,
+    ) -> torch.Tensor:
+        """Eq. 14 target by the teacher, computed only where L_cons reads it -> [B, N, P, T, 2].
+
+        Only the pairs in cons_pairs [B, N, P] go through the teacher's field, and (teacher_context
+        'ema') only the scenes holding one go through its encoder: scenes are encoded independently
+        and candidates never see each other, so this equals the full pass restricted to those
+        pairs. Elsewhere the target is the student's own (detached) output: zero error, and the
+        loss masks it out anyway. Selecting the pairs costs one host sync.
+        """
+        target = s.detach().clone()
+        b, n, q = cons_pairs.nonzero(as_tuple=True)  # [R] each
+        if b.numel() == 0:
+            return target
+        if self.teacher_context == "ema":
+            B = cons_pairs.shape[0]
+            scenes = torch.unique(b)  # sorted
+            if scenes.numel() < B:
+                tctx = teacher.encode(_select_scenes(batch, scenes, B))
+                b_ctx = torch.searchsorted(scenes, b)  # row of each pair's scene in the sub-batch
+            else:
+                tctx, b_ctx = teacher.encode(batch), b
+        else:
+            tctx, b_ctx = _detached(ctx), b
+        # One row per pair: B' = R scenes of one target with one candidate each.
+        pair_ctx = SceneContext(
+            tokens=tctx.tokens[:0], token_pose=tctx.token_pose[:0], token_mask=tctx.token_mask[:0],  # unused by the field
+            target_context=tctx.target_context[b_ctx, n][:, None],  # [R, 1, D]
+            memory=tctx.memory[b_ctx, n][:, None],  # [R, 1, Km, D]
+            memory_mask=tctx.memory_mask[b_ctx, n][:, None],  # [R, 1, Km]
+        )
+        d_half = steps.d_half[b, n, q][:, None, None]  # [R, 1, 1]
+        d_token = d_half
+        if self.consistency_base == "velocity":
+            smallest = 0.5**self.consistency_levels
+            d_token = torch.where(d_half <= smallest, torch.zeros_like(d_token), d_token)
+        mode = pmode[b, n, q][:, None, None]
+        pair_target = consistency_target(
+            lambda x, t, d: teacher.field(x, t, d, mode, pair_ctx),
+            x_t[b, n, q][:, None, None],  # [R, 1, 1, T, 2]
+            steps.t[b, n, q][:, None, None],
+            d_half,
+            d_token,
+        )
+        target[b, n, q] = pair_target[:, 0, 0]
+        return target
+
     def __call__(
         self,
         model: FlowsModel,
@@ -134,17 +205,11 @@ class FlowsObjective:
             flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
             if use_cons:
+                cons_pairs = pair_sup & steps.is_consistency  # [B, N, P]
                 with torch.no_grad():
-                    tctx = teacher.encode(batch) if self.teacher_context == "ema" else _detached(ctx)
-                    d_token = steps.d_half
-                    if self.consistency_base == "velocity":
-                        smallest = 0.5**self.consistency_levels
-                        d_token = torch.where(steps.d_half <= smallest, torch.zeros_like(d_token), d_token)
-                    target = consistency_target(
-                        lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half, d_token
-                    )
+                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons_pairs, s)
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
-                losses["cons"] = masked_mean(cons_err, pair_sup & steps.is_consistency)
+                losses["cons"] = masked_mean(cons_err, cons_pairs)
 
         # Scoring is trained on the candidates exactly as inference builds them (one step, d = 1).
         with torch.no_grad():
