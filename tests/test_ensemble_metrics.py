@@ -12,6 +12,12 @@ members' mean every time (e.g. 0.140 vs 0.158 here), because it orders the poole
 members' barely trained selection (rank) logits; clustering met the mean on minADE and mAP in three
 of the four (not at 100 steps with 96 map segments). minFDE and MissRate are reported, not asserted:
 neither aggregation meets the mean's minFDE at these budgets.
+
+The margin is thin and not seed-robust at this budget: the budget and the aggregation were chosen
+after seeing seeds (1, 2); a check with seeds (3, 4), not used for any choice, missed the mean with
+clustering on minADE at 150 steps (2.318 vs 2.278) and on mAP at 200 steps (0.201 vs 0.204). With
+these fixed seeds, one thread and this code the figures are deterministic (measured: members
+minADE 2.232 / 2.359, clustering 2.203; mAP 0.130 / 0.185, clustering 0.183).
 """
 
 from __future__ import annotations
