@@ -1,5 +1,6 @@
 """Latency of an ensemble of M = 2, 4, 6 members relative to one member (CPU), batched (stacked weights,
-torch.func vmap) versus sequential. Members share the demo architecture (random weights: latency only).
+torch.func vmap) versus sequential (the CPU default, `stacking: auto`), and the pooling + NMS share. Members
+share the demo architecture (random weights: latency only).
 
 Target: M members of one architecture cost less than M times one member. Writes bench/results/ensemble.json.
 """
@@ -19,6 +20,7 @@ from data_prep.synth.generate import generate_scenarios
 from flows.config import load_config, to_dict
 from flows.data.collate import collate_scenes
 from flows.data.features import scene_to_sample
+from flows.ensemble.aggregate import aggregate
 from flows.ensemble.ensemble_model import EnsembleModel
 from flows.model.flows_model import FlowsModel
 
@@ -31,16 +33,20 @@ def make_batch(batch_size: int, max_agents: int, max_map: int, seed: int = 0) ->
     return collate_scenes([scene_to_sample(s, max_agents, max_map) for s in scenes])
 
 
-def median_ms(fn, repeats: int, warmup: int = 2) -> float:
-    """Median wall time of fn() in milliseconds, warm-up calls excluded."""
+def interleaved_ms(fns: dict, repeats: int, warmup: int = 2) -> dict[str, dict[str, float]]:
+    """Median wall and CPU (process) time of each fn in ms, run round by round so load changes hit all alike."""
     for _ in range(warmup):
-        fn()
-    times = []
+        for fn in fns.values():
+            fn()
+    wall: dict[str, list[float]] = {k: [] for k in fns}
+    cpu: dict[str, list[float]] = {k: [] for k in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1000)
-    return statistics.median(times)
+        for k, fn in fns.items():
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            wall[k].append((time.perf_counter() - t0) * 1000)
+            cpu[k].append((time.process_time() - c0) * 1000)
+    return {k: {"wall": statistics.median(wall[k]), "cpu": statistics.median(cpu[k])} for k in fns}
 
 
 def main() -> None:
@@ -63,23 +69,35 @@ def main() -> None:
         torch.manual_seed(seed)
         models.append(FlowsModel.build(cfg["model"]).eval())
     with torch.no_grad():
-        single = median_ms(lambda: models[0].predict(batch), args.repeats)
         rows = []
         for M in sizes:
-            batched = EnsembleModel(models[:M], groups=[list(range(M))]).eval()
+            batched = EnsembleModel(models[:M], groups=[list(range(M))], stacking="always").eval()
             sequential = EnsembleModel(models[:M]).eval()
-            t_b = median_ms(lambda e=batched: e.predict(batch), args.repeats)
-            t_s = median_ms(lambda e=sequential: e.predict(batch), args.repeats)
+            members = batched.member_outputs(batch)
+            t = interleaved_ms({
+                "single": lambda: models[0].predict(batch),
+                "batched": lambda e=batched: e.predict(batch),
+                "sequential": lambda e=sequential: e.predict(batch),
+                "aggregate": lambda e=batched, m=members: aggregate(m, e.weights, e.aggregation, e.nms_args, e.merge_tol),
+            }, args.repeats)
+            single = t["single"]["cpu"]
             rows.append({
-                "members": M, "batched_ms": round(t_b, 2), "sequential_ms": round(t_s, 2),
-                "batched_vs_single": round(t_b / single, 3), "sequential_vs_single": round(t_s / single, 3),
-                "batched_below_M_times_single": t_b < M * single,
+                "members": M,
+                "single_cpu_ms": round(single, 2), "batched_cpu_ms": round(t["batched"]["cpu"], 2),
+                "sequential_cpu_ms": round(t["sequential"]["cpu"], 2), "aggregate_cpu_ms": round(t["aggregate"]["cpu"], 2),
+                "batched_vs_single": round(t["batched"]["cpu"] / single, 3),
+                "sequential_vs_single": round(t["sequential"]["cpu"] / single, 3),
+                "aggregate_fraction_of_sequential": round(t["aggregate"]["cpu"] / t["sequential"]["cpu"], 4),
+                "batched_below_M_times_single": t["batched"]["cpu"] < M * single,
+                "sequential_below_M_times_single": t["sequential"]["cpu"] < M * single,
+                "wall_ms": {k: round(v["wall"], 2) for k, v in t.items()},
             })
     result = {
         "device": "cpu", "threads": args.threads, "config": str(Path(args.config).name),
         "batch_scenes": args.batch_size, "targets": int(batch["target_mask"].sum()),
-        "single_member_ms": round(single, 2), "results": rows,
-        "note": "shared 2-core machine loaded by other jobs: timings are noisy",
+        "results": rows, "default_stacking_on_cpu": "sequential (stacking: auto)",
+        "note": "shared 2-core machine loaded by other jobs: ratios use CPU (process) time medians of "
+                "interleaved rounds, which load disturbs far less than wall time (wall medians beside them)",
     }
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -31,6 +31,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="pooled candidates -> 6 by adaptive NMS (default) or score-weighted endpoint clustering")
     p.add_argument("--merge-tol", type=float, default=1e-3,
                    help="metres (RMS over the trajectory): candidates of different members closer than this are one")
+    p.add_argument("--stacking", choices=("auto", "always", "never"), default="auto",
+                   help="members of one architecture as one stacked (vmap) pass: auto = on CUDA only (default; "
+                        "slower than the sequence on CPU), always, never; saved in the file, same results")
     p.add_argument("--steps", type=int, default=None, help="inference steps (default: the first member's)")
     p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the first member's)")
     p.set_defaults(func=guarded("ensemble", _run))
@@ -40,10 +43,11 @@ def _run(args: argparse.Namespace) -> int:
     from flows.ensemble.io import build_from_files, save_ensemble
 
     payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, merge_tol=args.merge_tol,
-                               steps=args.steps, tau=args.tau)
+                               steps=args.steps, tau=args.tau, stacking=args.stacking)
     path = save_ensemble(payload, args.out)
     print(f"ensemble of {len(payload['members'])} members -> {path}")
     for record, w in zip(payload["members"], payload["weights"], strict=True):
         print(f"  {w:.4f}  {record['source']}")
-    print(f"aggregation: {payload['aggregation']['method']}, inference: {payload['inference']}")
+    print(f"aggregation: {payload['aggregation']['method']}, stacking: {payload['stacking']}, "
+          f"inference: {payload['inference']}")
     return 0

@@ -9,12 +9,16 @@ from flows.ensemble.aggregate import AGGREGATIONS, MemberCandidates, aggregate, 
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
 
+STACKING = ("auto", "always", "never")
+
 
 class EnsembleModel(nn.Module):
     """Members predict scored candidates (each encodes the scene once); pooled, then NMS or clustering to 6.
 
-    `groups` partitions the member indices: a group of several members with identical architecture
-    runs as one vmapped pass over stacked weights; singleton groups run in sequence.
+    `groups` partitions the member indices into members of identical architecture. `stacking`
+    says how a group of several runs: "always" as one vmapped pass over stacked weights,
+    "never" member by member, "auto" stacked on CUDA and member by member elsewhere (on CPU the
+    vmapped pass measured slower than the sequence: bench/ensemble.py). Results are the same.
     """
 
     def __init__(
@@ -25,10 +29,13 @@ class EnsembleModel(nn.Module):
         nms_args: dict | None = None,
         merge_tol: float = 1e-3,
         groups: list[list[int]] | None = None,
+        stacking: str = "always",
     ) -> None:
         super().__init__()
         if not models:
             raise ValueError("EnsembleModel: needs at least one member")
+        if stacking not in STACKING:
+            raise ValueError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
         M = len(models)
@@ -42,11 +49,19 @@ class EnsembleModel(nn.Module):
         self.future_steps = models[0].future_steps
         self.normalizer = models[0].normalizer  # every member has the same statistics (members.check_compatible)
         self.groups = groups
-        # Keys are group positions; a stacked group keeps only its stacked weights.
+        self.stacking = stacking
+        # Keys are group positions; an "always" stacked group keeps only its stacked weights, an
+        # "auto" / "never" group its members (auto stacks them on first use on CUDA, cached).
         self.runners = nn.ModuleDict()
         for gi, g in enumerate(groups):
-            runner = StackedMembers([models[i] for i in g]) if len(g) > 1 else models[g[0]].eval()
+            if len(g) == 1:
+                runner = models[g[0]].eval()
+            elif stacking == "always":
+                runner = StackedMembers([models[i] for i in g])
+            else:
+                runner = nn.ModuleList(models[i].eval() for i in g)
             self.runners[str(gi)] = runner
+        self._stacked_cache: dict[str, tuple[torch.device, StackedMembers]] = {}  # not in the module tree
         self.num_candidates = sum(m.num_candidates for m in models)  # P pooled candidates per target
 
     def member_state_dicts(self) -> list[dict[str, torch.Tensor]]:
@@ -57,9 +72,24 @@ class EnsembleModel(nn.Module):
             for j, i in enumerate(g):
                 if isinstance(runner, StackedMembers):
                     out[i] = runner.member_state_dict(j)
+                elif isinstance(runner, nn.ModuleList):
+                    out[i] = {k: v.detach().clone() for k, v in runner[j].state_dict().items()}
                 else:
                     out[i] = {k: v.detach().clone() for k, v in runner.state_dict().items()}
         return out  # type: ignore[return-value]
+
+    @staticmethod
+    def _auto_stacks_on(device: torch.device) -> bool:
+        """Where `stacking: auto` stacks: CUDA (on CPU, bench/ensemble.py measured the sequence faster)."""
+        return device.type == "cuda"
+
+    def _stacked(self, key: str, members: nn.ModuleList, device: torch.device) -> StackedMembers:
+        """The stacked form of a group for `stacking: auto`, built on first use on this device."""
+        cached = self._stacked_cache.get(key)
+        if cached is None or cached[0] != device:
+            cached = (device, StackedMembers(list(members)).eval())
+            self._stacked_cache[key] = cached
+        return cached[1]
 
     @torch.no_grad()
     def member_outputs(self, batch: dict, steps: int = 1, tau: float = 0.0,
@@ -68,9 +98,16 @@ class EnsembleModel(nn.Module):
         out: list[MemberCandidates | None] = [None] * self.num_members
         for gi, g in enumerate(self.groups):
             runner = self.runners[str(gi)]
+            if isinstance(runner, nn.ModuleList):
+                device = next(runner[0].parameters()).device
+                if self.stacking == "auto" and self._auto_stacks_on(device):
+                    runner = self._stacked(str(gi), runner, device)
             if isinstance(runner, StackedMembers):
                 for i, mc in zip(g, runner(batch, steps, tau), strict=True):
                     out[i] = mc
+            elif isinstance(runner, nn.ModuleList):
+                for i, member in zip(g, runner, strict=True):
+                    out[i] = member_candidates(member, batch, steps, tau, generator)
             else:
                 out[g[0]] = member_candidates(runner, batch, steps, tau, generator)
         return out  # type: ignore[return-value]

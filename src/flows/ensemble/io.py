@@ -11,7 +11,7 @@ import torch
 
 import flows
 from flows.ensemble.aggregate import AGGREGATIONS, normalize_weights
-from flows.ensemble.ensemble_model import EnsembleModel
+from flows.ensemble.ensemble_model import STACKING, EnsembleModel
 from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible, read_members
 from flows.ensemble.module import EnsembleModule
 from flows.io.atomic import atomic_write
@@ -28,10 +28,13 @@ def build_payload(
     merge_tol: float = 1e-3,
     steps: int | None = None,
     tau: float | None = None,
+    stacking: str = "auto",
 ) -> dict[str, Any]:
     """The ensemble file's dict; refuses incompatible members (EnsembleError naming member and difference)."""
     if aggregation not in AGGREGATIONS:
         raise EnsembleError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+    if stacking not in STACKING:
+        raise EnsembleError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
     try:
         w = normalize_weights(weights, len(members)).tolist()
     except ValueError as e:
@@ -47,6 +50,8 @@ def build_payload(
         "members": [m.to_record() for m in members],
         "weights": w,
         "aggregation": {"method": aggregation, "nms": dict(nms_args), "merge_tol": float(merge_tol)},
+        # How members of one architecture run (same results): auto = stacked on CUDA, in sequence on CPU.
+        "stacking": stacking,
         "inference": {"steps": int(inf.get("steps", 1) if steps is None else steps),
                       "tau": float(inf.get("tau", 0.0) if tau is None else tau)},
         "data_schema": schema,
@@ -90,6 +95,8 @@ def _check_payload(ckpt: dict[str, Any], path: Path | str) -> None:
         raise EnsembleError(f"{path}: ensemble file lacks {missing}")
     if ckpt["format_version"] != FORMAT_VERSION:
         raise EnsembleError(f"{path}: ensemble format_version {ckpt['format_version']!r}, this code reads {FORMAT_VERSION}")
+    if ckpt.get("stacking", "auto") not in STACKING:
+        raise EnsembleError(f"{path}: ensemble stacking {ckpt['stacking']!r}, expected one of {STACKING}")
     if len(ckpt["weights"]) != len(ckpt["members"]) or not ckpt["members"]:
         raise EnsembleError(f"{path}: {len(ckpt['members'])} members but {len(ckpt['weights'])} weights")
 
@@ -109,20 +116,22 @@ def architecture_groups(members: list[Member]) -> list[list[int]]:
     return list(groups.values())
 
 
-def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", stack: bool = True,
+def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", stack: bool | None = None,
                        aggregation: str | None = None) -> EnsembleModel:
-    """EnsembleModel of an ensemble dict; `stack=False` runs every member in sequence (same results)."""
+    """EnsembleModel of an ensemble dict; `stack` True / False forces stacking always / never (same results),
+    None follows the file's `stacking` (files without it: auto)."""
     pairs = members_of(ckpt, path)
     members = [m for m, _ in pairs]
     models = [m.build() for m in members]
     check_compatible(members, models)  # a hand-edited file gets the same checks as `flows ensemble`
     agg = dict(ckpt["aggregation"])
-    groups = architecture_groups(members) if stack else None
+    stacking = ckpt.get("stacking", "auto") if stack is None else ("always" if stack else "never")
+    groups = architecture_groups(members) if stacking != "never" else None
     return EnsembleModel(models, [w for _, w in pairs], aggregation or agg.get("method", "nms"), agg.get("nms"),
-                         float(agg.get("merge_tol", 1e-3)), groups)
+                         float(agg.get("merge_tol", 1e-3)), groups, stacking)
 
 
-def load_ensemble(path: str | os.PathLike, stack: bool = True) -> EnsembleModule:
+def load_ensemble(path: str | os.PathLike, stack: bool | None = None) -> EnsembleModule:
     """Ensemble file -> EnsembleModule in eval mode."""
     from flows.inference import read_checkpoint
 

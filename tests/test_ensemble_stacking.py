@@ -1,0 +1,73 @@
+"""Ensemble `stacking: auto|always|never`: same predictions, saved in the file, auto's device rule."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from batch_factory import random_batch
+from test_ensemble import _export, _module
+from torch import nn
+
+from flows.cli import main as flows_main
+from flows.ensemble.ensemble_model import EnsembleModel
+from flows.ensemble.io import build_from_files, load_ensemble, model_from_payload, save_ensemble
+from flows.ensemble.members import EnsembleError
+from flows.ensemble.stacked import StackedMembers
+
+
+@pytest.fixture(scope="module")
+def batch() -> dict:
+    return random_batch(batch_size=2, num_agents=12, num_map=16, num_targets=3, seed=5)
+
+
+@pytest.fixture()
+def paths(tmp_path):
+    mods = [_module(40), _module(41), _module(42, encoder={"num_layers": 2})]
+    return [_export(tmp_path, f"m{i}.ckpt", m) for i, m in enumerate(mods)]
+
+
+def test_every_stacking_gives_the_same_predictions(paths, batch):
+    payload = build_from_files(paths)
+    assert payload["stacking"] == "auto"
+    ens = {s: model_from_payload({**payload, "stacking": s}, "<test>").eval() for s in ("auto", "always", "never")}
+    assert ens["auto"].groups == [[0, 1], [2]] and isinstance(ens["auto"].runners["0"], nn.ModuleList)
+    assert isinstance(ens["always"].runners["0"], StackedMembers)
+    assert ens["never"].groups == [[0], [1], [2]]
+    ref = ens["never"].predict(batch)
+    for name in ("auto", "always"):
+        out = ens[name].predict(batch)
+        torch.testing.assert_close(out["trajectory"], ref["trajectory"], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(out["score"], ref["score"], atol=1e-5, rtol=1e-5)
+    # The member weights come back unchanged from every form.
+    for a, b in zip(ens["auto"].member_state_dicts(), ens["always"].member_state_dicts(), strict=True):
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_auto_stacks_where_the_device_rule_says(paths, batch, monkeypatch):
+    ens = model_from_payload(build_from_files(paths), "<test>").eval()
+    assert not ens._auto_stacks_on(torch.device("cpu")) and ens._auto_stacks_on(torch.device("cuda", 0))
+    seq = ens.predict(batch)
+    assert ens._stacked_cache == {}  # CPU: no stacked copy is built
+    monkeypatch.setattr(EnsembleModel, "_auto_stacks_on", staticmethod(lambda device: True))
+    stacked = ens.predict(batch)
+    assert list(ens._stacked_cache) == ["0"] and isinstance(ens._stacked_cache["0"][1], StackedMembers)
+    torch.testing.assert_close(stacked["trajectory"], seq["trajectory"], atol=1e-5, rtol=1e-5)
+    assert "_stacked_cache" not in "".join(ens.state_dict())  # the cache is not saved state
+
+
+def test_stacking_is_saved_loaded_and_validated(paths, tmp_path, capsys):
+    out = tmp_path / "ens.ckpt"
+    assert flows_main(["ensemble", "--out", str(out), "--stacking", "never", *map(str, paths)]) == 0
+    assert "stacking: never" in capsys.readouterr().out
+    payload = torch.load(out, weights_only=False)
+    assert payload["stacking"] == "never"
+    assert load_ensemble(out).eval_model().stacking == "never"
+    assert load_ensemble(out, stack=True).eval_model().stacking == "always"  # an explicit override wins
+    legacy = {k: v for k, v in payload.items() if k != "stacking"}  # files written before the option
+    assert model_from_payload(legacy, "<old>").stacking == "auto"
+    bad = tmp_path / "bad.ckpt"
+    save_ensemble({**payload, "stacking": "sometimes"}, bad)
+    with pytest.raises(EnsembleError, match="stacking"):
+        load_ensemble(bad)
+    with pytest.raises(EnsembleError, match="stacking"):
+        build_from_files(paths, stacking="sometimes")
