@@ -13,8 +13,9 @@ ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
 # token is its own attention batch here, so long inputs are split into chunks of this size.
 _SDPA_MAX_BATCH = 32768
-# Elements of one gathered key/value block of the factored attention (4 MiB of float32).
-_GATHER_CHUNK_ELEMENTS = 1 << 20
+# Elements of one gathered key/value block of the factored attention (16 MiB of float32: under
+# glibc's largest mmap threshold, 32 MiB, and few chunks, so few small ops on many-thread machines).
+_GATHER_CHUNK_ELEMENTS = 1 << 22
 
 
 def nearest_valid(
