@@ -13,6 +13,7 @@ from tiny_model import tiny_config
 from flows.cli import main as flows_main
 from flows.ensemble.io import build_from_files, load_ensemble, model_from_payload, save_ensemble
 from flows.ensemble.members import EnsembleError
+from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.ensemble.stacked import StackedMembers
 from flows.inference import export_inference_checkpoint, load_predictor
 from flows.module import FlowsModule
@@ -55,8 +56,8 @@ def batch() -> dict:
     return random_batch(batch_size=2, num_agents=12, num_map=16, num_targets=3, seed=1)
 
 
-def _ensemble(payload: dict, stack: bool = True, aggregation: str | None = None):
-    return model_from_payload(payload, "<test>", stack=stack, aggregation=aggregation).eval()
+def _ensemble(payload: dict, stack: bool = True, aggregation: str | None = None, ranking: str | None = None):
+    return model_from_payload(payload, "<test>", stack=stack, aggregation=aggregation, ranking=ranking).eval()
 
 
 def test_ensemble_of_one_equals_the_model(tmp_path, batch):
@@ -83,16 +84,13 @@ def test_ensemble_of_a_model_with_itself_equals_the_model(tmp_path, batch):
     module = _module(2)
     ref = module.eval_model().predict(batch)
     a = _export(tmp_path, "a.ckpt", module)
-    for aggregation in ("nms", "cluster"):
-        one = _ensemble(build_from_files([a]), aggregation=aggregation).predict(batch)
-        for stack in (True, False):
-            ens = _ensemble(build_from_files([a, a, a], weights=[1, 2, 1]), stack=stack, aggregation=aggregation)
-            out = ens.predict(batch)
-            assert torch.allclose(out["trajectory"], one["trajectory"], atol=1e-5), (aggregation, stack)
-            assert torch.allclose(out["score"], one["score"], atol=1e-5), (aggregation, stack)
-            if aggregation == "nms":
-                assert torch.allclose(out["trajectory"], ref["trajectory"], atol=1e-5)
-                assert torch.allclose(out["score"], ref["score"], atol=1e-5)
+    for aggregation in AGGREGATIONS:
+        for ranking in RANKINGS:
+            for stack in (True, False):
+                ens = _ensemble(build_from_files([a, a, a], weights=[1, 2, 1]), stack, aggregation, ranking)
+                out = ens.predict(batch)
+                assert torch.allclose(out["trajectory"], ref["trajectory"], atol=1e-5), (aggregation, ranking, stack)
+                assert torch.allclose(out["score"], ref["score"], atol=1e-5), (aggregation, ranking, stack)
 
 
 def test_stacked_equals_sequential(tmp_path, batch):
@@ -169,17 +167,18 @@ def test_save_load_round_trip_through_the_command_and_the_loader(tmp_path, batch
     m1, m2 = _module(18), _module(19, encoder={"num_layers": 2})
     paths = [_export(tmp_path, "a.ckpt", m1), _training_ckpt(tmp_path, "b.ckpt", m2)]
     out = tmp_path / "ens.ckpt"
-    rc = flows_main(["ensemble", "--out", str(out), "--weights", "3,1", "--aggregation", "cluster", *map(str, paths)])
+    rc = flows_main(["ensemble", "--out", str(out), "--weights", "3,1", "--aggregation", "nms", "--ranking", "mix",
+                     *map(str, paths)])
     assert rc == 0, capsys.readouterr().err
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temp file left
     predictor = load_predictor(out)
     assert predictor.kind == "ensemble" and predictor.config == {"data": {"max_agents": 12}}
     ens = predictor.module.eval_model()
-    assert ens.aggregation == "cluster" and torch.allclose(ens.weights, torch.tensor([0.75, 0.25]))
+    assert ens.aggregation == "nms" and ens.ranking == "mix" and torch.allclose(ens.weights, torch.tensor([0.75, 0.25]))
     for sd, m in zip(ens.member_state_dicts(), (m1, m2), strict=True):
         for k, v in m.ema_model.state_dict().items():
             assert torch.equal(sd[k], v), k
-    expected = _ensemble(build_from_files(paths, weights=[3, 1], aggregation="cluster")).predict(batch)
+    expected = _ensemble(build_from_files(paths, weights=[3, 1], aggregation="nms", ranking="mix")).predict(batch)
     got = predictor.module.validation_step(batch, 0)
     assert torch.equal(got["trajectory"], expected["trajectory"]) and torch.equal(got["score"], expected["score"])
     # Saving the loaded file's dict again gives the same predictions (the file is self-contained).
@@ -213,3 +212,28 @@ def test_bad_ensemble_file_is_named(tmp_path):
     save_ensemble(payload, bad)
     with pytest.raises(EnsembleError, match="bad.ckpt: ensemble format_version 99"):
         load_predictor(bad)
+
+
+def test_ranking_is_saved_and_defaults(tmp_path, batch, capsys):
+    a, b = _export(tmp_path, "a.ckpt", _module(25)), _export(tmp_path, "b.ckpt", _module(26))
+    out = tmp_path / "ens.ckpt"
+    assert flows_main(["ensemble", "--out", str(out), str(a), str(b)]) == 0, capsys.readouterr().err
+    saved = torch.load(out, weights_only=False)["aggregation"]
+    assert (saved["method"], saved["ranking"]) == (DEFAULT_AGGREGATION, DEFAULT_RANKING)
+    payload = build_from_files([a, b])
+    assert payload["aggregation"]["ranking"] == DEFAULT_RANKING
+    # The ranking decides the output between differing members (and is what the file says).
+    outs = {r: _ensemble(build_from_files([a, b], aggregation="nms", ranking=r)).predict(batch) for r in RANKINGS}
+    assert not torch.equal(outs["selection"]["index"], outs["confidence"]["index"])
+    # A file written before the key existed ranked by the selection logits, and still does.
+    legacy = copy.deepcopy(build_from_files([a, b], aggregation="nms", ranking="selection"))
+    del legacy["aggregation"]["ranking"]
+    assert _ensemble(legacy).ranking == "selection"
+    assert torch.equal(_ensemble(legacy).predict(batch)["index"], outs["selection"]["index"])
+    legacy["aggregation"]["ranking"] = "loudest"
+    bad = tmp_path / "bad_rank.ckpt"
+    save_ensemble(legacy, bad)
+    with pytest.raises(EnsembleError, match="bad_rank.ckpt: ensemble aggregation.ranking 'loudest'"):
+        load_predictor(bad)
+    with pytest.raises(EnsembleError, match="ranking"):
+        build_from_files([a, b], ranking="loudest")

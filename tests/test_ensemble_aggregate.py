@@ -11,8 +11,11 @@ from flows.ensemble.aggregate import (
     merge_duplicates,
     normalize_weights,
     pool,
+    ranking_scores,
     select_cluster,
+    single_member,
 )
+from flows.ensemble.options import AGGREGATIONS, RANKINGS
 from flows.model.nms import nms
 
 T = 80
@@ -48,16 +51,31 @@ def test_normalize_weights():
 def test_pool_normalises_per_member_and_weights():
     a, b = _member(0), _member(1, Q=12)
     w = torch.tensor([0.3, 0.7], dtype=torch.float64)
-    p = pool([a, b], w)
+    p = pool([a, b], w, ranking="selection")
     assert p.candidates.shape[2] == 18 and p.member.tolist() == [0] * 6 + [1] * 12
-    assert torch.allclose(p.order[..., :6], 0.3 * a.selection.softmax(-1))
+    assert torch.allclose(p.order[..., :6], 0.3 * a.selection.softmax(-1)) and torch.equal(p.selection, p.order)
     assert torch.allclose(p.mass[..., 6:], 0.7 * b.confidence.softmax(-1))
     # Scores of each target sum to 1 over the pool; each member contributes exactly its weight.
     assert torch.allclose(p.order.sum(-1), torch.ones(2, 3)) and torch.allclose(p.mass[..., :6].sum(-1), torch.full((2, 3), 0.3))
     # A member's logits are shift-invariant after its own softmax (calibration offsets do not matter).
     shifted = MemberCandidates(b.candidates, b.selection + 100.0, b.confidence - 50.0)
-    q = pool([a, shifted], w)
+    q = pool([a, shifted], w, ranking="selection")
     assert torch.allclose(q.order, p.order, atol=1e-6) and torch.allclose(q.mass, p.mass, atol=1e-6)
+    # Ranked by confidence: the order is the mass; the selection scores are kept alongside.
+    c = pool([a, b], w, ranking="confidence")
+    assert torch.equal(c.order, c.mass) and torch.equal(c.selection, p.selection) and torch.equal(c.mass, p.mass)
+
+
+def test_mix_ranking_keeps_each_members_order_valued_by_its_confidence_masses():
+    m = _member(14)
+    mix, mass = ranking_scores(m, "mix"), m.confidence.softmax(-1)
+    # Same order as the selection logits within the member ...
+    assert torch.equal(mix.argsort(-1, descending=True), m.selection.argsort(-1, descending=True))
+    # ... and the same values as the member's confidence masses, reassigned by that order.
+    assert torch.allclose(mix.sort(-1).values, mass.sort(-1).values)
+    assert torch.allclose(mix.sum(-1), torch.ones(2, 3))
+    with pytest.raises(ValueError, match="ranking"):
+        ranking_scores(m, "entropy")
 
 
 def test_ensemble_of_one_equals_single_model_nms():
@@ -72,14 +90,38 @@ def test_ensemble_of_one_equals_single_model_nms():
 
 def test_ensemble_of_a_model_with_itself_equals_the_model():
     m = _member(4)
-    for method in ("nms", "cluster"):
-        for args in ({}, {"thr_min": 6.0, "thr_max": 9.0}):
-            one = aggregate([m], normalize_weights(None, 1), method, args)
-            two = aggregate([m, m], normalize_weights(None, 2), method, args)
-            three = aggregate([m, m, m], normalize_weights([1, 2, 3], 3), method, args)
-            for other in (two, three):
-                assert torch.allclose(other["trajectory"], one["trajectory"], atol=1e-5), (method, args)
-                assert torch.allclose(other["score"], one["score"], atol=1e-6), (method, args)
+    for method in AGGREGATIONS:
+        for ranking in RANKINGS:
+            for args in ({}, {"thr_min": 6.0, "thr_max": 9.0}):
+                ref = _single_model(m, args)
+                one = aggregate([m], normalize_weights(None, 1), method, args, ranking=ranking)
+                two = aggregate([m, m], normalize_weights(None, 2), method, args, ranking=ranking)
+                three = aggregate([m, m, m], normalize_weights([1, 2, 3], 3), method, args, ranking=ranking)
+                for other in (one, two, three):
+                    assert torch.allclose(other["trajectory"], ref["trajectory"], atol=1e-5), (method, ranking, args)
+                    assert torch.allclose(other["score"], ref["score"], atol=1e-6), (method, ranking, args)
+
+
+def test_only_targets_where_the_members_coincide_get_the_single_model():
+    a, b = _member(15), _member(16)
+    # b is a copy of a (candidates to 1e-5 m, same scores) for target (0, 1) only: there the pool is one model.
+    b.candidates[0, 1] = a.candidates[0, 1] + 1e-5
+    b.selection[0, 1], b.confidence[0, 1] = a.selection[0, 1], a.confidence[0, 1]
+    w = normalize_weights([1, 3], 2)
+    single = single_member(merge_duplicates(pool([a, b], w)))
+    assert single.tolist() == [[False, True, False], [False, False, False]]
+    ref = _single_model(a)
+    for method in AGGREGATIONS:
+        for ranking in RANKINGS:
+            out = aggregate([a, b], w, method, ranking=ranking)
+            assert torch.allclose(out["trajectory"][0, 1], ref["trajectory"][0, 1], atol=1e-5), (method, ranking)
+            assert torch.equal(out["index"][0, 1], ref["index"][0, 1]), (method, ranking)
+            assert torch.allclose(out["score"][0, 1], ref["score"][0, 1], atol=1e-6), (method, ranking)
+    # Everywhere else confidence ranking is in force: NMS's first pick is the largest pooled mass.
+    out = aggregate([a, b], w, "nms", ranking="confidence")
+    top = pool([a, b], w).mass.argmax(-1)
+    assert torch.equal(out["index"][..., 0][~single], top[~single])
+    assert not torch.equal(aggregate([a, b], w, "nms", ranking="selection")["index"][..., 0], out["index"][..., 0])
 
 
 def test_merge_duplicates_conserves_mass_and_copies_the_representative():
@@ -115,13 +157,18 @@ def test_weights_decide_between_disagreeing_members():
     a, b = _member(10), _member(11)
     top_a, top_b = a.selection.argmax(-1), 6 + b.selection.argmax(-1)  # pool indices of each member's best
     for wa, wb, top in ((0.9, 0.1, top_a), (0.1, 0.9, top_b)):
-        out = aggregate([a, b], normalize_weights([wa, wb], 2), "nms")
+        out = aggregate([a, b], normalize_weights([wa, wb], 2), "nms", ranking="selection")
+        assert torch.equal(out["index"][..., 0], top)
+    conf_a, conf_b = a.confidence.argmax(-1), 6 + b.confidence.argmax(-1)
+    for wa, wb, top in ((0.9, 0.1, conf_a), (0.1, 0.9, conf_b)):
+        out = aggregate([a, b], normalize_weights([wa, wb], 2), "nms", ranking="confidence")
         assert torch.equal(out["index"][..., 0], top)
     # A zero-weight member carries no probability mass, wherever its candidates end up.
-    out = aggregate([a, b], normalize_weights([1.0, 0.0], 2), "nms")
-    from_b = out["index"] >= 6
-    assert (out["score"][from_b] == 0).all()
-    assert torch.equal(out["index"][..., 0], top_a)
+    for ranking in RANKINGS:
+        out = aggregate([a, b], normalize_weights([1.0, 0.0], 2), "nms", ranking=ranking)
+        from_b = out["index"] >= 6
+        assert (out["score"][from_b] == 0).all()
+        assert torch.equal(out["index"][..., 0], conf_a if ranking == "confidence" else top_a)
 
 
 def _cluster_case() -> MemberCandidates:
@@ -155,11 +202,13 @@ def test_cluster_weighted_means_and_masses():
 
 def test_aggregate_outputs_shapes_and_probabilities():
     a, b = _member(12), _member(13, Q=12)
-    for method in ("nms", "cluster"):
+    for method in AGGREGATIONS:
         out = aggregate([a, b], normalize_weights([2, 1], 2), method)
         assert out["trajectory"].shape == (2, 3, 6, T, 2) and out["score"].shape == (2, 3, 6)
         assert torch.allclose(out["score"].sum(-1), torch.ones(2, 3), atol=1e-5)
         assert out["candidates"].shape == (2, 3, 18, T, 2)
-        assert torch.allclose(out["candidate_score"].softmax(-1), pool([a, b], normalize_weights([2, 1], 2)).order, atol=1e-6)
+        assert torch.allclose(out["candidate_score"].softmax(-1), pool([a, b], normalize_weights([2, 1], 2)).selection, atol=1e-6)
     with pytest.raises(ValueError, match="aggregation"):
         aggregate([a], normalize_weights(None, 1), "mean")
+    with pytest.raises(ValueError, match="ranking"):
+        aggregate([a], normalize_weights(None, 1), "nms", ranking="mean")

@@ -1,4 +1,5 @@
-"""`flows ensemble --out ens.ckpt MEMBER.ckpt ... [--weights w1,w2,...] [--aggregation nms|cluster]`: one ensemble file.
+"""`flows ensemble --out ens.ckpt MEMBER.ckpt ... [--weights w1,w2,...] [--aggregation nms|cluster]
+[--ranking selection|confidence|mix]`: one ensemble file.
 
 The file holds every member's evaluation weights, resolved config and normalisation statistics;
 every command that takes `--ckpt` accepts it. Members must share the data schema and the
@@ -10,6 +11,7 @@ from __future__ import annotations
 import argparse
 
 from flows.cli._common import guarded
+from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 
 
 def _weights(text: str) -> list[float]:
@@ -27,8 +29,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="ensemble checkpoint to write (atomically)")
     p.add_argument("--weights", type=_weights, default=None, metavar="w1,w2,...",
                    help="one non-negative weight per member file (default: equal)")
-    p.add_argument("--aggregation", choices=("nms", "cluster"), default="nms",
-                   help="pooled candidates -> 6 by adaptive NMS (default) or score-weighted endpoint clustering")
+    p.add_argument("--aggregation", choices=AGGREGATIONS, default=DEFAULT_AGGREGATION,
+                   help="pooled candidates -> 6 by adaptive NMS or score-weighted endpoint clustering "
+                        f"(default {DEFAULT_AGGREGATION})")
+    p.add_argument("--ranking", choices=RANKINGS, default=DEFAULT_RANKING,
+                   help="what orders the pooled candidates: each member's softmax of its selection logits, of its "
+                        "confidence logits, or mix (the member's selection order valued by its sorted confidence "
+                        f"masses); default {DEFAULT_RANKING}; probabilities are the confidence masses in every case")
     p.add_argument("--merge-tol", type=float, default=1e-3,
                    help="metres (RMS over the trajectory): candidates of different members closer than this are one")
     p.add_argument("--stacking", choices=("auto", "always", "never"), default="auto",
@@ -42,12 +49,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from flows.ensemble.io import build_from_files, save_ensemble
 
-    payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, merge_tol=args.merge_tol,
+    payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, ranking=args.ranking, merge_tol=args.merge_tol,
                                steps=args.steps, tau=args.tau, stacking=args.stacking)
     path = save_ensemble(payload, args.out)
     print(f"ensemble of {len(payload['members'])} members -> {path}")
     for record, w in zip(payload["members"], payload["weights"], strict=True):
         print(f"  {w:.4f}  {record['source']}")
-    print(f"aggregation: {payload['aggregation']['method']}, stacking: {payload['stacking']}, "
+    print(f"aggregation: {payload['aggregation']['method']} ranked by {payload['aggregation']['ranking']}, stacking: {payload['stacking']}, "
           f"inference: {payload['inference']}")
     return 0

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 
+from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.model.nms import adaptive_threshold, nms
 
-AGGREGATIONS = ("nms", "cluster")
 # Pooled order score of a candidate merged into another one: below every real (>= 0) score,
 # above nms()'s "taken" sentinel, so it is only ever used as padding.
 _MERGED = -1.0
@@ -28,9 +28,10 @@ class PooledCandidates:
     """Candidates of all members of each target, with weighted per-member-normalised scores."""
 
     candidates: torch.Tensor  # [B, N, P, T, 2], P = sum of the members' Q
-    order: torch.Tensor  # [B, N, P] sum_m w_m softmax_Q(selection_m): what NMS / clustering rank by
+    order: torch.Tensor  # [B, N, P] w_m * (per-member normalised ranking score, see RANKINGS): what NMS / clustering rank by
     mass: torch.Tensor  # [B, N, P] sum_m w_m softmax_Q(confidence_m): probability mass
     member: torch.Tensor  # [P] int, member of each pooled candidate
+    selection: torch.Tensor  # [B, N, P] sum_m w_m softmax_Q(selection_m): each member's own order (= order for "selection")
 
 
 def normalize_weights(weights: list[float] | None, num_members: int) -> torch.Tensor:
@@ -47,18 +48,35 @@ def normalize_weights(weights: list[float] | None, num_members: int) -> torch.Te
     return w / w.sum()
 
 
-def pool(members: list[MemberCandidates], weights: torch.Tensor) -> PooledCandidates:
-    """Concatenates the members' candidates; each member's scores are softmaxed over its Q, then weighted."""
+def ranking_scores(m: MemberCandidates, ranking: str = DEFAULT_RANKING) -> torch.Tensor:
+    """One member's normalised ranking score [B, N, Q] (sums to 1 over Q) under a RANKINGS choice."""
+    if ranking == "selection":
+        return m.selection.float().softmax(-1)
+    mass = m.confidence.float().softmax(-1)
+    if ranking == "confidence":
+        return mass
+    if ranking == "mix":
+        # Monotone in the selection logits within the member (its own NMS order is unchanged),
+        # valued by the member's sorted confidence masses (comparable across members).
+        rank = m.selection.float().argsort(-1, descending=True)  # [B, N, Q] candidate of each rank
+        return torch.zeros_like(mass).scatter_(-1, rank, mass.sort(-1, descending=True).values)
+    raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
+
+
+def pool(members: list[MemberCandidates], weights: torch.Tensor, ranking: str = DEFAULT_RANKING) -> PooledCandidates:
+    """Concatenates the members' candidates; each member's scores are normalised over its Q (RANKINGS), then weighted."""
     if len(members) != weights.numel():
         raise ValueError(f"pool: {len(members)} members but {weights.numel()} weights")
-    cands, order, mass, member = [], [], [], []
+    cands, order, mass, member, selection = [], [], [], [], []
     for i, (m, w) in enumerate(zip(members, weights.tolist(), strict=True)):
         cands.append(m.candidates)
-        # Softmax per member and target makes scores of differently calibrated members comparable.
-        order.append(w * m.selection.float().softmax(-1))
+        # Normalising per member and target makes scores of differently calibrated members comparable.
+        order.append(w * ranking_scores(m, ranking))
         mass.append(w * m.confidence.float().softmax(-1))
+        selection.append(w * m.selection.float().softmax(-1))
         member.append(torch.full((m.candidates.shape[2],), i, dtype=torch.long, device=m.candidates.device))
-    return PooledCandidates(torch.cat(cands, 2), torch.cat(order, -1), torch.cat(mass, -1), torch.cat(member))
+    return PooledCandidates(torch.cat(cands, 2), torch.cat(order, -1), torch.cat(mass, -1), torch.cat(member),
+                            torch.cat(selection, -1))
 
 
 def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandidates:
@@ -84,12 +102,24 @@ def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandi
     for _ in range(int(member.max()) if P else 0):
         rep = torch.gather(rep, 2, rep)
     is_rep = rep == idx
-    order = torch.zeros_like(pooled.order).scatter_add_(2, rep, pooled.order)
+    order, selection = (torch.where(is_rep, torch.zeros_like(s).scatter_add_(2, rep, s), torch.full_like(s, _MERGED))
+                        for s in (pooled.order, pooled.selection))
     mass = torch.zeros_like(pooled.mass).scatter_add_(2, rep, pooled.mass)
-    order = torch.where(is_rep, order, torch.full_like(order, _MERGED))
     mass = torch.where(is_rep, mass, torch.zeros_like(mass))
     cand = torch.gather(cand, 2, rep[..., None, None].expand(-1, -1, -1, T, 2))
-    return PooledCandidates(cand, order, mass, member)
+    return PooledCandidates(cand, order, mass, member, selection)
+
+
+def single_member(merged: PooledCandidates) -> torch.Tensor:
+    """[B, N] bool: targets whose pool, after merge_duplicates, holds one member's candidates only.
+
+    Candidates merge into earlier members, so member 0's are always representatives: a target is
+    single-member when every candidate of the later members was merged into one of member 0's
+    (every member predicted member 0's candidates, within the merge tolerance), or when there is
+    only one member.
+    """
+    later = merged.member > 0  # [P]
+    return ((merged.selection == _MERGED) | ~later).all(-1)
 
 
 def _renormalize(mass: torch.Tensor) -> torch.Tensor:
@@ -157,19 +187,36 @@ def select_cluster(
 def aggregate(
     members: list[MemberCandidates],
     weights: torch.Tensor,
-    method: str = "nms",
+    method: str = DEFAULT_AGGREGATION,
     nms_args: dict | None = None,
     merge_tol: float = 1e-3,
+    ranking: str = DEFAULT_RANKING,
 ) -> dict:
     """Members' candidates -> dict(trajectory [B, N, 6, T, 2], score [B, N, 6], index [B, N, 6] into the pool,
-    candidates [B, N, P, T, 2], candidate_score / candidate_conf [B, N, P] (log of the weighted normalised scores))."""
+    candidates [B, N, P, T, 2], candidate_score / candidate_conf [B, N, P] (log of the weighted per-member
+    softmax of the selection / confidence logits)).
+
+    Where the members' candidates of a target coincide (single_member: an ensemble of one, or of a
+    model with copies of itself) the target gets that model's own output, its NMS in its selection
+    order: pooling one model's candidates adds nothing to it, so the ensemble must not change it
+    (the aggregation and ranking choices decide only between members that differ).
+    """
     if method not in AGGREGATIONS:
         raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {method!r}")
-    pooled = pool(members, weights.to(members[0].candidates.device))
+    if ranking not in RANKINGS:
+        raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
+    pooled = pool(members, weights.to(members[0].candidates.device), ranking)
     merged = merge_duplicates(pooled, merge_tol)
     out = select_nms(merged, nms_args) if method == "nms" else select_cluster(merged, **dict(nms_args or {}))
+    single = single_member(merged)  # [B, N]
+    if bool(single.any()):
+        own = select_nms(replace(merged, order=merged.selection), nms_args)
+        for key in ("trajectory", "score", "index"):
+            mask = single.reshape(*single.shape, *([1] * (out[key].dim() - 2)))
+            out[key] = torch.where(mask, own[key], out[key])
     out["score"] = out["score"].to(members[0].confidence.dtype)
-    out.update(candidates=pooled.candidates, candidate_score=_log(pooled.order), candidate_conf=_log(pooled.mass))
+    # As FlowsModel's (contracts §5): candidate_score the selection logits (whatever ranked the pool), candidate_conf the confidences.
+    out.update(candidates=pooled.candidates, candidate_score=_log(pooled.selection), candidate_conf=_log(pooled.mass))
     return out
 
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from flows.ensemble.aggregate import AGGREGATIONS, MemberCandidates, aggregate, normalize_weights
+from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weights
+from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
 
@@ -13,7 +14,7 @@ STACKING = ("auto", "always", "never")
 
 
 class EnsembleModel(nn.Module):
-    """Members predict scored candidates (each encodes the scene once); pooled, then NMS or clustering to 6.
+    """Members predict scored candidates (each encodes the scene once); pooled, ranked (`ranking`), then NMS or clustering to 6.
 
     `groups` partitions the member indices into members of identical architecture. `stacking`
     says how a group of several runs: "always" as one vmapped pass over stacked weights,
@@ -25,11 +26,12 @@ class EnsembleModel(nn.Module):
         self,
         models: list[FlowsModel],
         weights: list[float] | None = None,
-        aggregation: str = "nms",
+        aggregation: str = DEFAULT_AGGREGATION,
         nms_args: dict | None = None,
         merge_tol: float = 1e-3,
         groups: list[list[int]] | None = None,
         stacking: str = "always",
+        ranking: str = DEFAULT_RANKING,
     ) -> None:
         super().__init__()
         if not models:
@@ -38,13 +40,15 @@ class EnsembleModel(nn.Module):
             raise ValueError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
         if aggregation not in AGGREGATIONS:
             raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+        if ranking not in RANKINGS:
+            raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
         M = len(models)
         groups = [[i] for i in range(M)] if groups is None else [list(g) for g in groups]
         if sorted(i for g in groups for i in g) != list(range(M)):
             raise ValueError(f"EnsembleModel: groups {groups} must partition the member indices 0..{M - 1}")
         self.num_members = M
         self.register_buffer("weights", normalize_weights(weights, M).float())  # [M]
-        self.aggregation, self.merge_tol = aggregation, float(merge_tol)
+        self.aggregation, self.ranking, self.merge_tol = aggregation, ranking, float(merge_tol)
         self.nms_args = dict(models[0].nms_args if nms_args is None else nms_args)
         self.future_steps = models[0].future_steps
         self.normalizer = models[0].normalizer  # every member has the same statistics (members.check_compatible)
@@ -115,6 +119,6 @@ class EnsembleModel(nn.Module):
     @torch.no_grad()
     def predict(self, batch: dict, steps: int = 1, tau: float = 0.0, generator: torch.Generator | None = None) -> dict:
         """Contracts §5: trajectory [B, N, 6, T, 2] metres (target frame), score [B, N, 6] (sum to 1),
-        candidates [B, N, P, T, 2] (pooled, member order), candidate_score [B, N, P] (log weighted per-member softmax)."""
+        candidates [B, N, P, T, 2] (pooled, member order), candidate_score [B, N, P] (log weighted per-member softmax of the selection logits)."""
         members = self.member_outputs(batch, steps, tau, generator)
-        return aggregate(members, self.weights, self.aggregation, self.nms_args, self.merge_tol)
+        return aggregate(members, self.weights, self.aggregation, self.nms_args, self.merge_tol, self.ranking)

@@ -10,29 +10,35 @@ from typing import Any
 import torch
 
 import flows
-from flows.ensemble.aggregate import AGGREGATIONS, normalize_weights
+from flows.ensemble.aggregate import normalize_weights
 from flows.ensemble.ensemble_model import STACKING, EnsembleModel
 from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible, read_members
 from flows.ensemble.module import EnsembleModule
+from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.io.atomic import atomic_write
 
 FORMAT_VERSION = 1
 _KEYS = ("format_version", "members", "weights", "aggregation", "inference")
+# Files written before `aggregation.ranking` existed ranked the pool by the selection logits.
+_LEGACY_RANKING = "selection"
 
 
 def build_payload(
     members: list[Member],
     weights: list[float] | None = None,
-    aggregation: str = "nms",
+    aggregation: str = DEFAULT_AGGREGATION,
     nms_args: dict | None = None,
     merge_tol: float = 1e-3,
     steps: int | None = None,
     tau: float | None = None,
     stacking: str = "auto",
+    ranking: str = DEFAULT_RANKING,
 ) -> dict[str, Any]:
     """The ensemble file's dict; refuses incompatible members (EnsembleError naming member and difference)."""
     if aggregation not in AGGREGATIONS:
         raise EnsembleError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
+    if ranking not in RANKINGS:
+        raise EnsembleError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
     if stacking not in STACKING:
         raise EnsembleError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
     try:
@@ -49,7 +55,7 @@ def build_payload(
         "format_version": FORMAT_VERSION,
         "members": [m.to_record() for m in members],
         "weights": w,
-        "aggregation": {"method": aggregation, "nms": dict(nms_args), "merge_tol": float(merge_tol)},
+        "aggregation": {"method": aggregation, "ranking": ranking, "nms": dict(nms_args), "merge_tol": float(merge_tol)},
         # How members of one architecture run (same results): auto = stacked on CUDA, in sequence on CPU.
         "stacking": stacking,
         "inference": {"steps": int(inf.get("steps", 1) if steps is None else steps),
@@ -97,6 +103,11 @@ def _check_payload(ckpt: dict[str, Any], path: Path | str) -> None:
         raise EnsembleError(f"{path}: ensemble format_version {ckpt['format_version']!r}, this code reads {FORMAT_VERSION}")
     if ckpt.get("stacking", "auto") not in STACKING:
         raise EnsembleError(f"{path}: ensemble stacking {ckpt['stacking']!r}, expected one of {STACKING}")
+    agg = ckpt["aggregation"] if isinstance(ckpt["aggregation"], dict) else {}
+    if agg.get("method", "nms") not in AGGREGATIONS:
+        raise EnsembleError(f"{path}: ensemble aggregation.method {agg.get('method')!r}, expected one of {AGGREGATIONS}")
+    if agg.get("ranking", _LEGACY_RANKING) not in RANKINGS:
+        raise EnsembleError(f"{path}: ensemble aggregation.ranking {agg.get('ranking')!r}, expected one of {RANKINGS}")
     if len(ckpt["weights"]) != len(ckpt["members"]) or not ckpt["members"]:
         raise EnsembleError(f"{path}: {len(ckpt['members'])} members but {len(ckpt['weights'])} weights")
 
@@ -117,9 +128,9 @@ def architecture_groups(members: list[Member]) -> list[list[int]]:
 
 
 def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", stack: bool | None = None,
-                       aggregation: str | None = None) -> EnsembleModel:
+                       aggregation: str | None = None, ranking: str | None = None) -> EnsembleModel:
     """EnsembleModel of an ensemble dict; `stack` True / False forces stacking always / never (same results),
-    None follows the file's `stacking` (files without it: auto)."""
+    None follows the file's `stacking` (files without it: auto); `aggregation` / `ranking` override the file's."""
     pairs = members_of(ckpt, path)
     members = [m for m, _ in pairs]
     models = [m.build() for m in members]
@@ -128,7 +139,8 @@ def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", st
     stacking = ckpt.get("stacking", "auto") if stack is None else ("always" if stack else "never")
     groups = architecture_groups(members) if stacking != "never" else None
     return EnsembleModel(models, [w for _, w in pairs], aggregation or agg.get("method", "nms"), agg.get("nms"),
-                         float(agg.get("merge_tol", 1e-3)), groups, stacking)
+                         float(agg.get("merge_tol", 1e-3)), groups, stacking,
+                         ranking or agg.get("ranking", _LEGACY_RANKING))
 
 
 def load_ensemble(path: str | os.PathLike, stack: bool | None = None) -> EnsembleModule:

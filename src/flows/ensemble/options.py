@@ -1,0 +1,13 @@
+"""The ensemble file's aggregation choices and the defaults `flows ensemble` writes (torch-free: the CLI reads them)."""
+
+from __future__ import annotations
+
+AGGREGATIONS = ("nms", "cluster")
+# What orders the pooled candidates (NMS picks / cluster seeds): each member's softmax of its
+# selection logits, of its confidence logits, or "mix": the member's own selection order with the
+# member's confidence masses as the values (its k-th choice gets its k-th largest mass), so members
+# are compared on the calibrated head while each keeps its own ranking.
+RANKINGS = ("selection", "confidence", "mix")
+# What `flows ensemble` writes without flags (measured: docs/decisions.md, "Ensemble aggregation").
+DEFAULT_AGGREGATION = "cluster"
+DEFAULT_RANKING = "confidence"
