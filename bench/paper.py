@@ -45,7 +45,7 @@ HEADLINE = ("gaussian_cfm", "prior_field")
 RUNS: dict[str, tuple[str, list[str], str]] = {
     "gaussian_cfm": ("gaussian_cfm.yaml", [], "ablation"),
     "field_only": ("field_only.yaml", [], "ablation"),
-    "prior_only": ("prior_only.yaml", [], "ablation"),
+    "prior_only": ("prior_only.yaml", ["model.field.pairing=wta"], "ablation"),
     "prior_field": ("flows_womd.yaml", ["model.field.pairing=wta"], "ablation"),
     "pairing_posterior": ("flows_womd.yaml", ["model.field.pairing=posterior"], "pairing"),
     "pairing_uniform": ("flows_womd.yaml", ["model.field.pairing=uniform"], "pairing"),
@@ -77,8 +77,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     """Command-line flags."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--budget-scale", type=float, default=1.0, help="scales training steps and scene counts (default 1)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds of every ablation run (default 3; pairings/diagnostic use 1)")
-    p.add_argument("--pairing-seeds", type=int, default=1, help="seeds of the posterior/uniform pairing runs (default 1)")
+    p.add_argument("--seeds", type=int, default=3, help="seeds of every ablation run (default 3)")
+    p.add_argument("--pairing-seeds", type=int, default=3, help="seeds of the posterior/uniform pairing and anchors-only runs (default 3)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1: shared machine)")
     p.add_argument("--work", default=None, help="working directory (default: a temporary one, removed at the end)")
     p.add_argument("--keep", action="store_true", help="keep the working directory")

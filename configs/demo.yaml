@@ -38,6 +38,9 @@ model:
     dropout: 0.1
     decoder_channels: 32
   field:
+    # The demo's 10-minute CPU recipe (and the tests built on it) was tuned and measured with wta;
+    # the library default is posterior (docs/decisions.md).
+    pairing: wta
     hidden_dim: 64
     time_embed_dim: 32
     num_heads: 4

@@ -34,7 +34,7 @@ model:
   field:
     enabled: true          # false: "prior only" (anchors are the predictions)
     consistency: true      # false: no L_cons
-    pairing: wta           # wta | posterior | uniform (DESIGN §9.1)
+    pairing: posterior     # wta | posterior | uniform (DESIGN §9.1; chosen by bench/paper.py, docs/decisions.md)
     tau_pair: 1.0          # metres; posterior pairing draws an anchor with prob softmax(-ADE / tau_pair)
     hidden_dim: 256
     time_embed_dim: 64
