@@ -7,7 +7,7 @@ from typing import Any
 import lightning as L
 
 from flows.ensemble.ensemble_model import EnsembleModel
-from flows.model.frames import gather_target_pose, target_to_global
+from flows.model.frames import global_prediction_rows
 
 
 class EnsembleModule(L.LightningModule):
@@ -37,14 +37,4 @@ class EnsembleModule(L.LightningModule):
 
     def predict_step(self, batch: dict, batch_idx: int = 0, dataloader_idx: int = 0) -> dict:
         """Global-frame predictions of the valid targets: scenario_id, object_id [R], trajectory [R, 6, T, 2] f64, score [R, 6]."""
-        out = self._predict(batch)
-        pose = gather_target_pose(batch["agent_pose"], batch["target_index"])
-        traj = target_to_global(out["trajectory"], pose, batch["origin"])  # [B, N, 6, T, 2]
-        mask = batch["target_mask"]
-        b_idx = mask.nonzero()[:, 0].tolist()
-        return {
-            "scenario_id": [batch["scenario_id"][b] for b in b_idx],
-            "object_id": batch["target_ids"][mask].long(),
-            "trajectory": traj[mask],
-            "score": out["score"][mask],
-        }
+        return global_prediction_rows(batch, self._predict(batch))

@@ -28,3 +28,17 @@ def target_to_global(traj: torch.Tensor, agent_pose: torch.Tensor, origin: torch
     scene = target_to_scene(traj, agent_pose)
     o = origin.double().reshape(origin.shape[:1] + (1,) * (scene.ndim - 2) + (3,))
     return _rotate(scene, o[..., 2]) + o[..., :2]
+
+
+def global_prediction_rows(batch: dict, out: dict) -> dict:
+    """One row per valid target of `predict` output: scenario_id, object_id [R], trajectory [R, K, T, 2] f64 global, score [R, K]."""
+    pose = gather_target_pose(batch["agent_pose"], batch["target_index"])
+    traj = target_to_global(out["trajectory"], pose, batch["origin"])  # [B, N, K, T, 2]
+    mask = batch["target_mask"]
+    b_idx = mask.nonzero()[:, 0].tolist()
+    return {
+        "scenario_id": [batch["scenario_id"][b] for b in b_idx],
+        "object_id": batch["target_ids"][mask].long(),
+        "trajectory": traj[mask],
+        "score": out["score"][mask],
+    }
