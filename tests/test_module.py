@@ -118,7 +118,7 @@ def test_tiny_model_overfits_a_handful_of_scenes():
         return err.min(-1).values[batch["target_mask"]].mean().item()
 
     start = min_ade()
-    steps = 120
+    steps = 240  # the default posterior pairing fits more slowly than wta: 0.35 m after 120 steps, 0.23 after 240
     opt = torch.optim.Adam(mod.model.parameters(), lr=2e-3)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, make_lr_lambda("cosine", 10, steps, steps, (), 0.5, 0.01))
     for _ in range(steps):
