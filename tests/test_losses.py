@@ -227,6 +227,7 @@ def test_pairing_choices():
     base, nll, dist = _pairing_case()
     model = FlowsModel.build(tiny_config()["model"])
     obj = FlowsObjective()
+    model.pairing = "wta"
     pa, pm = obj._pair(model, base, nll, dist, None, None)
     assert pm.tolist() == [[[1]]] and torch.equal(pa[0, 0, 0], base.anchors[0, 0, 3])  # wta: winner mode, nearest sample
     model.pairing = "uniform"
