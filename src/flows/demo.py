@@ -21,6 +21,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from flows.io.atomic import atomic_write_text
+
 SUMMARY_KEYS = ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "soft_mAP")
 DEMO_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
 
@@ -98,9 +100,7 @@ def prepare_data(out: Path, num_train: int, num_val: int, seed: int) -> Path:
 
 def write_json_atomic(obj: dict, path: Path) -> None:
     """JSON, written to a temp name then renamed."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2))
 
 
 def main(argv: list[str] | None = None) -> int:

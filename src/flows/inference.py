@@ -24,6 +24,7 @@ import torch
 
 import flows
 from flows.config.schema import SCHEMA_VERSION
+from flows.io.atomic import atomic_write
 
 INFERENCE_KIND = "inference"
 TRAINING_KIND = "training"
@@ -204,10 +205,8 @@ def inference_payload(module: torch.nn.Module, config: dict[str, Any], extra: di
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """torch.save to a temp name in the same directory, then rename."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_write(path) as handle:
+        torch.save(obj, handle)
     return path
 
 

@@ -25,6 +25,7 @@ import torch
 
 from flows.callbacks.latency import measure_latency
 from flows.inference import Predictor, eval_loader, evaluate_loader, to_device
+from flows.io.atomic import atomic_write
 
 DEFAULT_STEPS = (1, 2, 4, 8, 16)
 DEFAULT_BATCH_SIZES = (1, 4, 16)
@@ -170,10 +171,9 @@ def plot_profile(result: ProfileResult, path: str | os.PathLike) -> Path:
     ax_map.set_title(f"quality vs latency ({result.meta['device']})")
     ax_map.legend(handles=handles, loc="best", fontsize=8)
     fig.tight_layout()
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp)
+    with atomic_write(path) as handle:
+        fig.savefig(handle, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
+from flows.io.atomic import atomic_write
 from flows.model.frames import gather_target_pose
 
 
@@ -96,11 +97,9 @@ def save_grid(batch: dict, out: dict, path: str | os.PathLike, num_scenes: int, 
         fig.suptitle(title, fontsize=8)
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.png")
-    fig.savefig(tmp)
+    with atomic_write(path) as handle:
+        fig.savefig(handle, format="png")
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 
@@ -122,10 +121,8 @@ class PredictionPlots(Callback):
         epoch = trainer.current_epoch
         path = save_grid(batch, outputs, self.directory / f"val_epoch{epoch:03d}.png", self.num_scenes,
                          title=f"epoch {epoch}, step {trainer.global_step}")
-        latest = self.directory / "val_latest.png"
-        tmp = latest.with_name(".val_latest.tmp.png")
-        tmp.write_bytes(path.read_bytes())
-        os.replace(tmp, latest)
+        with atomic_write(self.directory / "val_latest.png") as handle:
+            handle.write(path.read_bytes())
         self.saved.append(path)
         for logger in trainer.loggers:
             log_image = getattr(logger, "log_image", None)

@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
 
 from flows.cli._common import device_arg, guarded, pick_device
+from flows.io.atomic import atomic_write_text
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -36,11 +36,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     device_arg(p)
     p.set_defaults(func=guarded("profile", run))
 
-
-def _write_text(text: str, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _data_dir(args: argparse.Namespace, config: dict) -> Path | None:
@@ -89,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
         result = profile(predictor, data, with_metrics=not args.latency_only, **kwargs)
     table = format_profile_table(result)
     print(f"{args.ckpt} ({result.meta['kind']}) on {result.meta['data']}, device {result.meta['device']}:\n{table}")
-    _write_text(table + "\n", out / "profile.md")
+    atomic_write_text(out / "profile.md", table + "\n")
     plot_profile(result, out / "profile.png")
-    _write_text(json.dumps(result.to_json(), indent=2) + "\n", out / "profile.json")
+    atomic_write_text(out / "profile.json", json.dumps(result.to_json(), indent=2) + "\n")
     print(f"written: {out / 'profile.md'}, {out / 'profile.png'}, {out / 'profile.json'}")
     return 0

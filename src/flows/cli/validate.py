@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 from flows.cli._common import device_arg, guarded, pick_device
+from flows.io.atomic import atomic_write_text
 
 
 def add_eval_args(p: argparse.ArgumentParser, default_split: str) -> None:
@@ -38,11 +39,7 @@ def default_split_dir(config: dict, split_key: str) -> Path:
 
 def write_json(obj: dict, path: str | os.PathLike) -> None:
     """JSON written atomically."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=2))
 
 
 def run_eval(args: argparse.Namespace, split_key: str) -> int:

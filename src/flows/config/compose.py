@@ -36,6 +36,7 @@ from omegaconf.errors import (
 
 from flows.config.errors import ConfigError
 from flows.config.schema import build_schema
+from flows.io.atomic import atomic_write_text
 
 GROUP_MARKERS = ("data", "model", "trainer", "callbacks", "logger", "experiment")
 REFERENCE_MODEL = "flows"
@@ -252,9 +253,5 @@ def to_dict(cfg: DictConfig) -> dict[str, Any]:
 def save_config(cfg: DictConfig, path: str | os.PathLike) -> Path:
     """Write the resolved config as YAML, atomically (temp name in the same directory, then rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
-    with open(tmp, "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
-    os.replace(tmp, path)
+    atomic_write_text(path, OmegaConf.to_yaml(cfg, resolve=True))
     return path
