@@ -89,6 +89,12 @@ def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandi
     """
     cand = pooled.candidates
     B, N, P, T, _ = cand.shape
+    # RMS < tol needs the endpoints within tol * sqrt(T) (the endpoint is one of the T steps), a
+    # 2-d test that is cheap next to the full [P, P] trajectory distances; members that differ
+    # pass it nowhere and skip those (1 % margin against rounding: it only gates the exact test).
+    end = cand[..., -1, :].float()
+    if P == 0 or not bool((torch.cdist(end, end) < 1.01 * tol * T**0.5).any()):
+        return pooled  # no pair can be a duplicate: every candidate represents itself
     flat = cand.reshape(B, N, P, T * 2).float()
     rms = torch.cdist(flat, flat) / (T**0.5)  # [B, N, P, P]
     member = pooled.member
@@ -160,7 +166,7 @@ def select_cluster(
     neg_inf = torch.finfo(order.dtype).min
     free = torch.ones_like(order, dtype=torch.bool)
     seeded = torch.zeros_like(order, dtype=torch.bool)
-    trajs, masses, seeds = [], [], []
+    weights, seeds = [], []
     for _ in range(num_out):
         seed_free = torch.where(free, order, neg_inf).argmax(-1)  # [B, N]
         seed_pad = torch.where(seeded, neg_inf, order).argmax(-1)
@@ -170,18 +176,20 @@ def select_cluster(
         near = torch.gather(close, 2, seed[..., None, None].expand(-1, -1, 1, P)).squeeze(2)  # [B, N, P]
         own = torch.nn.functional.one_hot(seed, P).bool()
         members = torch.where(has_free[..., None], near & free, own) | own
-        w = mass * members  # [B, N, P]
-        total = w.sum(-1)  # [B, N]
-        seed_traj = torch.gather(cand, 2, seed[..., None, None, None].expand(-1, -1, 1, T, 2)).squeeze(2)
-        mean = (w[..., None, None] * cand).sum(2) / total.clamp_min(torch.finfo(w.dtype).tiny)[..., None, None]
-        # A cluster without mass (all of it merged away) keeps its seed's trajectory.
-        trajs.append(torch.where((total > 0)[..., None, None], mean.to(cand.dtype), seed_traj))
-        masses.append(total)
+        weights.append(mass * members)  # [B, N, P]
         seeds.append(seed)
         free = free & ~members
-    traj = torch.stack(trajs, 2)  # [B, N, num_out, T, 2]
-    score = _renormalize(torch.stack(masses, -1))
-    return {"trajectory": traj, "score": score, "index": torch.stack(seeds, -1)}
+    w = torch.stack(weights, 2)  # [B, N, num_out, P]
+    seed = torch.stack(seeds, -1)  # [B, N, num_out]
+    total = w.sum(-1)  # [B, N, num_out]
+    # One contraction for all clusters instead of a [B, N, P, T, 2] product per cluster.
+    mean = torch.einsum("bnkp,bnpx->bnkx", w, cand.reshape(B, N, P, T * 2).to(w.dtype)).reshape(B, N, num_out, T, 2)
+    mean = mean / total.clamp_min(torch.finfo(w.dtype).tiny)[..., None, None]
+    seed_traj = torch.gather(cand, 2, seed[..., None, None].expand(-1, -1, -1, T, 2))
+    # A cluster without mass (all of it merged away) keeps its seed's trajectory.
+    traj = torch.where((total > 0)[..., None, None], mean.to(cand.dtype), seed_traj)  # [B, N, num_out, T, 2]
+    score = _renormalize(total)
+    return {"trajectory": traj, "score": score, "index": seed}
 
 
 def aggregate(

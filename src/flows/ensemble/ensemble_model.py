@@ -9,6 +9,7 @@ from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weig
 from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
+from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 STACKING = ("auto", "always", "never")
 
@@ -98,8 +99,19 @@ class EnsembleModel(nn.Module):
     @torch.no_grad()
     def member_outputs(self, batch: dict, steps: int = 1, tau: float = 0.0,
                        generator: torch.Generator | None = None) -> list[MemberCandidates]:
-        """Every member's scored candidates, in member order."""
+        """Every member's scored candidates, in member order.
+
+        The weight-free scene geometry (neighbour search, relative poses) is computed once per
+        batch for all members whose encoders use the same neighbourhood sizes.
+        """
         out: list[MemberCandidates | None] = [None] * self.num_members
+        geometries: dict[tuple[int, int], SceneGeometry] = {}
+
+        def geometry(key: tuple[int, int]) -> SceneGeometry:
+            if key not in geometries:
+                geometries[key] = scene_geometry(batch, *key)
+            return geometries[key]
+
         for gi, g in enumerate(self.groups):
             runner = self.runners[str(gi)]
             if isinstance(runner, nn.ModuleList):
@@ -107,13 +119,13 @@ class EnsembleModel(nn.Module):
                 if self.stacking == "auto" and self._auto_stacks_on(device):
                     runner = self._stacked(str(gi), runner, device)
             if isinstance(runner, StackedMembers):
-                for i, mc in zip(g, runner(batch, steps, tau), strict=True):
+                for i, mc in zip(g, runner(batch, steps, tau, geometry(runner.geometry_key)), strict=True):
                     out[i] = mc
             elif isinstance(runner, nn.ModuleList):
                 for i, member in zip(g, runner, strict=True):
-                    out[i] = member_candidates(member, batch, steps, tau, generator)
+                    out[i] = member_candidates(member, batch, steps, tau, generator, geometry(member.geometry_key))
             else:
-                out[g[0]] = member_candidates(runner, batch, steps, tau, generator)
+                out[g[0]] = member_candidates(runner, batch, steps, tau, generator, geometry(runner.geometry_key))
         return out  # type: ignore[return-value]
 
     @torch.no_grad()

@@ -11,6 +11,7 @@ from torch.func import functional_call, stack_module_state, vmap
 
 from flows.ensemble.aggregate import MemberCandidates
 from flows.model.flows_model import FlowsModel
+from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 # vmap has no batching rule for CPU flash attention and loops over members for that one op
 # (still correct); the warning would otherwise repeat on every batch.
@@ -25,11 +26,19 @@ class CandidateHead(nn.Module):
         self.model = model
 
     def forward(
-        self, batch: dict, steps: int = 1, tau: float = 0.0, generator: torch.Generator | None = None
+        self,
+        batch: dict,
+        steps: int = 1,
+        tau: float = 0.0,
+        generator: torch.Generator | None = None,
+        geometry: SceneGeometry | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> candidates [B, N, Q, T, 2] metres (target frame), selection logits [B, N, Q], confidence logits [B, N, Q]."""
+        """-> candidates [B, N, Q, T, 2] metres (target frame), selection logits [B, N, Q], confidence logits [B, N, Q].
+
+        `geometry`: the batch's weight-free neighbourhoods, shared by the members (None: computed here).
+        """
         m = self.model
-        ctx = m.encode(batch)  # the only encoder pass of this member for the batch
+        ctx = m.encode(batch, geometry)  # the only encoder pass of this member for the batch
         base = m.base(ctx, tau, generator)
         cand = m.refine(base.anchors, base.mode, ctx, steps)
         conf, selection = m.score(cand, base.init_logit, ctx)
@@ -38,10 +47,15 @@ class CandidateHead(nn.Module):
 
 @torch.no_grad()
 def member_candidates(
-    model: FlowsModel, batch: dict, steps: int = 1, tau: float = 0.0, generator: torch.Generator | None = None
+    model: FlowsModel,
+    batch: dict,
+    steps: int = 1,
+    tau: float = 0.0,
+    generator: torch.Generator | None = None,
+    geometry: SceneGeometry | None = None,
 ) -> MemberCandidates:
-    """One member's scored candidates for a batch."""
-    return MemberCandidates(*CandidateHead(model)(batch, steps, tau, generator))
+    """One member's scored candidates for a batch (`geometry`: its shared neighbourhoods, or None)."""
+    return MemberCandidates(*CandidateHead(model)(batch, steps, tau, generator, geometry))
 
 
 class StackedMembers(nn.Module):
@@ -54,6 +68,7 @@ class StackedMembers(nn.Module):
         heads = [CandidateHead(m) for m in models]
         params, buffers = stack_module_state(heads)  # {name: [M, ...]}
         self.num_members = len(models)
+        self.geometry_key = models[0].geometry_key
         self.param_names = list(params)
         self.buffer_names = list(buffers)
         # Frozen parameters (not buffers) so `.to()`, `.parameters()` and device queries see them.
@@ -77,16 +92,20 @@ class StackedMembers(nn.Module):
         return {k: full[f"model.{k}"][i].detach().clone() for k in keys}
 
     @torch.no_grad()
-    def forward(self, batch: dict, steps: int = 1, tau: float = 0.0) -> list[MemberCandidates]:
+    def forward(
+        self, batch: dict, steps: int = 1, tau: float = 0.0, geometry: SceneGeometry | None = None
+    ) -> list[MemberCandidates]:
         """Every member's scored candidates from one vmapped pass (the batch itself is shared, not copied)."""
         base = self._base[0]
         base.train(self.training)
         params, buffers = self._state()
+        if geometry is None:
+            geometry = scene_geometry(batch, *self.geometry_key)
 
         def one(p: dict, b: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            # Batch tensors are closed over: vmap treats them as unbatched, so weight-free work
-            # (kNN over token poses, relative poses, input checks) runs once for all members.
-            return functional_call(base, {**p, **b}, (batch, steps, tau), strict=True)
+            # Batch and geometry are closed over: vmap treats them as unbatched, so weight-free
+            # work is done once for all members.
+            return functional_call(base, {**p, **b}, (batch, steps, tau, None, geometry), strict=True)
 
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=_SDPA_FALLBACK)

@@ -7,9 +7,10 @@ from torch import nn
 
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
 from flows.model.context import SceneContext
-from flows.model.local_attention import LocalAttentionLayer, gather_tokens, nearest_valid
+from flows.model.local_attention import LocalAttentionLayer, gather_tokens
 from flows.model.polyline_encoder import PolylineEncoder
-from flows.model.relative_pose import RelativePoseEmbedding, relative_pose
+from flows.model.relative_pose import RelativePoseEmbedding
+from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
 
@@ -115,10 +116,33 @@ class SceneEncoder(nn.Module):
             if bool(((t < 0) | (t >= n)).any()):
                 raise ValueError(f"SceneEncoder: batch[{key!r}] has codes outside [0, {n})")
 
-    def forward(self, batch: dict) -> SceneContext:
-        """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5)."""
+    def geometry(self, batch: dict) -> SceneGeometry:
+        """The weight-free neighbourhoods this encoder attends over (shareable by models of equal k, Km)."""
+        return scene_geometry(batch, self.num_neighbors, self.memory_size)
+
+    def forward(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
+        """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5).
+
+        `geometry`, if given, must be `scene_geometry(batch, num_neighbors, memory_size)` of this
+        very batch (computed once for several models); None computes it here.
+        """
         if self.check_inputs:
             self._check(batch)
+        if geometry is None:
+            geometry = self.geometry(batch)
+        elif (geometry.num_neighbors, geometry.memory_size) != (self.num_neighbors, self.memory_size):
+            raise ValueError(
+                f"SceneEncoder: geometry has k={geometry.num_neighbors}, Km={geometry.memory_size}; "
+                f"this encoder needs num_neighbors={self.num_neighbors}, memory_size={self.memory_size}"
+            )
+        B, A = batch["agent_mask"].shape
+        L = A + batch["map_mask"].shape[1]
+        N = batch["target_mask"].shape[1]
+        if tuple(geometry.token_mask.shape) != (B, L) or tuple(geometry.target_index.shape) != (B, N):
+            raise ValueError(
+                f"SceneEncoder: geometry is of a batch with tokens {tuple(geometry.token_mask.shape)} and targets "
+                f"{tuple(geometry.target_index.shape)}, this batch has ({B}, {L}) and ({B}, {N})"
+            )
         agent_mask = batch["agent_mask"]  # [B, A]
         map_mask = batch["map_mask"]  # [B, M]
         agent_valid = batch["agent_valid"] & agent_mask[..., None]  # [B, A, 11]
@@ -130,34 +154,25 @@ class SceneEncoder(nn.Module):
         map_tok = map_tok + self.map_type_embedding(batch["map_type"].masked_fill(~map_mask, 0))
 
         tokens = torch.cat([agent_tok, map_tok], dim=1)  # [B, L, D]
-        token_mask = torch.cat([agent_mask, map_mask], dim=1)  # [B, L]
-        token_pose = torch.cat([batch["agent_pose"], batch["map_pose"]], dim=1)  # [B, L, 3]
+        token_mask = geometry.token_mask  # [B, L]
         tokens = tokens * token_mask[..., None].to(tokens.dtype)
 
-        nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, self.num_neighbors)
-        nbr_pose = gather_tokens(token_pose, nbr_index)  # [B, L, k, 3]
-        pose_feat = self.neighbor_pose(relative_pose(token_pose[:, :, None, :], nbr_pose))  # [B, L, k, H_pose]
+        pose_feat = self.neighbor_pose(geometry.nbr_rel_pose)  # [B, L, k, H_pose]
         pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
         for layer in self.layers:
-            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, token_mask, pose_act=pose_act)
+            tokens = layer(tokens, geometry.nbr_index, geometry.nbr_valid, pose_feat, token_mask, pose_act=pose_act)
         tokens = self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
 
         target_mask = batch["target_mask"]  # [B, N]
-        target_index = batch["target_index"].masked_fill(~target_mask, 0)  # [B, N]
-        target_context = gather_tokens(tokens, target_index[..., None])[:, :, 0]  # [B, N, D]
+        target_context = gather_tokens(tokens, geometry.target_index[..., None])[:, :, 0]  # [B, N, D]
         target_context = target_context * target_mask[..., None].to(tokens.dtype)
-        target_pose = gather_tokens(token_pose, target_index[..., None])[:, :, 0]  # [B, N, 3]
 
-        mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, self.memory_size)
-        mem_valid = mem_valid & target_mask[..., None]  # [B, N, Km]
-        mem_pose = gather_tokens(token_pose, mem_index)  # [B, N, Km, 3]
-        memory = gather_tokens(tokens, mem_index) + self.memory_pose(
-            relative_pose(target_pose[:, :, None, :], mem_pose)
-        )
+        mem_valid = geometry.mem_valid  # [B, N, Km]
+        memory = gather_tokens(tokens, geometry.mem_index) + self.memory_pose(geometry.mem_rel_pose)
         memory = self.memory_norm(memory) * mem_valid[..., None].to(memory.dtype)  # [B, N, Km, D]
         return SceneContext(
             tokens=tokens,
-            token_pose=token_pose,
+            token_pose=geometry.token_pose,
             token_mask=token_mask,
             target_context=target_context,
             memory=memory,

@@ -12,6 +12,7 @@ from flows.model.displacement_field import DisplacementField
 from flows.model.nms import nms
 from flows.model.normalizer import TrajectoryNormalizer
 from flows.model.prior import LearnedPrior, PriorOutput, anchors
+from flows.model.scene_geometry import SceneGeometry
 from flows.model.scoring import ScoringHead
 
 PAIRINGS = ("wta", "posterior", "uniform")
@@ -100,9 +101,18 @@ class FlowsModel(nn.Module):
             consistency=consistency, pairing=pairing, tau_pair=tau_pair, nms_args=cfg["nms"],
         )
 
-    def encode(self, batch: dict) -> SceneContext:
-        """Scene encoder pass."""
-        return self.encoder(batch)
+    def geometry(self, batch: dict) -> SceneGeometry:
+        """The encoder's weight-free neighbourhoods of a batch (shareable: `geometry_key`)."""
+        return self.encoder.geometry(batch)
+
+    @property
+    def geometry_key(self) -> tuple[int, int]:
+        """Models with equal keys can share one `geometry(batch)`: (num_neighbors, memory_size)."""
+        return (self.encoder.num_neighbors, self.encoder.memory_size)
+
+    def encode(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
+        """Scene encoder pass; `geometry` (of this batch) is computed here when None."""
+        return self.encoder(batch, geometry)
 
     def base(self, ctx: SceneContext, tau: float, generator: torch.Generator | None = None) -> BaseSample:
         """Anchors from the prior (eq. 9), or K*S samples of N(0, I) when the prior is disabled."""

@@ -1,0 +1,68 @@
+"""The weight-free part of scene encoding: token poses, k-nearest neighbours and relative poses.
+
+It depends only on the batch and the two neighbourhood sizes, never on learned weights, so the
+models that see one batch (ensemble members, a student and its EMA teacher) compute it once and
+share it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from flows.model.local_attention import gather_tokens, nearest_valid
+from flows.model.relative_pose import relative_pose
+
+
+@dataclass
+class SceneGeometry:
+    """Where every token is and which tokens each token and each target attends to."""
+
+    token_pose: torch.Tensor  # [B, L, 3] scene frame (agents then map segments)
+    token_mask: torch.Tensor  # [B, L]
+    nbr_index: torch.Tensor  # [B, L, k] into the token axis
+    nbr_valid: torch.Tensor  # [B, L, k]
+    nbr_rel_pose: torch.Tensor  # [B, L, k, 5] neighbour pose in the token's frame
+    target_index: torch.Tensor  # [B, N] into the token axis (0 for padded targets)
+    target_pose: torch.Tensor  # [B, N, 3]
+    mem_index: torch.Tensor  # [B, N, Km] into the token axis
+    mem_valid: torch.Tensor  # [B, N, Km] (False for padded targets)
+    mem_rel_pose: torch.Tensor  # [B, N, Km, 5] memory token pose in the target's frame
+
+    @property
+    def num_neighbors(self) -> int:
+        """k of the token neighbourhoods."""
+        return int(self.nbr_index.shape[-1])
+
+    @property
+    def memory_size(self) -> int:
+        """Km of the target memories."""
+        return int(self.mem_index.shape[-1])
+
+
+def scene_geometry(batch: dict, num_neighbors: int, memory_size: int) -> SceneGeometry:
+    """Geometry of a collated batch (docs/contracts.md §4) for neighbourhoods of k = num_neighbors and Km = memory_size."""
+    token_mask = torch.cat([batch["agent_mask"], batch["map_mask"]], dim=1)  # [B, L]
+    token_pose = torch.cat([batch["agent_pose"], batch["map_pose"]], dim=1)  # [B, L, 3]
+    nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, num_neighbors)
+    nbr_rel_pose = relative_pose(token_pose[:, :, None, :], gather_tokens(token_pose, nbr_index))  # [B, L, k, 5]
+
+    target_mask = batch["target_mask"]  # [B, N]
+    target_index = batch["target_index"].masked_fill(~target_mask, 0)  # [B, N]
+    target_pose = gather_tokens(token_pose, target_index[..., None])[:, :, 0]  # [B, N, 3]
+    mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, memory_size)
+    mem_valid = mem_valid & target_mask[..., None]  # [B, N, Km]
+    mem_rel_pose = relative_pose(target_pose[:, :, None, :], gather_tokens(token_pose, mem_index))  # [B, N, Km, 5]
+    return SceneGeometry(
+        token_pose=token_pose,
+        token_mask=token_mask,
+        nbr_index=nbr_index,
+        nbr_valid=nbr_valid,
+        nbr_rel_pose=nbr_rel_pose,
+        target_index=target_index,
+        target_pose=target_pose,
+        mem_index=mem_index,
+        mem_valid=mem_valid,
+        mem_rel_pose=mem_rel_pose,
+    )
