@@ -7,7 +7,7 @@ from dataclasses import dataclass, replace
 import torch
 
 from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
-from flows.model.nms import adaptive_threshold, nms
+from flows.model.nms import adaptive_threshold, nms, pairwise_sq_dist
 
 # Pooled order score of a candidate merged into another one: below every real (>= 0) score,
 # above nms()'s "taken" sentinel, so it is only ever used as padding.
@@ -89,19 +89,23 @@ def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandi
     """
     cand = pooled.candidates
     B, N, P, T, _ = cand.shape
-    # RMS < tol needs the endpoints within tol * sqrt(T) (the endpoint is one of the T steps), a
-    # 2-d test that is cheap next to the full [P, P] trajectory distances; members that differ
-    # pass it nowhere and skip those (1 % margin against rounding: it only gates the exact test).
-    end = cand[..., -1, :].float()
-    if P == 0 or not bool((torch.cdist(end, end) < 1.01 * tol * T**0.5).any()):
-        return pooled  # no pair can be a duplicate: every candidate represents itself
-    flat = cand.reshape(B, N, P, T * 2).float()
-    rms = torch.cdist(flat, flat) / (T**0.5)  # [B, N, P, P]
     member = pooled.member
     idx = torch.arange(P, device=cand.device)
     # i may join j only if j comes earlier and belongs to another (hence earlier) member.
     allowed = (idx[None, :] < idx[:, None]) & (member[None, :] != member[:, None])  # [P(i), P(j)]
-    dup = (rms < tol) & allowed
+    # RMS < tol needs the endpoints within tol * sqrt(T) (the endpoint is one of the T steps): a
+    # 2-d test, cheap next to the [P, P] trajectory distances, which are then computed only for
+    # the targets holding such a pair (1 % margin against rounding: the exact test decides).
+    maybe = ((pairwise_sq_dist(cand[..., -1, :]) < 1.01 * tol * tol * T) & allowed).any(-1).any(-1)  # [B, N]
+    rows = maybe.nonzero(as_tuple=True)
+    if rows[0].numel() == 0:
+        return pooled  # no pair can be a duplicate: every candidate represents itself
+    # Squared distances by the product formula in float64 (float32 would err by ~0.1 m^2 here).
+    flat = cand[rows].reshape(-1, P, T * 2).double()  # [R, P, 2T]
+    sq = flat.square().sum(-1)  # [R, P]
+    dist2 = (sq[:, :, None] + sq[:, None, :] - 2.0 * torch.bmm(flat, flat.transpose(1, 2))).clamp_min(0.0)
+    dup = torch.zeros(B, N, P, P, dtype=torch.bool, device=cand.device)
+    dup[rows] = (dist2 < tol * tol * T) & allowed
     first = torch.where(dup, idx, P).min(-1).values  # [B, N, P], P where none
     rep = torch.where(first < P, first, idx.expand(B, N, P))
     # A representative may itself have joined an earlier member: each hop goes one member back.
@@ -159,10 +163,10 @@ def select_cluster(
     B, N, P, T, _ = cand.shape
     if P < num_out:
         raise ValueError(f"cluster: need at least num_out={num_out} candidates, got {P}")
-    end = cand[..., -1, :].float()
-    close = torch.cdist(end, end)  # [B, N, P, P]
+    dist2 = pairwise_sq_dist(cand[..., -1, :])  # [B, N, P, P]
     top = torch.gather(cand, 2, order.argmax(-1)[..., None, None, None].expand(-1, -1, 1, T, 2)).squeeze(2)
-    close = close < adaptive_threshold(top, thr_min, thr_max, length_min, length_max)[..., None, None]
+    thr = adaptive_threshold(top, thr_min, thr_max, length_min, length_max)  # [B, N]
+    close = dist2 < (thr * thr)[..., None, None]
     neg_inf = torch.finfo(order.dtype).min
     free = torch.ones_like(order, dtype=torch.bool)
     seeded = torch.zeros_like(order, dtype=torch.bool)

@@ -1,22 +1,21 @@
-"""Members of one architecture as stacked parameters, run in one batched pass (torch.func vmap)."""
+"""Members of one architecture as stacked parameters, run in one pass over a member-folded batch."""
 
 from __future__ import annotations
 
 import copy
-import warnings
+from dataclasses import fields
 
 import torch
 from torch import nn
-from torch.func import functional_call, stack_module_state, vmap
+from torch.func import stack_module_state
 
 from flows.ensemble.aggregate import MemberCandidates
+from flows.ensemble.stacked_layers import STACKED_LAYERS, PerMember
 from flows.model.flows_model import FlowsModel
+from flows.model.prior import TemporalRefiner
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
-# vmap has no batching rule for CPU flash attention and loops over members for that one op
-# (still correct); the warning would otherwise repeat on every batch.
-_SDPA_FALLBACK = "There is a performance drop because we have not yet implemented the batching rule"
-
+_PER_MEMBER = (TemporalRefiner,)
 
 class CandidateHead(nn.Module):
     """FlowsModel up to the scored candidates (no NMS): encode once, anchors, field steps, scoring."""
@@ -59,55 +58,89 @@ def member_candidates(
 
 
 class StackedMembers(nn.Module):
-    """M FlowsModels with identical architecture; weights stacked on a leading member axis."""
+    """M FlowsModels with identical architecture run as one model over a member-folded batch.
+
+    The batch is repeated M times along its leading axis (block m for member m); every leaf layer
+    holds the M members' weights (flows.ensemble.stacked_layers) and applies weight m to block m,
+    so each op runs once for all members. Weights are stacked with torch.func.stack_module_state.
+    (A torch.func.vmap pass over the same stacked weights measured ~1.5x slower than running the
+    members one by one on CPU: it decomposes linear and layer_norm; this form is not.)
+    """
 
     def __init__(self, models: list[FlowsModel]) -> None:
         super().__init__()
         if len(models) < 1:
             raise ValueError("StackedMembers: needs at least one model")
-        heads = [CandidateHead(m) for m in models]
-        params, buffers = stack_module_state(heads)  # {name: [M, ...]}
         self.num_members = len(models)
         self.geometry_key = models[0].geometry_key
-        self.param_names = list(params)
-        self.buffer_names = list(buffers)
-        # Frozen parameters (not buffers) so `.to()`, `.parameters()` and device queries see them.
-        self.stacked_params = nn.ParameterList(nn.Parameter(params[k].detach(), requires_grad=False) for k in self.param_names)
-        for i, k in enumerate(self.buffer_names):
-            self.register_buffer(f"stacked_buffer_{i}", buffers[k].detach())
-        # Structure only (weights on the meta device); kept out of the module tree so .to() skips it.
-        base = copy.deepcopy(heads[0]).to("meta").eval()
-        self._base = [base]
+        params, buffers = stack_module_state(models)  # {name: [M, ...]}
+        template = copy.deepcopy(models[0]).eval()
+        # Parts run member by member on their own blocks: the prior's temporal convolutions, whose
+        # activations are large next to their op count (folding them only added copies).
+        self._per_member = [name for name, m in template.named_modules() if isinstance(m, _PER_MEMBER)]
+        for name in self._per_member:
+            _set_submodule(template, name, PerMember([copy.deepcopy(m.get_submodule(name)) for m in models]))
+        for name, module in list(template.named_modules()):
+            layer = STACKED_LAYERS.get(type(module))
+            if layer is not None and not self._in_per_member(name):
+                _set_submodule(template, name, layer([m.get_submodule(name) for m in models]))
+        # Parameters owned by composite modules (the prior's mode queries): stacked in place.
+        self._stacked_names = set()
+        for name, _ in list(template.named_parameters()):
+            if self._in_per_member(name):
+                continue
+            owner_name, _, attr = name.rpartition(".")
+            owner = template.get_submodule(owner_name)
+            if not isinstance(owner, tuple(STACKED_LAYERS.values())):
+                setattr(owner, attr, nn.Parameter(params[name].detach().clone(), requires_grad=False))
+            self._stacked_names.add(name)
+        # Buffers come from the architecture config (normaliser, sigma base): one copy for all.
+        for name, value in buffers.items():
+            same = (torch.allclose(value, value[:1].expand_as(value), rtol=1e-6, atol=1e-6)
+                    if value.is_floating_point() else bool((value == value[:1]).all()))
+            if not same:
+                raise ValueError(f"StackedMembers: members differ in buffer {name!r}; they cannot be stacked")
+        self.model = template
 
-    def _state(self) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-        params = dict(zip(self.param_names, self.stacked_params, strict=True))
-        buffers = {k: getattr(self, f"stacked_buffer_{i}") for i, k in enumerate(self.buffer_names)}
-        return params, buffers
+    def _in_per_member(self, name: str) -> bool:
+        return any(name == p or name.startswith(p + ".") for p in self._per_member)
 
     def member_state_dict(self, i: int) -> dict[str, torch.Tensor]:
         """FlowsModel state dict of member i (persistent entries only, as FlowsModel.state_dict())."""
-        params, buffers = self._state()
-        full = {**params, **buffers}
-        keys = self._base[0].model.state_dict().keys()
-        return {k: full[f"model.{k}"][i].detach().clone() for k in keys}
+        out = {}
+        for k, v in self.model.state_dict().items():
+            if self._in_per_member(k):
+                prefix = next(p for p in self._per_member if k.startswith(p + "."))
+                member, _, rest = k[len(prefix) + len(".members."):].partition(".")
+                if int(member) == i:
+                    out[f"{prefix}.{rest}"] = v.detach().clone()
+            else:
+                out[k] = (v[i] if k in self._stacked_names else v).detach().clone()
+        return out
 
     @torch.no_grad()
     def forward(
         self, batch: dict, steps: int = 1, tau: float = 0.0, geometry: SceneGeometry | None = None
     ) -> list[MemberCandidates]:
-        """Every member's scored candidates from one vmapped pass (the batch itself is shared, not copied)."""
-        base = self._base[0]
-        base.train(self.training)
-        params, buffers = self._state()
+        """Every member's scored candidates from one pass over the member-folded batch."""
+        M = self.num_members
         if geometry is None:
             geometry = scene_geometry(batch, *self.geometry_key)
+        B = batch["agent_mask"].shape[0]
+        folded = {k: _fold(v, B, M) for k, v in batch.items()}
+        folded_geometry = SceneGeometry(**{f.name: _fold(getattr(geometry, f.name), B, M) for f in fields(geometry)})
+        self.model.train(self.training)
+        cand, selection, conf = CandidateHead(self.model)(folded, steps, tau, None, folded_geometry)  # [M * B, N, Q, ...]
+        return [MemberCandidates(c, s, f) for c, s, f in zip(cand.chunk(M), selection.chunk(M), conf.chunk(M), strict=True)]
 
-        def one(p: dict, b: dict) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            # Batch and geometry are closed over: vmap treats them as unbatched, so weight-free
-            # work is done once for all members.
-            return functional_call(base, {**p, **b}, (batch, steps, tau, None, geometry), strict=True)
 
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message=_SDPA_FALLBACK)
-            cand, selection, conf = vmap(one, randomness="different")(params, buffers)  # [M, B, N, Q, ...]
-        return [MemberCandidates(cand[i], selection[i], conf[i]) for i in range(self.num_members)]
+def _fold(value, batch_size: int, members: int):
+    """A batch entry repeated `members` times along its scene axis (non-tensors and other shapes unchanged)."""
+    if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] == batch_size:
+        return value.repeat(members, *([1] * (value.dim() - 1)))
+    return value
+
+
+def _set_submodule(root: nn.Module, name: str, module: nn.Module) -> None:
+    parent_name, _, attr = name.rpartition(".")
+    setattr(root.get_submodule(parent_name), attr, module)

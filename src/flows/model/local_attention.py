@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model.weight_groups import weight_groups
+
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
@@ -205,13 +207,15 @@ class LocalAttentionLayer(nn.Module):
         k = nbr_index.shape[-1]
         n = B * L
         P = pose_act.shape[-1]
-        weight = self.pose_proj[1].weight  # [2D, P]
-        w_key = weight[:D].reshape(H, dh, P)
-        w_value = weight[D:].reshape(H, dh, P)
-        b_value = self.pose_proj[1].bias[D:].reshape(H, dh)
+        # G = 1, or G stacked models over G blocks of the batch (flows.model.weight_groups).
+        weight = weight_groups(self.pose_proj[1].weight, 2)  # [G, 2D, P]
+        G = weight.shape[0]
+        w_key = weight[:, :D].reshape(G, H, dh, P)
+        w_value = weight[:, D:].reshape(G, H, dh, P)
+        b_value = weight_groups(self.pose_proj[1].bias, 1)[:, D:].reshape(G, 1, H, dh)
         pose = pose_act.reshape(n, k, P)  # [n, k, P]
         q = (self.q_proj(h) * (1.0 / math.sqrt(dh))).reshape(n, H, dh)
-        q_pose = torch.einsum("nhd,hdp->nhp", q, w_key)  # [n, H, P]: W_k^T q per head
+        q_pose = torch.einsum("gnhd,ghdp->gnhp", q.reshape(G, -1, H, dh), w_key).reshape(n, H, P)  # W_k^T q per head
         kv = self.kv_proj(h).reshape(n * 2 * H, dh)  # row (token, key/value, head)
         flat = flat_token_index(nbr_index, L).reshape(n, k)  # [n, k] into the n tokens
         valid = nbr_valid.reshape(n, k)
@@ -243,9 +247,11 @@ class LocalAttentionLayer(nn.Module):
             mixes.append(mix)
         out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)  # [n, H, dh]
         mix = mixes[0] if len(mixes) == 1 else torch.cat(mixes, dim=0)
+        mix = mix.reshape(G, -1, H, mix.shape[-1])
+        pose_value = torch.einsum("gnhp,ghdp->gnhd", mix[..., :P], w_value)  # [G, n / G, H, dh]
         if dropout_p > 0.0:
-            out = out + torch.einsum("nhp,hdp->nhd", mix[..., :P], w_value) + mix[..., P:] * b_value
+            pose_value = pose_value + mix[..., P:] * b_value
         else:
-            out = out + torch.einsum("nhp,hdp->nhd", mix, w_value) + b_value
-        out = out.reshape(B, L, D)
+            pose_value = pose_value + b_value
+        out = (out + pose_value.reshape(n, H, dh)).reshape(B, L, D)
         return out * any_valid.reshape(B, L, 1).to(out.dtype)

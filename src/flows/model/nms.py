@@ -5,6 +5,18 @@ from __future__ import annotations
 import torch
 
 
+def pairwise_sq_dist(points: torch.Tensor) -> torch.Tensor:
+    """points [..., P, 2] -> squared distances [..., P, P], exact in float32.
+
+    torch.cdist switches to a matrix-product formula above 25 points, whose float32 rounding
+    (|x|^2 eps, ~1e-4 m^2 at 50 m) would move candidates across the thresholds.
+    """
+    p = points.float()
+    dx = p[..., :, None, 0] - p[..., None, :, 0]
+    dy = p[..., :, None, 1] - p[..., None, :, 1]
+    return dx * dx + dy * dy
+
+
 def adaptive_threshold(
     top_traj: torch.Tensor, thr_min: float, thr_max: float, length_min: float, length_max: float
 ) -> torch.Tensor:
@@ -35,11 +47,11 @@ def nms(
     if Q < num_out:
         raise ValueError(f"nms: need at least num_out={num_out} candidates, got Q={Q}")
     end = traj[..., -1, :]  # [B, N, Q, 2]
-    dist = torch.cdist(end.float(), end.float())  # [B, N, Q, Q]
+    dist2 = pairwise_sq_dist(end)  # [B, N, Q, Q]
     order = score.argsort(dim=-1, descending=True)
     top = torch.gather(traj, 2, order[..., :1, None, None].expand(-1, -1, 1, *traj.shape[-2:])).squeeze(2)
     thr = adaptive_threshold(top, thr_min, thr_max, length_min, length_max)  # [B, N]
-    close = dist < thr[..., None, None]
+    close = dist2 < (thr * thr)[..., None, None]
     neg_inf = torch.finfo(score.dtype).min
     available = torch.ones_like(score, dtype=torch.bool)
     taken = torch.zeros_like(score, dtype=torch.bool)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from flows.model.weight_groups import grouped_linear, weight_groups
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -58,9 +59,10 @@ class PolylineEncoder(nn.Module):
             # Linear(cat[x, pooled]) = W_x x + (W_p pooled + b): the pooled half is projected once
             # per polyline instead of once per element, and the [B, S, P, 2H] concat is never built.
             first = self.post[0]
-            w = first[0].weight  # [H, 2H]
+            w = weight_groups(first[0].weight, 2)  # [G, H, 2H] (G stacked models: flows.model.weight_groups)
+            b = weight_groups(first[0].bias, 1)  # [G, H]
             hidden = x.shape[-1]
-            x = F.linear(x, w[:, :hidden]) + F.linear(pooled, w[:, hidden:], first[0].bias)[..., None, :]
+            x = grouped_linear(x, w[..., :hidden]) + grouped_linear(pooled, w[..., hidden:], b)[..., None, :]
             x = self.post[1:](first[1:](x))
         token = self.out(masked_max(x, valid))  # [B, S, out_dim]
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)

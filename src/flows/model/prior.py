@@ -88,8 +88,10 @@ class LearnedPrior(nn.Module):
         B, N, _ = c.shape
         K, T, W = self.num_modes, self.future_steps, self.num_waypoints
         h = self.h_norm(self.h(self.input(c)))  # [B, N, H]
-        gamma, beta = self.film(self.mode_queries).chunk(2, dim=-1)  # [K, H] each
-        z = (1.0 + gamma) * h[:, :, None, :] + beta  # [B, N, K, H]
+        # [G, K, H] each: G = 1, or G stacked models over G blocks of the batch (flows.model.weight_groups).
+        gamma, beta = self.film(self.mode_queries).reshape(-1, K, 2 * h.shape[-1]).chunk(2, dim=-1)
+        hg = h.reshape(gamma.shape[0], -1, N, 1, h.shape[-1])  # [G, B / G, N, 1, H]
+        z = ((1.0 + gamma)[:, None, None] * hg + beta[:, None, None]).reshape(B, N, K, -1)  # [B, N, K, H]
         waypoints = self.waypoint_head(z).reshape(B * N * K, W, 2)
         coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
         mu = self.refiner(coarse, z.reshape(B * N * K, -1)).reshape(B, N, K, T, 2)

@@ -1,0 +1,117 @@
+"""Leaf layers holding the weights of G models of one architecture, applied to G blocks of a member-folded batch.
+
+Input and output keep the plain layer's shapes with a leading axis G times longer (block g for
+member g, see flows.model.weight_groups); parameter names stay those of the plain layer, with a
+leading member axis.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from flows.model.weight_groups import grouped_linear
+
+
+def _stacked(tensors: list[torch.Tensor]) -> nn.Parameter:
+    return nn.Parameter(torch.stack([t.detach() for t in tensors]), requires_grad=False)
+
+
+class StackedLinear(nn.Module):
+    """G nn.Linear layers: one batched matrix product over the G blocks."""
+
+    def __init__(self, layers: list[nn.Linear]) -> None:
+        super().__init__()
+        self.weight = _stacked([m.weight for m in layers])  # [G, out, in]
+        self.bias = None if layers[0].bias is None else _stacked([m.bias for m in layers])  # [G, out]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [G * R, ..., in] -> [G * R, ..., out]."""
+        return grouped_linear(x, self.weight, self.bias)
+
+
+class StackedLayerNorm(nn.Module):
+    """G nn.LayerNorm layers: shared normalisation, then each block's own affine."""
+
+    def __init__(self, layers: list[nn.LayerNorm]) -> None:
+        super().__init__()
+        self.normalized_shape = tuple(layers[0].normalized_shape)
+        self.eps = layers[0].eps
+        affine = layers[0].weight is not None
+        self.weight = _stacked([m.weight for m in layers]) if affine else None  # [G, D]
+        self.bias = _stacked([m.bias for m in layers]) if affine and layers[0].bias is not None else None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [G * R, ..., D] -> same shape."""
+        if self.weight is None:
+            return F.layer_norm(x, self.normalized_shape, None, None, self.eps)
+        # One fused call per block: layer_norm without affine plus a separate affine pass
+        # measured ~3x slower on CPU than this (and the single fused call).
+        G = self.weight.shape[0]
+        return torch.cat([
+            F.layer_norm(xb, self.normalized_shape, self.weight[g], None if self.bias is None else self.bias[g], self.eps)
+            for g, xb in enumerate(x.chunk(G, dim=0))
+        ], dim=0)
+
+
+class StackedEmbedding(nn.Module):
+    """G nn.Embedding tables as one table of G * V rows, looked up with each block's offset."""
+
+    def __init__(self, layers: list[nn.Embedding]) -> None:
+        super().__init__()
+        if layers[0].padding_idx is not None or layers[0].max_norm is not None:
+            raise ValueError("StackedEmbedding: embeddings with padding_idx or max_norm are not stacked")
+        self.weight = _stacked([m.weight for m in layers])  # [G, V, D]
+
+    def forward(self, index: torch.Tensor) -> torch.Tensor:
+        """index [G * R, ...] -> [G * R, ..., D]."""
+        G, V, D = self.weight.shape
+        offset = torch.arange(G, device=index.device, dtype=index.dtype).reshape(G, 1) * V
+        flat = (index.reshape(G, -1) + offset).reshape(-1)
+        return F.embedding(flat, self.weight.reshape(G * V, D)).reshape(*index.shape, D)
+
+
+class StackedConv1d(nn.Module):
+    """G nn.Conv1d layers, one call per block (a grouped convolution would need two layout copies)."""
+
+    def __init__(self, layers: list[nn.Conv1d]) -> None:
+        super().__init__()
+        first = layers[0]
+        if first.groups != 1 or first.padding_mode != "zeros":
+            raise ValueError("StackedConv1d: only groups=1, zero-padded convolutions are stacked")
+        self.stride, self.padding, self.dilation = first.stride, first.padding, first.dilation
+        self.weight = _stacked([m.weight for m in layers])  # [G, out, in, k]
+        self.bias = None if first.bias is None else _stacked([m.bias for m in layers])  # [G, out]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [G * R, in, T] -> [G * R, out, T']."""
+        G = self.weight.shape[0]
+        blocks = x.chunk(G, dim=0)
+        return torch.cat([
+            F.conv1d(xb, self.weight[g], None if self.bias is None else self.bias[g], self.stride, self.padding, self.dilation)
+            for g, xb in enumerate(blocks)
+        ], dim=0)
+
+
+class PerMember(nn.Module):
+    """G copies of a submodule, each run on its own block (for parts whose activations are large
+    next to their op count, where one pass over the folded batch gains nothing)."""
+
+    def __init__(self, modules: list[nn.Module]) -> None:
+        super().__init__()
+        self.members = nn.ModuleList(modules)
+
+    def forward(self, *args: torch.Tensor) -> torch.Tensor:
+        """Every tensor argument [G * R, ...] -> [G * R, ...] (block g through member g)."""
+        G = len(self.members)
+        blocks = [a.chunk(G, dim=0) for a in args]
+        return torch.cat([m(*(b[g] for b in blocks)) for g, m in enumerate(self.members)], dim=0)
+
+
+STACKED_LAYERS: dict[type, type] = {
+    nn.Linear: StackedLinear,
+    nn.LayerNorm: StackedLayerNorm,
+    nn.Embedding: StackedEmbedding,
+    nn.Conv1d: StackedConv1d,
+}

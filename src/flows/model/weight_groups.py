@@ -1,0 +1,34 @@
+"""Weights that may carry a leading group axis G: G models of one architecture applied to G blocks of a batch.
+
+A plain model has G = 1. A batch whose leading axis is G equal blocks (block g for model g, the
+"member-folded" batch of an ensemble) runs through G stacked models in one pass: every
+weighted op applies weight g to block g. Code that reads a weight directly (rather than calling
+its module) goes through these helpers so that it serves both.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def weight_groups(weight: torch.Tensor, ndim: int) -> torch.Tensor:
+    """A weight of `ndim` dims (or `ndim + 1` with a leading group axis) as [G, ...]."""
+    if weight.dim() == ndim:
+        return weight.unsqueeze(0)
+    if weight.dim() == ndim + 1:
+        return weight
+    raise ValueError(f"weight_groups: expected a {ndim}-d weight or a stacked {ndim + 1}-d one, got shape {tuple(weight.shape)}")
+
+
+def grouped_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x [G * R, ..., in] (G blocks along the leading axes), weight [G, out, in], bias [G, out] -> [G * R, ..., out]."""
+    G, out_dim, in_dim = weight.shape
+    if G == 1:
+        return F.linear(x, weight[0], None if bias is None else bias[0])
+    xg = x.reshape(G, -1, in_dim)  # [G, R', in]
+    if bias is None:
+        y = torch.bmm(xg, weight.transpose(1, 2))
+    else:
+        y = torch.baddbmm(bias[:, None, :], xg, weight.transpose(1, 2))
+    return y.reshape(*x.shape[:-1], out_dim)
