@@ -212,3 +212,17 @@ def test_aggregate_outputs_shapes_and_probabilities():
         aggregate([a], normalize_weights(None, 1), "mean")
     with pytest.raises(ValueError, match="ranking"):
         aggregate([a], normalize_weights(None, 1), "nms", ranking="mean")
+
+
+def test_merge_finds_copies_in_pools_of_more_than_25_candidates():
+    """torch.cdist's product formula (used above 25 points) errs by ~0.4 m on such trajectories: copies must still merge."""
+    a = _member(12, Q=12)
+    a.candidates += torch.tensor([900.0, -400.0])  # far from the origin, where float32 products lose the most
+    pooled = pool([a, a, a], normalize_weights(None, 3))  # P = 36
+    m = merge_duplicates(pooled)
+    assert torch.allclose(m.mass[..., :12], a.confidence.softmax(-1), atol=1e-6)
+    assert (m.mass[..., 12:] == 0).all()
+    # Just outside the tolerance (RMS 2e-3 m > 1e-3 m) nothing merges.
+    b = MemberCandidates(a.candidates + 2e-3, a.selection, a.confidence)
+    far = merge_duplicates(pool([a, b, a], normalize_weights(None, 3)))
+    assert (far.mass[..., 12:24] > 0).all()

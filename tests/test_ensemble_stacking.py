@@ -43,16 +43,36 @@ def test_every_stacking_gives_the_same_predictions(paths, batch):
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
-def test_auto_stacks_where_the_device_rule_says(paths, batch, monkeypatch):
+def test_auto_stacks_where_the_device_rule_says(paths, batch):
     ens = model_from_payload(build_from_files(paths), "<test>").eval()
-    assert not ens._auto_stacks_on(torch.device("cpu")) and ens._auto_stacks_on(torch.device("cuda", 0))
-    seq = ens.predict(batch)
-    assert ens._stacked_cache == {}  # CPU: no stacked copy is built
-    monkeypatch.setattr(EnsembleModel, "_auto_stacks_on", staticmethod(lambda device: True))
-    stacked = ens.predict(batch)
-    assert list(ens._stacked_cache) == ["0"] and isinstance(ens._stacked_cache["0"][1], StackedMembers)
-    torch.testing.assert_close(stacked["trajectory"], seq["trajectory"], atol=1e-5, rtol=1e-5)
+    cpu, cuda = torch.device("cpu"), torch.device("cuda", 0)
+    assert ens.fold_scenes == 8
+    # CUDA: the whole group; CPU: chunks whose folded batch holds at most fold_scenes scenes.
+    assert ens._auto_chunk(cuda, 32, 5) == 5
+    assert [ens._auto_chunk(cpu, b, 6) for b in (1, 2, 4, 5, 8, 32)] == [6, 4, 2, 1, 1, 1]
+    seq = ens.predict(batch)  # 2 scenes, group [0, 1]: one stacked pass of both on CPU
+    assert list(ens._stacked_cache) == [(0, 0, 2)] and isinstance(ens._stacked_cache[(0, 0, 2)][1], StackedMembers)
     assert "_stacked_cache" not in "".join(ens.state_dict())  # the cache is not saved state
+    ens.fold_scenes = 2  # now a batch of 2 scenes already fills a pass: member by member
+    ens._stacked_cache.clear()
+    member_by_member = ens.predict(batch)
+    assert ens._stacked_cache == {}
+    torch.testing.assert_close(member_by_member["trajectory"], seq["trajectory"], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(member_by_member["score"], seq["score"], atol=1e-5, rtol=1e-5)
+
+
+def test_stacked_chunks_equal_the_sequence():
+    """Three members of one architecture, chunked 2 + 1 by the CPU rule, equal running them one by one."""
+    models = [_module(50 + seed).ema_model.eval() for seed in range(3)]
+    batch4 = random_batch(batch_size=4, num_agents=10, num_map=12, num_targets=2, seed=9)
+    auto = EnsembleModel(models, groups=[[0, 1, 2]], stacking="auto").eval()
+    never = EnsembleModel(models, groups=[[0, 1, 2]], stacking="never").eval()
+    got, ref = auto.member_outputs(batch4), never.member_outputs(batch4)
+    assert sorted(auto._stacked_cache) == [(0, 0, 2)]  # 8 // 4 = 2 members per pass, the third alone
+    for a, b in zip(got, ref, strict=True):
+        torch.testing.assert_close(a.candidates, b.candidates, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(a.selection, b.selection, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(a.confidence, b.confidence, atol=1e-5, rtol=1e-5)
 
 
 def test_stacking_is_saved_loaded_and_validated(paths, tmp_path, capsys):

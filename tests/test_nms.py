@@ -34,17 +34,19 @@ def _reference(traj, score, num_out, thr_min, thr_max, length_min, length_max):
     return kept
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_nms_matches_bruteforce(seed):
+# The last case is an ensemble-sized pool far from the origin: the regime where torch.cdist
+# switches to its less exact product formula (above 25 points), which nms() must not depend on.
+@pytest.mark.parametrize(("seed", "Q", "offset"), [(0, 24, 0.0), (1, 24, 0.0), (2, 24, 0.0), (3, 72, 600.0)])
+def test_nms_matches_bruteforce(seed, Q, offset):
     g = torch.Generator().manual_seed(seed)
-    B, N, Q, T = 2, 3, 24, 8
+    B, N, T = 2, 3, 8
     # clustered endpoints so that suppression actually happens; varied lengths for the adaptive threshold
     centres = torch.randn(B, N, 4, 2, generator=g) * 6
     pick = torch.randint(0, 4, (B, N, Q), generator=g)
     end = torch.gather(centres, 2, pick[..., None].expand(-1, -1, -1, 2)) + torch.randn(B, N, Q, 2, generator=g) * 1.5
     scale = torch.rand(B, N, 1, 1, 1, generator=g) * 8
     frac = torch.linspace(0.1, 1.0, T)[:, None]
-    traj = end[:, :, :, None, :] * frac * scale
+    traj = end[:, :, :, None, :] * frac * scale + offset
     score = torch.randn(B, N, Q, generator=g)
     out, prob, index = nms(traj, score, num_out=6, thr_min=2.5, thr_max=3.5, length_min=10.0, length_max=50.0)
     assert out.shape == (B, N, 6, T, 2) and prob.shape == (B, N, 6) and index.shape == (B, N, 6)

@@ -18,9 +18,11 @@ class EnsembleModel(nn.Module):
     """Members predict scored candidates (each encodes the scene once); pooled, ranked (`ranking`), then NMS or clustering to 6.
 
     `groups` partitions the member indices into members of identical architecture. `stacking`
-    says how a group of several runs: "always" as one vmapped pass over stacked weights,
-    "never" member by member, "auto" stacked on CUDA and member by member elsewhere (on CPU the
-    vmapped pass measured slower than the sequence: bench/ensemble.py). Results are the same.
+    says how a group of several runs: "always" as one pass over stacked weights and the
+    member-folded batch (StackedMembers), "never" member by member, "auto" stacked on CUDA and,
+    on CPU, stacked in chunks whose folded batch holds at most `fold_scenes` scenes (member by
+    member once a batch alone has that many; see `_auto_chunk`). Results agree to float rounding.
+    The weight-free scene geometry is computed once per batch for all members in every form.
     """
 
     def __init__(
@@ -33,6 +35,7 @@ class EnsembleModel(nn.Module):
         groups: list[list[int]] | None = None,
         stacking: str = "always",
         ranking: str = DEFAULT_RANKING,
+        fold_scenes: int = 8,
     ) -> None:
         super().__init__()
         if not models:
@@ -66,7 +69,8 @@ class EnsembleModel(nn.Module):
             else:
                 runner = nn.ModuleList(models[i].eval() for i in g)
             self.runners[str(gi)] = runner
-        self._stacked_cache: dict[str, tuple[torch.device, StackedMembers]] = {}  # not in the module tree
+        self._stacked_cache: dict[tuple, tuple[torch.device, StackedMembers]] = {}  # not in the module tree
+        self.fold_scenes = int(fold_scenes)
         self.num_candidates = sum(m.num_candidates for m in models)  # P pooled candidates per target
 
     def member_state_dicts(self) -> list[dict[str, torch.Tensor]]:
@@ -83,16 +87,22 @@ class EnsembleModel(nn.Module):
                     out[i] = {k: v.detach().clone() for k, v in runner.state_dict().items()}
         return out  # type: ignore[return-value]
 
-    @staticmethod
-    def _auto_stacks_on(device: torch.device) -> bool:
-        """Where `stacking: auto` stacks: CUDA (on CPU, bench/ensemble.py measured the sequence faster)."""
-        return device.type == "cuda"
+    def _auto_chunk(self, device: torch.device, batch_size: int, group_size: int) -> int:
+        """Members per stacked pass under `stacking: auto` (1: member by member).
 
-    def _stacked(self, key: str, members: nn.ModuleList, device: torch.device) -> StackedMembers:
-        """The stacked form of a group for `stacking: auto`, built on first use on this device."""
+        CUDA: the whole group. CPU: as many as keep the member-folded batch within `fold_scenes`
+        scenes: bench/ensemble.py measured the stacked pass ahead of the sequence on CPU while the
+        folded batch is small (fewer ops, same work) and behind it beyond (larger activations).
+        """
+        if device.type == "cuda":
+            return group_size
+        return max(1, min(group_size, self.fold_scenes // max(1, batch_size)))
+
+    def _stacked(self, key: tuple, members: list[FlowsModel], device: torch.device) -> StackedMembers:
+        """The stacked form of some members of a group for `stacking: auto`, built on first use on this device."""
         cached = self._stacked_cache.get(key)
         if cached is None or cached[0] != device:
-            cached = (device, StackedMembers(list(members)).eval())
+            cached = (device, StackedMembers(members).eval())
             self._stacked_cache[key] = cached
         return cached[1]
 
@@ -114,10 +124,19 @@ class EnsembleModel(nn.Module):
 
         for gi, g in enumerate(self.groups):
             runner = self.runners[str(gi)]
-            if isinstance(runner, nn.ModuleList):
+            if isinstance(runner, nn.ModuleList) and self.stacking == "auto":
                 device = next(runner[0].parameters()).device
-                if self.stacking == "auto" and self._auto_stacks_on(device):
-                    runner = self._stacked(str(gi), runner, device)
+                chunk = self._auto_chunk(device, int(batch["agent_mask"].shape[0]), len(g))
+                if chunk > 1:
+                    for s in range(0, len(g), chunk):
+                        part = list(runner[s:s + chunk])
+                        if len(part) == 1:
+                            out[g[s]] = member_candidates(part[0], batch, steps, tau, generator, geometry(part[0].geometry_key))
+                            continue
+                        stacked = self._stacked((gi, s, s + len(part)), part, device)
+                        for i, mc in zip(g[s:s + len(part)], stacked(batch, steps, tau, geometry(stacked.geometry_key)), strict=True):
+                            out[i] = mc
+                    continue
             if isinstance(runner, StackedMembers):
                 for i, mc in zip(g, runner(batch, steps, tau, geometry(runner.geometry_key)), strict=True):
                     out[i] = mc
