@@ -43,6 +43,9 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
     cons[2, 0, 0] = cons[3, 0, 0] = True  # later scenes present: their rows shift in the sub-batch
     assert cons.any()
     got = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons, s)
+    # The student's geometry handed to the teacher (as FlowsObjective.__call__ does) changes nothing.
+    shared = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons, s, model.geometry(batch))
+    torch.testing.assert_close(shared, got, atol=0, rtol=0)
 
     # Reference: the whole teacher network on every pair, as eq. 14 reads.
     with torch.no_grad():

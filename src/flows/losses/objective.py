@@ -18,6 +18,7 @@ from flows.losses.prior_losses import (
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
 from flows.model.context import SceneContext
 from flows.model.flows_model import FlowsModel
+from flows.model.scene_geometry import SceneGeometry
 
 LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
 
@@ -114,6 +115,7 @@ class FlowsObjective:
         pmode: torch.Tensor,
         cons_pairs: torch.Tensor,
         s: torch.Tensor,
+        geometry: SceneGeometry | None = None,
     ) -> torch.Tensor:
         """Eq. 14 target by the teacher, computed only where L_cons reads it -> [B, N, P, T, 2].
 
@@ -121,7 +123,8 @@ class FlowsObjective:
         'ema') only the scenes holding one go through its encoder: scenes are encoded independently
         and candidates never see each other, so this equals the full pass restricted to those
         pairs. Elsewhere the target is the student's own (detached) output: zero error, and the
-        loss masks it out anyway. Selecting the pairs costs one host sync.
+        loss masks it out anyway. Selecting the pairs costs one host sync. `geometry`, the batch's
+        weight-free neighbourhoods as the student used them, saves the teacher recomputing them.
         """
         target = s.detach().clone()
         b, n, q = cons_pairs.nonzero(as_tuple=True)  # [R] each
@@ -131,10 +134,11 @@ class FlowsObjective:
             B = cons_pairs.shape[0]
             scenes = torch.unique(b)  # sorted
             if scenes.numel() < B:
-                tctx = teacher.encode(_select_scenes(batch, scenes, B))
+                sub_geometry = None if geometry is None else geometry.select_scenes(scenes)
+                tctx = teacher.encode(_select_scenes(batch, scenes, B), sub_geometry)
                 b_ctx = torch.searchsorted(scenes, b)  # row of each pair's scene in the sub-batch
             else:
-                tctx, b_ctx = teacher.encode(batch), b
+                tctx, b_ctx = teacher.encode(batch, geometry), b
         else:
             tctx, b_ctx = _detached(ctx), b
         # One row per pair: B' = R scenes of one target with one candidate each.
@@ -174,7 +178,8 @@ class FlowsObjective:
         valid = batch["target_future_valid"] & batch["target_mask"][..., None]  # [B, N, T]
         sup = valid.any(-1)  # [B, N] targets that supervise anything
         y = model.normalizer.normalize(y_m, target_type)
-        ctx = model.encode(batch)
+        geometry = model.geometry(batch)  # weight-free: shared with the teacher below
+        ctx = model.encode(batch, geometry)
         base = model.base(ctx, tau, generator)
         zero = y.new_zeros(())
         losses = dict.fromkeys(LOSS_NAMES, zero)
@@ -207,7 +212,8 @@ class FlowsObjective:
             if use_cons:
                 cons_pairs = pair_sup & steps.is_consistency  # [B, N, P]
                 with torch.no_grad():
-                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons_pairs, s)
+                    shared = geometry if teacher.geometry_key == model.geometry_key else None
+                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons_pairs, s, shared)
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, cons_pairs)
 

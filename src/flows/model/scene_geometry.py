@@ -7,7 +7,7 @@ share it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import torch
 
@@ -29,6 +29,10 @@ class SceneGeometry:
     mem_index: torch.Tensor  # [B, N, Km] into the token axis
     mem_valid: torch.Tensor  # [B, N, Km] (False for padded targets)
     mem_rel_pose: torch.Tensor  # [B, N, Km, 5] memory token pose in the target's frame
+
+    def select_scenes(self, scenes: torch.Tensor) -> SceneGeometry:
+        """The geometry of the sub-batch of the given scene rows (every field is per scene)."""
+        return SceneGeometry(**{f.name: getattr(self, f.name).index_select(0, scenes) for f in fields(self)})
 
     @property
     def num_neighbors(self) -> int:

@@ -1,0 +1,63 @@
+"""The weight-free scene geometry: shared by models of equal neighbourhood sizes, computed once per ensemble batch."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from batch_factory import random_batch
+from test_ensemble import _module
+
+from flows.ensemble import ensemble_model
+from flows.ensemble.ensemble_model import EnsembleModel
+from flows.losses.objective import _select_scenes
+from flows.model import encoder
+from flows.model.scene_geometry import scene_geometry
+
+
+@pytest.fixture(scope="module")
+def batch() -> dict:
+    return random_batch(batch_size=3, num_agents=10, num_map=14, num_targets=3, seed=21)
+
+
+def test_given_geometry_gives_the_same_encoding(batch):
+    model = _module(60).ema_model.eval()
+    with torch.no_grad():
+        own = model.encode(batch)
+        shared = model.encode(batch, model.geometry(batch))
+    for name in ("tokens", "target_context", "memory", "memory_mask", "token_mask"):
+        assert torch.equal(getattr(own, name), getattr(shared, name)), name
+
+
+def test_select_scenes_is_the_geometry_of_the_sub_batch(batch):
+    full = scene_geometry(batch, 6, 8)
+    scenes = torch.tensor([0, 2])
+    sub = full.select_scenes(scenes)
+    ref = scene_geometry(_select_scenes(batch, scenes, 3), 6, 8)
+    for name in ("nbr_index", "nbr_valid", "nbr_rel_pose", "mem_index", "mem_valid", "mem_rel_pose", "target_pose"):
+        assert torch.equal(getattr(sub, name), getattr(ref, name)), name
+
+
+def test_geometry_of_other_sizes_or_another_batch_is_refused(batch):
+    model = _module(61).ema_model.eval()
+    k, km = model.geometry_key
+    with pytest.raises(ValueError, match="num_neighbors"):
+        model.encode(batch, scene_geometry(batch, k + 1, km))
+    other = random_batch(batch_size=2, num_agents=10, num_map=14, num_targets=3, seed=22)
+    with pytest.raises(ValueError, match="geometry is of a batch"):
+        model.encode(batch, scene_geometry(other, k, km))
+
+
+def test_ensemble_computes_the_geometry_once_per_neighbourhood_size(batch, monkeypatch):
+    a, b = _module(62).ema_model, _module(63).ema_model
+    c = _module(64, encoder={"num_neighbors": 4}).ema_model
+    calls = []
+
+    def counted(batch, num_neighbors, memory_size):
+        calls.append((num_neighbors, memory_size))
+        return scene_geometry(batch, num_neighbors, memory_size)
+
+    monkeypatch.setattr(ensemble_model, "scene_geometry", counted)
+    monkeypatch.setattr(encoder, "scene_geometry", counted)  # a member computing its own would show here
+    ens = EnsembleModel([a, b, c], groups=[[0], [1], [2]], stacking="never").eval()
+    ens.predict(batch)
+    assert sorted(calls) == sorted([a.geometry_key, c.geometry_key])  # a and b share one
