@@ -1,5 +1,6 @@
 """Latency of an ensemble of M = 2, 4, 6 members relative to one member (CPU), batched (stacked weights over a
-member-folded batch, `stacking: always`) versus sequential (`stacking: never`), and the pooling share.
+member-folded batch, `stacking: always`) versus sequential (`stacking: never`) and the default (`stacking: auto`),
+and the pooling share.
 
 Members share the demo architecture (random weights: latency only). "One member" is FlowsModel.predict
 (encoder, prior, field, scoring and its own NMS); an ensemble call is EnsembleModel.predict (every member's
@@ -66,15 +67,17 @@ def measure(models: list[FlowsModel], batch: dict, sizes: list[int], repeats: in
     for M in sizes:
         stacked = EnsembleModel(models[:M], groups=[list(range(M))], stacking="always").eval()
         sequential = EnsembleModel(models[:M], groups=[list(range(M))], stacking="never").eval()
+        auto = EnsembleModel(models[:M], groups=[list(range(M))], stacking="auto").eval()
         members = sequential.member_outputs(batch)
         t = interleaved({
             "single": lambda: models[0].predict(batch),
             "batched": lambda e=stacked: e.predict(batch),
             "sequential": lambda e=sequential: e.predict(batch),
+            "auto": lambda e=auto: e.predict(batch),
             "aggregate": lambda e=stacked, m=members: aggregate(m, e.weights, e.aggregation, e.nms_args, e.merge_tol, e.ranking),
         }, repeats)
         med = {k: {c: statistics.median(v[c]) for c in ("wall", "cpu")} for k, v in t.items()}
-        ratio = {k: {c: paired_ratio(t[k][c], t["single"][c]) for c in ("wall", "cpu")} for k in ("batched", "sequential")}
+        ratio = {k: {c: paired_ratio(t[k][c], t["single"][c]) for c in ("wall", "cpu")} for k in ("batched", "sequential", "auto")}
         rows.append({
             "threads": threads,
             "batch_scenes": int(batch["agent_mask"].shape[0]),
@@ -85,12 +88,16 @@ def measure(models: list[FlowsModel], batch: dict, sizes: list[int], repeats: in
             # Latency ratios (wall clock): what the target is about.
             "batched_vs_single_wall": round(ratio["batched"]["wall"], 3),
             "sequential_vs_single_wall": round(ratio["sequential"]["wall"], 3),
+            "auto_vs_single_wall": round(ratio["auto"]["wall"], 3),  # the default (`stacking: auto`)
+            "auto_members_per_pass": auto._auto_chunk(torch.device("cpu"), int(batch["agent_mask"].shape[0]), M),
             # Work ratios (CPU time of all threads).
             "batched_vs_single": round(ratio["batched"]["cpu"], 3),
             "sequential_vs_single": round(ratio["sequential"]["cpu"], 3),
+            "auto_vs_single": round(ratio["auto"]["cpu"], 3),
             "aggregate_fraction_of_sequential": round(med["aggregate"]["cpu"] / med["sequential"]["cpu"], 4),
             "batched_below_M_times_single": ratio["batched"]["wall"] < M,
             "sequential_below_M_times_single": ratio["sequential"]["wall"] < M,
+            "auto_below_M_times_single": ratio["auto"]["wall"] < M,
             "wall_ms": {k: round(v["wall"], 2) for k, v in med.items()},
         })
         print(json.dumps(rows[-1]), flush=True)
@@ -122,13 +129,17 @@ def main() -> None:
                 batch = make_batch(bs, int(data.get("max_agents", 48)), int(data.get("max_map", 160)))
                 rows += measure(models, batch, sizes, args.repeats, threads)
     met = {f"threads{r['threads']}_batch{r['batch_scenes']}_M{r['members']}": {
-        "batched": r["batched_below_M_times_single"], "sequential": r["sequential_below_M_times_single"]} for r in rows}
+        "batched": r["batched_below_M_times_single"], "sequential": r["sequential_below_M_times_single"],
+        "auto": r["auto_below_M_times_single"]} for r in rows}
     result = {
         "device": "cpu", "cpu_count": len(os.sched_getaffinity(0)),
         "config": str(Path(args.config).name), "repeats": args.repeats,
+        # glibc allocator settings in force (see docs/decisions.md "Ensemble execution").
+        "malloc_env": {k: v for k, v in os.environ.items() if k.startswith("MALLOC_")},
         "results": rows,
         "target_met_wall": met,
-        "default_stacking_on_cpu": "stacked when torch uses more than one thread, else sequential (stacking: auto)",
+        "default_stacking_on_cpu": "stacking: auto = stacked passes of at most 8 // batch_scenes members "
+                                   "(auto_members_per_pass; 1 = member by member)",
         "note": "shared 2-core VM whose speed drifts by up to 1.5x within minutes: each ratio is the median of "
                 "per-round ratios to the single member measured in the same round (medians of absolute times beside)",
     }
