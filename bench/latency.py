@@ -21,6 +21,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from flows.config.compose import load_config, to_dict
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
+from flows.io.atomic import atomic_write_text
 from flows.model.flows_model import FlowsModel
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,9 +179,7 @@ def main() -> int:
         }
     report["summary"] = summary
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, args.out)
+    atomic_write_text(args.out, json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
     return 0
 

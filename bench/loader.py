@@ -24,6 +24,7 @@ from data_prep.scenarios import iter_scenarios
 from data_prep.shards import SCHEMA_VERSION, ShardWriter, write_manifest
 from flows.data.collate import collate_scenes
 from flows.data.dataset import SceneDataset
+from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = Path(os.environ.get("FLOWS_SHARED_DIR", REPO.parent / "shared")) / "womd_sample" / "motion_data_one_scenario.tfrecord"
@@ -168,9 +169,7 @@ def main(argv: list[str] | None = None) -> int:
         else:
             result["synthetic"] = {"skipped": "--synthetic 0"}
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = args.out.with_name(f".{args.out.name}.{os.getpid()}.tmp")
-    tmp_out.write_text(json.dumps(result, indent=2) + "\n")
-    os.replace(tmp_out, args.out)
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     return 0
 

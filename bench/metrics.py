@@ -15,6 +15,7 @@ from pathlib import Path
 
 import torch
 
+from flows.io.atomic import atomic_write_text
 from flows.metrics.ground_truth import TargetGroundTruth
 from flows.metrics.motion_metrics import MotionMetrics
 
@@ -96,7 +97,7 @@ def main() -> None:
         "note": "machine shared by ~7 engineers on 2 cores: timings are noisy upper bounds",
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(args.out, json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
 
 

@@ -22,6 +22,7 @@ from data_prep.proto import scenario_pb2
 from data_prep.scenario_features import extract_scene
 from data_prep.shards import ShardWriter
 from data_prep.tfrecord import iter_records, write_records
+from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE = (Path(os.environ.get("FLOWS_SHARED_DIR", REPO.parent / "shared")) / "womd_sample"
@@ -142,9 +143,7 @@ def main() -> int:
             result["synthetic"] = s
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp_out = RESULTS.with_name(RESULTS.name + ".tmp")
-    tmp_out.write_text(json.dumps(result, indent=1) + "\n")
-    os.replace(tmp_out, RESULTS)
+    atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
     return 0
 

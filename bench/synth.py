@@ -20,6 +20,7 @@ import numpy as np
 from data_prep.proto import scenario_pb2
 from data_prep.synth.generate import CURRENT_INDEX, generate_batch, write_synth
 from data_prep.tfrecord import iter_records
+from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results" / "synth.json"
@@ -142,7 +143,7 @@ def main() -> None:
         "multimodality": ambiguity(args.ambiguity_scenes, args.seed + 1),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps(result, indent=1) + "\n")
+    atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
 
 

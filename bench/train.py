@@ -35,6 +35,8 @@ from pathlib import Path
 
 import torch
 
+from flows.io.atomic import atomic_write_text
+
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results" / "train.json"
 CONFIGS = {
@@ -240,9 +242,7 @@ def main() -> int:
         "wall_s": round(time.time() - start, 1),
     }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    tmp_path = RESULTS.with_name(f".{RESULTS.name}.{os.getpid()}.tmp")
-    tmp_path.write_text(json.dumps(report, indent=1) + "\n")
-    os.replace(tmp_path, RESULTS)
+    atomic_write_text(RESULTS, json.dumps(report, indent=1) + "\n")
     print(json.dumps(report, indent=1))
     return 0
 
