@@ -42,3 +42,15 @@ def pick_device(name: str | None) -> Any:
     if name:
         return torch.device(name)
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def comma_list(kind: Callable[[str], Any], what: str) -> Callable[[str], list]:
+    """An argparse `type` for comma-separated values of `kind` (`what` names them in the error)."""
+
+    def parse(text: str) -> list:
+        try:
+            return [kind(v) for v in text.split(",") if v.strip()]
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from e
+
+    return parse

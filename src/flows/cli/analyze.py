@@ -8,16 +8,12 @@ from __future__ import annotations
 
 import argparse
 
-from flows.cli._common import device_arg, guarded, pick_device
+from flows.cli._common import comma_list, device_arg, guarded, pick_device
 
 KINDS = ("transport", "steps", "scale", "horizon", "density", "classes")
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from e
+_int_list = comma_list(int, "integers")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

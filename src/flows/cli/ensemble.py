@@ -10,15 +10,10 @@ from __future__ import annotations
 
 import argparse
 
-from flows.cli._common import guarded
+from flows.cli._common import comma_list, guarded
 from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 
-
-def _weights(text: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",") if x.strip()]
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"--weights: expected comma-separated numbers, got {text!r}") from e
+_weights = comma_list(float, "numbers")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
