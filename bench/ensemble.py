@@ -2,7 +2,8 @@
 member-folded batch, `stacking: always`) versus sequential (`stacking: never`) and the default (`stacking: auto`),
 and the pooling share.
 
-Members share the demo architecture (random weights: latency only). "One member" is FlowsModel.predict
+Members share the demo architecture (random weights: latency only; normalisation statistics of synthetic
+training scenes, so candidates come out in metres with a realistic spread). "One member" is FlowsModel.predict
 (encoder, prior, field, scoring and its own NMS); an ensemble call is EnsembleModel.predict (every member's
 candidates, one pooled aggregation). Each setting (threads x scenes per batch) is measured in interleaved
 rounds; ratios are medians of the per-round ratios to the single member of the same round, so the load
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import torch
 
+from data_prep.normalization import NormalizationAccumulator
 from data_prep.scenario_features import extract_scene
 from data_prep.synth.generate import generate_scenarios
 from flows.config import load_config, to_dict
@@ -33,6 +35,16 @@ from flows.io.atomic import atomic_write_text
 from flows.model.flows_model import FlowsModel
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def train_normalization(num_scenes: int = 64, seed: int = 1) -> dict:
+    """The manifest `normalization` entry of a few synthetic training scenes: members then predict in metres
+    with realistic spread (identity statistics would put every random member's candidates within centimetres
+    of each other, an unrealistic load on duplicate merging)."""
+    acc = NormalizationAccumulator()
+    for scenario in generate_scenarios(num_scenes, seed=seed):
+        acc.add_scene(extract_scene(scenario, "train"))
+    return acc.result()
 
 
 def make_batch(batch_size: int, max_agents: int, max_map: int, seed: int = 0) -> dict:
@@ -117,10 +129,11 @@ def main() -> None:
     cfg = to_dict(load_config(args.config))
     data = cfg.get("data") or {}
     sizes = [int(m) for m in args.members.split(",")]
+    normalization = train_normalization()
     models = []
     for seed in range(max(sizes)):
         torch.manual_seed(seed)
-        models.append(FlowsModel.build(cfg["model"]).eval())
+        models.append(FlowsModel.build(cfg["model"], normalization).eval())
     rows = []
     with torch.no_grad():
         for threads in (int(x) for x in args.threads.split(",")):
