@@ -17,6 +17,7 @@ from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 _PER_MEMBER = (TemporalRefiner,)
 
+
 class CandidateHead(nn.Module):
     """FlowsModel up to the scored candidates (no NMS): encode once, anchors, field steps, scoring."""
 
@@ -64,7 +65,7 @@ class StackedMembers(nn.Module):
     holds the M members' weights (flows.ensemble.stacked_layers) and applies weight m to block m,
     so each op runs once for all members. Weights are stacked with torch.func.stack_module_state.
     (A torch.func.vmap pass over the same stacked weights measured ~1.5x slower than running the
-    members one by one on CPU: it decomposes linear and layer_norm; this form is not.)
+    members one by one on CPU: it decomposes linear and layer_norm into several ops each; docs/decisions.md.)
     """
 
     def __init__(self, models: list[FlowsModel]) -> None:
