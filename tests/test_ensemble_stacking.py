@@ -91,3 +91,23 @@ def test_stacking_is_saved_loaded_and_validated(paths, tmp_path, capsys):
         load_ensemble(bad)
     with pytest.raises(EnsembleError, match="stacking"):
         build_from_files(paths, stacking="sometimes")
+
+
+@pytest.mark.parametrize(("overrides", "steps"), [({"field": {"enabled": False}}, 1), ({}, 3), ({"prior": {"samples": 2}}, 2)])
+def test_stacked_equals_sequential_for_other_members_and_steps(overrides, steps, batch):
+    """Prior-only members, several field steps, several samples per mode: the folded pass still equals the sequence."""
+    models = [_module(70 + seed, **overrides).ema_model.eval() for seed in range(2)]
+    stacked = EnsembleModel(models, groups=[[0, 1]], stacking="always").eval()
+    never = EnsembleModel(models, groups=[[0, 1]], stacking="never").eval()
+    for a, b in zip(stacked.member_outputs(batch, steps=steps), never.member_outputs(batch, steps=steps), strict=True):
+        torch.testing.assert_close(a.candidates, b.candidates, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(a.selection, b.selection, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(a.confidence, b.confidence, atol=1e-5, rtol=1e-5)
+
+
+def test_stacked_gaussian_base_members_run():
+    """Field-only members (N(0, I) base, random): the folded pass gives finite candidates of the right shape."""
+    models = [_module(80 + seed, prior={"enabled": False}).ema_model.eval() for seed in range(2)]
+    b = random_batch(batch_size=2, num_agents=12, num_map=16, num_targets=3, seed=6)
+    out = EnsembleModel(models, groups=[[0, 1]], stacking="always").eval().predict(b)
+    assert out["trajectory"].shape[:3] == (2, 3, 6) and bool(torch.isfinite(out["trajectory"]).all())
