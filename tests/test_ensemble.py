@@ -89,8 +89,9 @@ def test_ensemble_of_a_model_with_itself_equals_the_model(tmp_path, batch):
             for stack in (True, False):
                 ens = _ensemble(build_from_files([a, a, a], weights=[1, 2, 1]), stack, aggregation, ranking)
                 out = ens.predict(batch)
-                assert torch.allclose(out["trajectory"], ref["trajectory"], atol=1e-5), (aggregation, ranking, stack)
-                assert torch.allclose(out["score"], ref["score"], atol=1e-5), (aggregation, ranking, stack)
+                valid = batch["target_mask"]  # padded targets carry no prediction (all-zero candidates)
+                assert torch.allclose(out["trajectory"][valid], ref["trajectory"][valid], atol=1e-5), (aggregation, ranking, stack)
+                assert torch.allclose(out["score"][valid], ref["score"][valid], atol=1e-5), (aggregation, ranking, stack)
 
 
 def test_stacked_equals_sequential(tmp_path, batch):

@@ -28,7 +28,10 @@ def test_one_step_is_one_explicit_euler_step_with_d_one():
         assert torch.allclose(model.refine(a, base.mode, ctx, steps=1), explicit, atol=1e-6)
         pred = model.predict(batch, steps=1)
         expected = model.normalizer.denormalize(explicit, batch["target_type"])
-        assert torch.allclose(pred["candidates"], expected, atol=1e-5)
+        valid = batch["target_mask"]
+        assert not valid.all()  # the batch has padding: predict runs valid targets only, zeros elsewhere
+        assert torch.allclose(pred["candidates"][valid], expected[valid], atol=1e-5)
+        assert (pred["candidates"][~valid] == 0).all() and (pred["candidate_score"][~valid] == 0).all()
         # n steps: X <- X + (1/n) s(X, i/n, 1/n)
         x = a
         for i in range(4):
@@ -61,7 +64,8 @@ def test_prior_only_mode_predicts_the_anchor_means():
         pred = model.predict(batch)
         out = model.prior(model.encode(batch).target_context)
     mu_m = model.normalizer.denormalize(out.mu, batch["target_type"])
-    assert torch.allclose(pred["candidates"], mu_m, atol=1e-5)
+    valid = batch["target_mask"]
+    assert torch.allclose(pred["candidates"][valid], mu_m[valid], atol=1e-5)
     assert pred["trajectory"].shape == (2, 3, 6, 80, 2)
 
 

@@ -37,12 +37,8 @@ class CandidateHead(nn.Module):
 
         `geometry`: the batch's weight-free neighbourhoods, shared by the members (None: computed here).
         """
-        m = self.model
-        ctx = m.encode(batch, geometry)  # the only encoder pass of this member for the batch
-        base = m.base(ctx, tau, generator)
-        cand = m.refine(base.anchors, base.mode, ctx, steps)
-        conf, selection = m.score(cand, base.init_logit, ctx)
-        return m.normalizer.denormalize(cand, batch["target_type"]), selection, conf
+        cand, conf, selection = self.model.candidates(batch, steps, tau, generator, geometry)  # one encoder pass
+        return cand, selection, conf
 
 
 @torch.no_grad()

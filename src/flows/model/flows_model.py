@@ -151,14 +151,51 @@ class FlowsModel(nn.Module):
         prob = torch.gather(conf, 2, index).softmax(-1)
         return {"trajectory": traj, "score": prob, "index": index}
 
+    def candidates(
+        self,
+        batch: dict,
+        steps: int = 1,
+        tau: float = 0.0,
+        generator: torch.Generator | None = None,
+        geometry: SceneGeometry | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Scored candidates: (candidates [B, N, Q, T, 2] metres, target frame; conf_logit [B, N, Q]; selection logit [B, N, Q]).
+
+        Only valid targets go through the prior, the field and the scorer (each target is its own
+        row: they never see each other); padded targets get zeros. One host sync per call.
+        """
+        ctx = self.encode(batch, geometry)
+        mask = batch["target_mask"]  # [B, N]
+        B, N = mask.shape
+        rows = mask.reshape(-1).nonzero().squeeze(1)  # [R] valid (scene, target) pairs, scene-major
+        if rows.numel() == 0:  # nothing to predict (a batch of padding only)
+            zeros = ctx.target_context.new_zeros(B, N, self.num_candidates)
+            return zeros.new_zeros(B, N, self.num_candidates, self.future_steps, 2), zeros, zeros.clone()
+
+        def per_target(x: torch.Tensor) -> torch.Tensor:
+            return x.reshape(B * N, 1, *x.shape[2:])[rows]  # [R, 1, ...]
+
+        def scattered(x: torch.Tensor) -> torch.Tensor:
+            full = x.new_zeros(B * N, *x.shape[2:])
+            full[rows] = x[:, 0]
+            return full.reshape(B, N, *x.shape[2:])
+
+        packed = SceneContext(
+            tokens=ctx.tokens[:0], token_pose=ctx.token_pose[:0], token_mask=ctx.token_mask[:0],  # per-target parts only
+            target_context=per_target(ctx.target_context),  # [R, 1, D]
+            memory=per_target(ctx.memory),  # [R, 1, Km, D]
+            memory_mask=per_target(ctx.memory_mask),  # [R, 1, Km]
+        )
+        base = self.base(packed, tau, generator)
+        cand = self.refine(base.anchors, base.mode, packed, steps)
+        conf, selection = self.score(cand, base.init_logit, packed)
+        cand_m = self.normalizer.denormalize(cand, batch["target_type"].reshape(B * N, 1)[rows])  # [R, 1, Q, T, 2]
+        return scattered(cand_m), scattered(conf), scattered(selection)
+
     @torch.no_grad()
     def predict(self, batch: dict, steps: int = 1, tau: float = 0.0, generator: torch.Generator | None = None) -> dict:
         """Contracts §5: trajectory [B, N, 6, T, 2] metres (target frame), score [B, N, 6], candidates, candidate_score."""
-        ctx = self.encode(batch)
-        base = self.base(ctx, tau, generator)
-        cand = self.refine(base.anchors, base.mode, ctx, steps)
-        conf, selection = self.score(cand, base.init_logit, ctx)
-        cand_m = self.normalizer.denormalize(cand, batch["target_type"])
+        cand_m, conf, selection = self.candidates(batch, steps, tau, generator)
         out = self.select(cand_m, conf, selection)
         out.update(candidates=cand_m, candidate_score=selection, candidate_conf=conf)
         return out
