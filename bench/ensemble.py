@@ -86,7 +86,7 @@ def measure(models: list[FlowsModel], batch: dict, sizes: list[int], repeats: in
             "batched": lambda e=stacked: e.predict(batch),
             "sequential": lambda e=sequential: e.predict(batch),
             "auto": lambda e=auto: e.predict(batch),
-            "aggregate": lambda e=stacked, m=members: aggregate(m, e.weights, e.aggregation, e.nms_args, e.merge_tol, e.ranking),
+            "aggregate": lambda e=stacked, m=members: aggregate(m, e.weights, e.aggregation, e.nms_args, e.merge_tol, e.ranking, batch["target_mask"]),
         }, repeats)
         med = {k: {c: statistics.median(v[c]) for c in ("wall", "cpu")} for k, v in t.items()}
         ratio = {k: {c: paired_ratio(t[k][c], t["single"][c]) for c in ("wall", "cpu")} for k in ("batched", "sequential", "auto")}

@@ -66,8 +66,9 @@ def test_ensemble_of_one_equals_the_model(tmp_path, batch):
     for ckpt in (_export(tmp_path, "a.ckpt", module), _training_ckpt(tmp_path, "a_train.ckpt", module)):
         out = _ensemble(build_from_files([ckpt])).predict(batch)
         assert torch.equal(out["candidates"], ref["candidates"])
-        assert torch.allclose(out["trajectory"], ref["trajectory"], atol=1e-6)
-        assert torch.allclose(out["score"], ref["score"], atol=1e-6)
+        valid = batch["target_mask"]  # padded targets carry no prediction (all-zero candidates)
+        assert torch.allclose(out["trajectory"][valid], ref["trajectory"][valid], atol=1e-6)
+        assert torch.allclose(out["score"][valid], ref["score"][valid], atol=1e-6)
         assert torch.allclose(out["candidate_score"].softmax(-1), ref["candidate_score"].softmax(-1), atol=1e-6)
 
 

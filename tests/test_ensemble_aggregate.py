@@ -226,3 +226,15 @@ def test_merge_finds_copies_in_pools_of_more_than_25_candidates():
     b = MemberCandidates(a.candidates + 2e-3, a.selection, a.confidence)
     far = merge_duplicates(pool([a, b, a], normalize_weights(None, 3)))
     assert (far.mass[..., 12:24] > 0).all()
+
+
+def test_target_mask_spares_padded_targets_the_duplicate_search():
+    a = _member(13)
+    pooled = pool([a, a], normalize_weights(None, 2))
+    mask = torch.tensor([[True, False, True], [False, True, True]])
+    m = merge_duplicates(pooled, target_mask=mask)
+    assert (m.mass[mask][:, 6:] == 0).all()  # valid targets: the copy merged into member 0
+    assert torch.equal(m.mass[~mask], pooled.mass[~mask])  # padded targets: left as they are
+    out = aggregate([a, a], normalize_weights(None, 2), target_mask=mask)
+    ref = _single_model(a)
+    assert torch.allclose(out["trajectory"][mask], ref["trajectory"][mask], atol=1e-5)

@@ -79,13 +79,14 @@ def pool(members: list[MemberCandidates], weights: torch.Tensor, ranking: str = 
                             torch.cat(selection, -1))
 
 
-def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandidates:
+def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3, target_mask: torch.Tensor | None = None) -> PooledCandidates:
     """Candidates of different members within `tol` metres (RMS over the trajectory) become one.
 
     The later one gives its scores to the earlier one and takes its exact trajectory with the
     `_MERGED` order score: an exact copy is suppressed by NMS exactly when its representative
     is, and clusters with it, so agreeing members reinforce one hypothesis instead of spending
     the padding slots on copies (an ensemble of a model with itself equals the model).
+    `target_mask` [B, N], if given, limits the search to valid targets.
     """
     cand = pooled.candidates
     B, N, P, T, _ = cand.shape
@@ -97,6 +98,8 @@ def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3) -> PooledCandi
     # 2-d test, cheap next to the [P, P] trajectory distances, which are then computed only for
     # the targets holding such a pair (1 % margin against rounding: the exact test decides).
     maybe = ((pairwise_sq_dist(cand[..., -1, :]) < 1.01 * tol * tol * T) & allowed).any(-1).any(-1)  # [B, N]
+    if target_mask is not None:
+        maybe = maybe & target_mask  # padded targets (all-zero candidates) are left as they are
     rows = maybe.nonzero(as_tuple=True)
     if rows[0].numel() == 0:
         return pooled  # no pair can be a duplicate: every candidate represents itself
@@ -203,6 +206,7 @@ def aggregate(
     nms_args: dict | None = None,
     merge_tol: float = 1e-3,
     ranking: str = DEFAULT_RANKING,
+    target_mask: torch.Tensor | None = None,
 ) -> dict:
     """Members' candidates -> dict(trajectory [B, N, 6, T, 2], score [B, N, 6], index [B, N, 6] into the pool,
     candidates [B, N, P, T, 2], candidate_score / candidate_conf [B, N, P] (log of the weighted per-member
@@ -211,16 +215,19 @@ def aggregate(
     Where the members' candidates of a target coincide (single_member: an ensemble of one, or of a
     model with copies of itself) the target gets that model's own output, its NMS in its selection
     order: pooling one model's candidates adds nothing to it, so the ensemble must not change it
-    (the aggregation and ranking choices decide only between members that differ).
+    (the aggregation and ranking choices decide only between members that differ). `target_mask`
+    [B, N], if given, spares padded targets (all-zero candidates) the duplicate search.
     """
     if method not in AGGREGATIONS:
         raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {method!r}")
     if ranking not in RANKINGS:
         raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
     pooled = pool(members, weights.to(members[0].candidates.device), ranking)
-    merged = merge_duplicates(pooled, merge_tol)
+    merged = merge_duplicates(pooled, merge_tol, target_mask)
     out = select_nms(merged, nms_args) if method == "nms" else select_cluster(merged, **dict(nms_args or {}))
     single = single_member(merged)  # [B, N]
+    if target_mask is not None:
+        single = single & target_mask
     if bool(single.any()):
         own = select_nms(replace(merged, order=merged.selection), nms_args)
         for key in ("trajectory", "score", "index"):

@@ -152,4 +152,5 @@ class EnsembleModel(nn.Module):
         """Contracts §5: trajectory [B, N, 6, T, 2] metres (target frame), score [B, N, 6] (sum to 1),
         candidates [B, N, P, T, 2] (pooled, member order), candidate_score [B, N, P] (log weighted per-member softmax of the selection logits)."""
         members = self.member_outputs(batch, steps, tau, generator)
-        return aggregate(members, self.weights, self.aggregation, self.nms_args, self.merge_tol, self.ranking)
+        return aggregate(members, self.weights, self.aggregation, self.nms_args, self.merge_tol, self.ranking,
+                         batch["target_mask"])
