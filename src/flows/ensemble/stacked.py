@@ -18,29 +18,6 @@ from flows.model.scene_geometry import SceneGeometry, scene_geometry
 _PER_MEMBER = (TemporalRefiner,)
 
 
-class CandidateHead(nn.Module):
-    """FlowsModel up to the scored candidates (no NMS): encode once, anchors, field steps, scoring."""
-
-    def __init__(self, model: FlowsModel) -> None:
-        super().__init__()
-        self.model = model
-
-    def forward(
-        self,
-        batch: dict,
-        steps: int = 1,
-        tau: float = 0.0,
-        generator: torch.Generator | None = None,
-        geometry: SceneGeometry | None = None,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """-> candidates [B, N, Q, T, 2] metres (target frame), selection logits [B, N, Q], confidence logits [B, N, Q].
-
-        `geometry`: the batch's weight-free neighbourhoods, shared by the members (None: computed here).
-        """
-        cand, conf, selection = self.model.candidates(batch, steps, tau, generator, geometry)  # one encoder pass
-        return cand, selection, conf
-
-
 @torch.no_grad()
 def member_candidates(
     model: FlowsModel,
@@ -51,7 +28,8 @@ def member_candidates(
     geometry: SceneGeometry | None = None,
 ) -> MemberCandidates:
     """One member's scored candidates for a batch (`geometry`: its shared neighbourhoods, or None)."""
-    return MemberCandidates(*CandidateHead(model)(batch, steps, tau, generator, geometry))
+    cand, conf, selection = model.candidates(batch, steps, tau, generator, geometry)  # one encoder pass
+    return MemberCandidates(cand, selection, conf)
 
 
 class StackedMembers(nn.Module):
@@ -127,7 +105,7 @@ class StackedMembers(nn.Module):
         folded = {k: _fold(v, B, M) for k, v in batch.items()}
         folded_geometry = SceneGeometry(**{f.name: _fold(getattr(geometry, f.name), B, M) for f in fields(geometry)})
         self.model.train(self.training)
-        cand, selection, conf = CandidateHead(self.model)(folded, steps, tau, None, folded_geometry)  # [M * B, N, Q, ...]
+        cand, conf, selection = self.model.candidates(folded, steps, tau, None, folded_geometry)  # [M * B, N, Q, ...]
         return [MemberCandidates(c, s, f) for c, s, f in zip(cand.chunk(M), selection.chunk(M), conf.chunk(M), strict=True)]
 
 
