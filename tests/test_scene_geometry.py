@@ -7,9 +7,9 @@ import torch
 from batch_factory import random_batch
 from test_ensemble import _module
 
+from flows.data.collate import select_scenes
 from flows.ensemble import ensemble_model
 from flows.ensemble.ensemble_model import EnsembleModel
-from flows.losses.objective import _select_scenes
 from flows.model import encoder
 from flows.model.scene_geometry import scene_geometry
 
@@ -32,7 +32,7 @@ def test_select_scenes_is_the_geometry_of_the_sub_batch(batch):
     full = scene_geometry(batch, 6, 8)
     scenes = torch.tensor([0, 2])
     sub = full.select_scenes(scenes)
-    ref = scene_geometry(_select_scenes(batch, scenes, 3), 6, 8)
+    ref = scene_geometry(select_scenes(batch, scenes, 3), 6, 8)
     for name in ("nbr_index", "nbr_valid", "nbr_rel_pose", "mem_index", "mem_valid", "mem_rel_pose", "target_pose"):
         assert torch.equal(getattr(sub, name), getattr(ref, name)), name
 

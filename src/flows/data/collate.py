@@ -57,3 +57,17 @@ def collate_scenes(samples: Sequence[dict[str, Any]]) -> dict[str, Any]:
         gt[key] = torch.from_numpy(_pad_stack([s["gt"][key] for s in samples]))
     batch["gt"] = gt
     return batch
+
+
+def select_scenes(batch: dict, scenes: torch.Tensor, num_scenes: int) -> dict:
+    """The batch of the given scene rows [S] (repeats allowed): every per-scene tensor or list (leading dim num_scenes) is indexed."""
+    rows = scenes.tolist()
+    out = {}
+    for key, value in batch.items():
+        if torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == num_scenes:
+            out[key] = value.index_select(0, scenes.to(value.device))
+        elif isinstance(value, (list, tuple)) and len(value) == num_scenes:
+            out[key] = [value[i] for i in rows]
+        else:
+            out[key] = value
+    return out

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import fields
 
 import torch
 from torch import nn
 from torch.func import stack_module_state
 
+from flows.data.collate import select_scenes
 from flows.ensemble.aggregate import MemberCandidates
 from flows.ensemble.stacked_layers import STACKED_LAYERS, PerMember
 from flows.model.flows_model import FlowsModel
@@ -102,18 +102,11 @@ class StackedMembers(nn.Module):
         if geometry is None:
             geometry = scene_geometry(batch, *self.geometry_key)
         B = batch["agent_mask"].shape[0]
-        folded = {k: _fold(v, B, M) for k, v in batch.items()}
-        folded_geometry = SceneGeometry(**{f.name: _fold(getattr(geometry, f.name), B, M) for f in fields(geometry)})
+        rows = torch.arange(B, device=batch["agent_mask"].device).repeat(M)  # scene b of member m at m * B + b
+        folded, folded_geometry = select_scenes(batch, rows, B), geometry.select_scenes(rows)
         self.model.train(self.training)
         cand, conf, selection = self.model.candidates(folded, steps, tau, None, folded_geometry)  # [M * B, N, Q, ...]
         return [MemberCandidates(c, s, f) for c, s, f in zip(cand.chunk(M), selection.chunk(M), conf.chunk(M), strict=True)]
-
-
-def _fold(value, batch_size: int, members: int):
-    """A batch entry repeated `members` times along its scene axis (non-tensors and other shapes unchanged)."""
-    if isinstance(value, torch.Tensor) and value.dim() >= 1 and value.shape[0] == batch_size:
-        return value.repeat(members, *([1] * (value.dim() - 1)))
-    return value
 
 
 def _set_submodule(root: nn.Module, name: str, module: nn.Module) -> None:

@@ -6,6 +6,7 @@ from dataclasses import fields
 
 import torch
 
+from flows.data.collate import select_scenes
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
 from flows.losses.masking import ade, masked_mean, per_step_mean
 from flows.losses.prior_losses import (
@@ -25,20 +26,6 @@ LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
 
 def _detached(ctx: SceneContext) -> SceneContext:
     return SceneContext(**{f.name: getattr(ctx, f.name).detach() for f in fields(ctx)})
-
-
-def _select_scenes(batch: dict, scenes: torch.Tensor, num_scenes: int) -> dict:
-    """The sub-batch of the given scene rows: every per-scene tensor or list (leading dim num_scenes) is indexed."""
-    rows = scenes.tolist()
-    out = {}
-    for key, value in batch.items():
-        if torch.is_tensor(value) and value.dim() > 0 and value.shape[0] == num_scenes:
-            out[key] = value.index_select(0, scenes.to(value.device))
-        elif isinstance(value, (list, tuple)) and len(value) == num_scenes:
-            out[key] = [value[i] for i in rows]
-        else:
-            out[key] = value
-    return out
 
 
 class FlowsObjective:
@@ -135,7 +122,7 @@ class FlowsObjective:
             scenes = torch.unique(b)  # sorted
             if scenes.numel() < B:
                 sub_geometry = None if geometry is None else geometry.select_scenes(scenes)
-                tctx = teacher.encode(_select_scenes(batch, scenes, B), sub_geometry)
+                tctx = teacher.encode(select_scenes(batch, scenes, B), sub_geometry)
                 b_ctx = torch.searchsorted(scenes, b)  # row of each pair's scene in the sub-batch
             else:
                 tctx, b_ctx = teacher.encode(batch, geometry), b
