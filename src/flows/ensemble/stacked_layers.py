@@ -11,6 +11,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model.weight_groups import grouped_product
+
 
 def _stacked(tensors: list[torch.Tensor]) -> nn.Parameter:
     return nn.Parameter(torch.stack([t.detach() for t in tensors]), requires_grad=False)
@@ -28,13 +30,7 @@ class StackedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [G * R, ..., in] -> [G * R, ..., out]."""
-        G, in_dim, out_dim = self.weight_t.shape
-        xg = x.reshape(G, -1, in_dim)
-        if self.bias is None:
-            y = torch.bmm(xg, self.weight_t)
-        else:
-            y = torch.baddbmm(self.bias[:, None, :], xg, self.weight_t)
-        return y.reshape(*x.shape[:-1], out_dim)
+        return grouped_product(x, self.weight_t, self.bias)
 
 
 class StackedLayerNorm(nn.Module):

@@ -23,12 +23,14 @@ def weight_groups(weight: torch.Tensor, ndim: int) -> torch.Tensor:
 
 def grouped_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
     """x [G * R, ..., in] (G blocks along the leading axes), weight [G, out, in], bias [G, out] -> [G * R, ..., out]."""
-    G, out_dim, in_dim = weight.shape
-    if G == 1:
+    if weight.shape[0] == 1:
         return F.linear(x, weight[0], None if bias is None else bias[0])
+    return grouped_product(x, weight.transpose(1, 2), bias)
+
+
+def grouped_product(x: torch.Tensor, weight_t: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """x [G * R, ..., in] @ weight_t [G, in, out] per block (+ bias [G, out]) -> [G * R, ..., out]."""
+    G, in_dim, out_dim = weight_t.shape
     xg = x.reshape(G, -1, in_dim)  # [G, R', in]
-    if bias is None:
-        y = torch.bmm(xg, weight.transpose(1, 2))
-    else:
-        y = torch.baddbmm(bias[:, None, :], xg, weight.transpose(1, 2))
+    y = torch.bmm(xg, weight_t) if bias is None else torch.baddbmm(bias[:, None, :], xg, weight_t)
     return y.reshape(*x.shape[:-1], out_dim)
