@@ -106,6 +106,19 @@ class EnsembleModel(nn.Module):
             self._stacked_cache[key] = cached
         return cached[1]
 
+    def _runs(self, gi: int, batch_size: int) -> list[tuple[list[int], FlowsModel | StackedMembers]]:
+        """How group gi runs on a batch: (member indices, one model or one stacked pass) in member order."""
+        g, runner = self.groups[gi], self.runners[str(gi)]
+        if not isinstance(runner, nn.ModuleList):  # one member, or stacked for good ("always")
+            return [(g, runner)]
+        device = next(runner[0].parameters()).device
+        chunk = self._auto_chunk(device, batch_size, len(g)) if self.stacking == "auto" else 1  # "never": one by one
+        runs = []
+        for s in range(0, len(g), chunk):
+            part = list(runner[s:s + chunk])
+            runs.append((g[s:s + chunk], part[0] if len(part) == 1 else self._stacked((gi, s, s + len(part)), part, device)))
+        return runs
+
     @torch.no_grad()
     def member_outputs(self, batch: dict, steps: int = 1, tau: float = 0.0,
                        generator: torch.Generator | None = None) -> list[MemberCandidates]:
@@ -122,29 +135,16 @@ class EnsembleModel(nn.Module):
                 geometries[key] = scene_geometry(batch, *key)
             return geometries[key]
 
-        for gi, g in enumerate(self.groups):
-            runner = self.runners[str(gi)]
-            if isinstance(runner, nn.ModuleList) and self.stacking == "auto":
-                device = next(runner[0].parameters()).device
-                chunk = self._auto_chunk(device, int(batch["agent_mask"].shape[0]), len(g))
-                if chunk > 1:
-                    for s in range(0, len(g), chunk):
-                        part = list(runner[s:s + chunk])
-                        if len(part) == 1:
-                            out[g[s]] = member_candidates(part[0], batch, steps, tau, generator, geometry(part[0].geometry_key))
-                            continue
-                        stacked = self._stacked((gi, s, s + len(part)), part, device)
-                        for i, mc in zip(g[s:s + len(part)], stacked(batch, steps, tau, geometry(stacked.geometry_key)), strict=True):
-                            out[i] = mc
-                    continue
-            if isinstance(runner, StackedMembers):
-                for i, mc in zip(g, runner(batch, steps, tau, geometry(runner.geometry_key)), strict=True):
+        batch_size = int(batch["agent_mask"].shape[0])
+        for gi in range(len(self.groups)):
+            for indices, runner in self._runs(gi, batch_size):
+                geo = geometry(runner.geometry_key)
+                if isinstance(runner, StackedMembers):
+                    outputs = runner(batch, steps, tau, geo)
+                else:
+                    outputs = [member_candidates(runner, batch, steps, tau, generator, geo)]
+                for i, mc in zip(indices, outputs, strict=True):
                     out[i] = mc
-            elif isinstance(runner, nn.ModuleList):
-                for i, member in zip(g, runner, strict=True):
-                    out[i] = member_candidates(member, batch, steps, tau, generator, geometry(member.geometry_key))
-            else:
-                out[g[0]] = member_candidates(runner, batch, steps, tau, generator, geometry(runner.geometry_key))
         return out  # type: ignore[return-value]
 
     @torch.no_grad()
