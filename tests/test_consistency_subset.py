@@ -5,21 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 from batch_factory import random_batch
-from tiny_model import tiny_config
+from tiny_model import student_and_teacher
 
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps
 from flows.losses.objective import FlowsObjective
-from flows.model.flows_model import FlowsModel
-
-
-def _models(pairing: str):
-    torch.manual_seed(0)
-    model = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
-    teacher = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
-    for m in (model, teacher):  # the field's output layer starts at zero; make it non-trivial
-        torch.nn.init.normal_(m.field.out.weight, std=0.05)
-        m.eval()
-    return model, teacher
 
 
 @pytest.mark.parametrize("teacher_context", ["ema", "student"])
@@ -27,7 +16,7 @@ def _models(pairing: str):
 @pytest.mark.parametrize("pairing", ["wta", "uniform"])
 def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_base, pairing):
     batch = random_batch(batch_size=4, num_targets=3, seed=11)
-    model, teacher = _models(pairing)
+    model, teacher = student_and_teacher(pairing)
     obj = FlowsObjective(consistency_fraction=0.4, teacher_context=teacher_context, consistency_base=consistency_base)
     ctx = model.encode(batch)
     base = model.base(ctx, 0.0)
@@ -60,7 +49,7 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
 
 def test_no_consistency_pair_leaves_the_teacher_idle():
     batch = random_batch(batch_size=2, seed=2)
-    model, teacher = _models("wta")
+    model, teacher = student_and_teacher("wta")
     calls = []
     teacher.encode = lambda b: calls.append(b)  # must not be called
     ctx = model.encode(batch)

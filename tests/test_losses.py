@@ -7,7 +7,7 @@ import math
 
 import torch
 from batch_factory import random_batch
-from tiny_model import tiny_config
+from tiny_model import student_and_teacher, tiny_config
 
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
@@ -182,12 +182,7 @@ def test_step_sampler_ranges():
 
 
 def _objective_run(batch, pairing="wta", seed=0):
-    torch.manual_seed(0)
-    model = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
-    teacher = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
-    for m in (model, teacher):  # the field's output layer starts at zero; make it non-trivial
-        torch.nn.init.normal_(m.field.out.weight, std=0.05)
-        m.eval()
+    model, teacher = student_and_teacher(pairing)
     obj = FlowsObjective(consistency_fraction=0.5)
     torch.manual_seed(seed)
     return obj(model, batch, teacher=teacher)

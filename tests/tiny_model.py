@@ -5,7 +5,10 @@ from __future__ import annotations
 import copy
 from pathlib import Path
 
+import torch
 import yaml
+
+from flows.model.flows_model import FlowsModel
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -29,3 +32,14 @@ def tiny_config(**model_overrides: dict) -> dict:
     cfg["optim"]["total_steps"] = 100
     cfg["optim"]["warmup_steps"] = 0
     return cfg
+
+
+def student_and_teacher(pairing: str = "wta"):
+    """Two tiny FlowsModels (seed 0, in eval mode) whose field outputs are non-trivial: a student and its teacher."""
+    torch.manual_seed(0)
+    model = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
+    teacher = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
+    for m in (model, teacher):  # the field's output layer starts at zero; make it non-trivial
+        torch.nn.init.normal_(m.field.out.weight, std=0.05)
+        m.eval()
+    return model, teacher
