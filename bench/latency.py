@@ -103,7 +103,7 @@ def bench_config(name: str, model_cfg: dict, sizes: dict, batches: tuple[int, ..
         batch = synthetic_batch(B, **sizes)
         ctx = model.encode(batch)
         base = model.base(ctx, 0.0)
-        cand = model.refine(base.anchors, base.mode, ctx, 1)
+        cand = model.refine(base.anchors, base.slot, ctx, 1)
 
         def scoring_nms(ctx=ctx, base=base, cand=cand, batch=batch):
             conf, sel = model.score(cand, base.init_logit, ctx)
@@ -112,7 +112,7 @@ def bench_config(name: str, model_cfg: dict, sizes: dict, batches: tuple[int, ..
         fns = {
             "encoder": lambda batch=batch: model.encode(batch),
             "prior": lambda ctx=ctx: model.base(ctx, 0.0),
-            "field": lambda ctx=ctx, base=base: model.refine(base.anchors, base.mode, ctx, 1),
+            "field": lambda ctx=ctx, base=base: model.refine(base.anchors, base.slot, ctx, 1),
             "scoring_nms": scoring_nms,
         }
         fns.update({f"steps{n}": (lambda batch=batch, n=n: model.predict(batch, steps=n)) for n in STEPS})

@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from flows.analysis import classes, density, horizon, scale, steps, transport
+from flows.analysis import classes, density, horizon, scale, smoothness, steps, transport
 from flows.analysis.common import open_inputs
 from flows.analysis.report import fmt, markdown_table, write_json, write_png, write_text
 
@@ -177,6 +177,7 @@ def analyse(ckpt: Path, val: Path, seed: int, field: bool, bins: tuple) -> dict[
     out["horizon"] = horizon.analyze(inputs()).data
     out["density"] = density.analyze(inputs()).data
     out["density_data_bins"] = density.analyze(inputs(), bins).data
+    out["smoothness"] = smoothness.analyze(inputs()).data
     if field:
         out["steps"] = steps.analyze(inputs()).data
         out["scale"] = scale.analyze(inputs()).data
@@ -197,6 +198,11 @@ def headline(a: dict[str, Any]) -> dict[str, Any]:
         h["transport_reduction_vs_min_q"] = t["reduction_vs_gaussian_min_q"]
     if "displacement" in t["rms"]:
         h["displacement_rms"] = t["rms"]["displacement"]["mean"]
+    sm = a["smoothness"]["rows"][0]
+    h["roughness"], h["roughness_gt"], h["roughness_ratio"] = sm["prediction"], sm["ground_truth"], sm["ratio"]
+    if "scale" in a:
+        first = next(r for r in a["scale"]["rows"] if r["t"] == 0.0 and r["d"] == 1.0)
+        h["cosine_t0_d1"], h["displacement_norm_ratio_t0_d1"] = first["cosine"], first["displacement_rms"] / first["target_rms"]
     if "steps" in a:
         rows = a["steps"]["rows"]
         h["steps_mAP"] = {r["steps"]: r["mAP"] for r in rows}
@@ -246,32 +252,53 @@ def mean_rows(tables: list[list[dict[str, Any]]]) -> list[dict[str, Any]]:
 
 
 def claims(agg: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
-    """Issue 7 item 3, each with the numbers, confirmed or refuted."""
+    """The targets of issue 17 (and the transport claim of issue 7), each with its numbers, holding or not."""
     out = []
 
     def m(name: str, key: str) -> float | None:
         return (agg.get(name) or {}).get(key, {}).get("mean")
 
-    others = [n for n in ("gaussian_cfm", "field_only", "prior_only") if n in agg]
-    if "prior_field" in agg and others:
-        pf_map, pf_ade = m("prior_field", "mAP"), m("prior_field", "minADE")
-        best_map = max(others, key=lambda n: m(n, "mAP"))
-        best_ade = min(others, key=lambda n: m(n, "minADE"))
-        ok = pf_map > m(best_map, "mAP") and pf_ade < m(best_ade, "minADE")
-        out.append({"claim": "at one step, prior + field beats the other three on minADE and mAP", "holds": bool(ok),
-                    "numbers": {"prior_field_mAP": pf_map, f"best_other_mAP ({best_map})": m(best_map, "mAP"),
-                                "prior_field_minADE": pf_ade, f"best_other_minADE ({best_ade})": m(best_ade, "minADE")}})
+    def sd(name: str, key: str) -> float:
+        return float((agg.get(name) or {}).get(key, {}).get("std") or 0.0)
+
+    for other in ("prior_only", "anchors_only"):
+        if "prior_field" in agg and other in agg:
+            nums, ok = {}, True
+            for key, sign in (("minADE", -1.0), ("mAP", 1.0)):
+                margin = sign * (m("prior_field", key) - m(other, key))  # > 0: prior + field is better
+                need = max(sd("prior_field", key), sd(other, key))
+                nums.update({f"prior_field_{key}": m("prior_field", key), f"{other}_{key}": m(other, key),
+                             f"{key}_margin": margin, f"{key}_larger_seed_std": need})
+                ok = ok and margin > need
+            out.append({"claim": f"at one step, prior + field beats {other} on minADE and on mAP, each by more than the "
+                                 "larger of the two seed standard deviations", "holds": bool(ok), "numbers": nums})
     if "prior_field" in agg and "steps_mAP_range" in agg["prior_field"]:
         r = m("prior_field", "steps_mAP_range")
-        out.append({"claim": "prior + field varies by at most 0.01 mAP from 1 to 16 steps", "holds": bool(r <= 0.01),
-                    "numbers": {"prior_field_mAP_range": r, "paper_womd": 0.0017}})
-    if "gaussian_cfm" in agg and "steps_mAP_best_minus_1" in agg["gaussian_cfm"]:
-        g = m("gaussian_cfm", "steps_mAP_best_minus_1")
-        pf = m("prior_field", "steps_mAP_best_minus_1") if "prior_field" in agg else None
-        out.append({"claim": "Gaussian CFM without the field loses clearly at 1 step "
-                             "(its best multi-step mAP exceeds its 1-step mAP by > 0.01)",
-                    "holds": bool(g > 0.01),
-                    "numbers": {"gaussian_cfm_best_minus_1step_mAP": g, "prior_field_best_minus_1step_mAP": pf}})
+        ade = [v["mean"] for v in agg["prior_field"]["steps_minADE"].values()]
+        ade_range = (max(ade) - min(ade)) / m("prior_field", "minADE")
+        out.append({"claim": "prior + field varies by at most 0.005 mAP and 2 % minADE over 1, 2, 4, 8, 16 steps",
+                    "holds": bool(r <= 0.005 and ade_range <= 0.02),
+                    "numbers": {"prior_field_mAP_range": r, "prior_field_minADE_relative_range": ade_range,
+                                "paper_womd_mAP_range": 0.0017}})
+    if "gaussian_cfm" in agg and "prior_field" in agg:
+        g_ade, pf_ade = m("gaussian_cfm", "minADE"), m("prior_field", "minADE")
+        rel = g_ade / pf_ade - 1.0
+        out.append({"claim": "Gaussian CFM at one step is within 10 % of prior + field on minADE and below it on mAP",
+                    "holds": bool(rel <= 0.10 and m("gaussian_cfm", "mAP") < m("prior_field", "mAP")),
+                    "numbers": {"gaussian_cfm_minADE": g_ade, "prior_field_minADE": pf_ade, "relative_gap": rel,
+                                "gaussian_cfm_mAP": m("gaussian_cfm", "mAP"), "prior_field_mAP": m("prior_field", "mAP"),
+                                "paper_relative_gap": 0.5916 / 0.5751 - 1.0}})
+    if "prior_field" in agg and "cosine_t0_d1" in agg["prior_field"]:
+        cos = m("prior_field", "cosine_t0_d1")
+        out.append({"claim": "the field's cosine to its target at (t = 0, d = 1) is at least 0.5 (paper 0.96)",
+                    "holds": bool(cos >= 0.5),
+                    "numbers": {"cosine": cos, "norm_ratio": m("prior_field", "displacement_norm_ratio_t0_d1")}})
+    if "prior_field" in agg and "roughness_ratio" in agg["prior_field"]:
+        ratio = m("prior_field", "roughness_ratio")
+        out.append({"claim": "one-step outputs are no rougher than 1.5x the ground truth's mean |second difference|",
+                    "holds": bool(ratio <= 1.5),
+                    "numbers": {"roughness_ratio": ratio, "prediction": m("prior_field", "roughness"),
+                                "ground_truth": m("prior_field", "roughness_gt")}})
     if "prior_field" in agg and "transport_reduction" in agg["prior_field"]:
         red = m("prior_field", "transport_reduction")
         out.append({"claim": "the prior cuts the mean transport distance by at least 30 % (paper 36 %)",
@@ -316,7 +343,7 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
     lines += [f"Settings: {json.dumps(s['sizes'])}; threads {s['threads']}; machine: {s['machine']}; "
               f"code {s['git']}; total {result['seconds_total']:.0f} s (checkpoints reused from --work are not retrained). Timings were taken on a shared, loaded machine (noisy).", ""]
 
-    lines += ["## Claims (issue 7 item 3)", ""]
+    lines += ["## Claims (issue 17 targets)", ""]
     for c in result["claims"]:
         nums = ", ".join(f"{k} = {fmt(v)}" for k, v in c["numbers"].items())
         lines.append(f"- **{'holds' if c['holds'] else 'does not hold'}**: {c['claim']}. {nums}.")
@@ -353,6 +380,15 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
     lines += [markdown_table(["config", "steps", "mAP", "minADE", "ms/scene"], rows), "",
               "Paper (WOMD): mAP varies by 0.0017 from 1 to 16 steps, latency 3 -> 28.7 ms/agent (9.5x).", ""]
     lines += image("steps")
+
+    lines += ["## Smoothness: mean |second difference| of the one-step outputs (m per step squared, 10 Hz)", ""]
+    rows = []
+    for name in RUNS:
+        if name in agg and "roughness" in agg[name]:
+            a = agg[name]
+            rows.append([LABELS[name], pm(a["roughness"], 4), pm(a["roughness_gt"], 4), pm(a["roughness_ratio"], 3)])
+    lines += [markdown_table(["run", "predictions (6 modes)", "ground truth", "ratio"], rows), "",
+              "Definitions: `src/flows/analysis/smoothness.py` (`flows analyze smoothness`).", ""]
 
     lines += ["## Fig. 4: transport distance and one-step displacement (normalised space, rms per coordinate)", ""]
     rows = []
@@ -446,7 +482,8 @@ def main(argv: list[str] | None = None) -> int:
         per_mean: dict[str, dict[str, Any]] = {}
         for n, runs in per_run.items():
             per_mean[n] = {k: mean_rows([r["analyses"][k]["rows"] for r in runs])
-                           for k in ("classes", "horizon", "density", "density_data_bins", "steps", "scale") if k in runs[0]["analyses"]}
+                           for k in ("classes", "horizon", "density", "density_data_bins", "steps", "scale", "smoothness")
+                           if k in runs[0]["analyses"]}
         pair = {k: agg[n]["mAP"]["mean"] for k, n in (("wta", "prior_field"), ("posterior", "pairing_posterior"),
                                                        ("uniform", "pairing_uniform")) if n in agg}
         # figures of the first seed: Fig. 4 (prior + field vs field only) and Fig. 5 (prior + field)

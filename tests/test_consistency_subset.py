@@ -20,7 +20,7 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
     obj = FlowsObjective(consistency_fraction=0.4, teacher_context=teacher_context, consistency_base=consistency_base)
     ctx = model.encode(batch)
     base = model.base(ctx, 0.0)
-    pa, pmode = base.anchors, base.mode
+    pa, pmode = base.anchors, base.slot
     if pairing == "wta":
         pa, pmode = pa[:, :, :1], pmode[:, :, :1]
     g = torch.Generator().manual_seed(3)
@@ -41,7 +41,7 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
         tctx = teacher.encode(batch) if teacher_context == "ema" else model.encode(batch)
         d_token = steps.d_half
         if consistency_base == "velocity":
-            d_token = torch.where(steps.d_half <= 0.5**3, torch.zeros_like(d_token), d_token)
+            d_token = torch.where(steps.d_half <= 0.5**obj.consistency_levels, torch.zeros_like(d_token), d_token)
         ref = consistency_target(lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half, d_token)
     torch.testing.assert_close(got[cons], ref[cons], atol=1e-5, rtol=1e-5)
     assert torch.equal(got[~cons], s.detach()[~cons])  # outside the subset: zero error by construction
@@ -54,7 +54,7 @@ def test_no_consistency_pair_leaves_the_teacher_idle():
     teacher.encode = lambda b: calls.append(b)  # must not be called
     ctx = model.encode(batch)
     base = model.base(ctx, 0.0)
-    pa, pmode = base.anchors[:, :, :1], base.mode[:, :, :1]
+    pa, pmode = base.anchors[:, :, :1], base.slot[:, :, :1]
     steps = sample_steps(pa.shape[:3], 0.5, 3, pa.device, torch.Generator().manual_seed(0))
     s = model.field(pa, steps.t, steps.d_student, pmode, ctx)
     none = torch.zeros(pa.shape[:3], dtype=torch.bool)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 from batch_factory import random_batch
-from tiny_model import tiny_config
+from tiny_model import activate_field, tiny_config
 
 from flows.model.flows_model import FlowsModel
 
@@ -13,7 +13,7 @@ def _model(**overrides):
     torch.manual_seed(0)
     model = FlowsModel.build(tiny_config(**overrides)["model"])
     if model.field is not None:
-        torch.nn.init.normal_(model.field.out.weight, std=0.05)  # zero-initialised output: make it act
+        activate_field(model)
     return model.eval()
 
 
@@ -24,8 +24,8 @@ def test_one_step_is_one_explicit_euler_step_with_d_one():
         base = model.base(ctx, tau=0.0)
         a = base.anchors
         ones = torch.ones(a.shape[:3])
-        explicit = a + model.field(a, torch.zeros_like(ones), ones, base.mode, ctx)
-        assert torch.allclose(model.refine(a, base.mode, ctx, steps=1), explicit, atol=1e-6)
+        explicit = a + model.field(a, torch.zeros_like(ones), ones, base.slot, ctx)
+        assert torch.allclose(model.refine(a, base.slot, ctx, steps=1), explicit, atol=1e-6)
         pred = model.predict(batch, steps=1)
         expected = model.normalizer.denormalize(explicit, batch["target_type"])
         valid = batch["target_mask"]
@@ -35,9 +35,9 @@ def test_one_step_is_one_explicit_euler_step_with_d_one():
         # n steps: X <- X + (1/n) s(X, i/n, 1/n)
         x = a
         for i in range(4):
-            x = x + 0.25 * model.field(x, ones * (i / 4), ones * 0.25, base.mode, ctx)
-        assert torch.allclose(model.refine(a, base.mode, ctx, steps=4), x, atol=1e-6)
-        assert not torch.allclose(model.refine(a, base.mode, ctx, steps=4), explicit, atol=1e-4)
+            x = x + 0.25 * model.field(x, ones * (i / 4), ones * 0.25, base.slot, ctx)
+        assert torch.allclose(model.refine(a, base.slot, ctx, steps=4), x, atol=1e-6)
+        assert not torch.allclose(model.refine(a, base.slot, ctx, steps=4), explicit, atol=1e-4)
 
 
 def test_field_treats_candidates_independently_and_uses_t_and_d():
@@ -45,7 +45,7 @@ def test_field_treats_candidates_independently_and_uses_t_and_d():
     with torch.no_grad():
         ctx = model.encode(batch)
         base = model.base(ctx, tau=0.0)
-        a, mode = base.anchors, base.mode
+        a, mode = base.anchors, base.slot
         t, d = torch.zeros(a.shape[:3]), torch.ones(a.shape[:3])
         ref = model.field(a, t, d, mode, ctx)
         a2 = a.clone()

@@ -7,7 +7,7 @@ import math
 
 import torch
 from batch_factory import random_batch
-from tiny_model import student_and_teacher, tiny_config
+from tiny_model import activate_field, student_and_teacher, tiny_config
 
 from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
@@ -212,7 +212,8 @@ def _pairing_case():
     a = torch.arange(K * S, dtype=torch.float32).reshape(1, 1, K * S, 1, 1).expand(1, 1, K * S, T, 2).clone()
     mode = torch.arange(K).repeat_interleave(S).reshape(1, 1, K * S)
     prior = PriorOutput(torch.zeros(1, 1, K, T, 2), torch.zeros(1, 1, K, T, 2), torch.zeros(1, 1, K))
-    base = BaseSample(a, mode, torch.zeros(1, 1, K * S), prior)
+    slot = torch.arange(K * S).expand(1, 1, K * S)
+    base = BaseSample(a, mode, slot, torch.zeros(1, 1, K * S), prior)
     nll = torch.tensor([[[5.0, 1.0, 3.0]]])  # mode 1 wins by NLL
     dist = torch.tensor([[[0.1, 0.2, 4.0, 3.0, 0.05, 7.0]]])  # its nearer sample is candidate 3
     return base, nll, dist
@@ -223,16 +224,16 @@ def test_pairing_choices():
     model = FlowsModel.build(tiny_config()["model"])
     obj = FlowsObjective()
     model.pairing = "wta"
-    pa, pm = obj._pair(model, base, nll, dist, None, None)
-    assert pm.tolist() == [[[1]]] and torch.equal(pa[0, 0, 0], base.anchors[0, 0, 3])  # wta: winner mode, nearest sample
+    pa, pm, ps = obj._pair(model, base, nll, dist, None, None)
+    assert pm.tolist() == [[[1]]] and ps.tolist() == [[[3]]] and torch.equal(pa[0, 0, 0], base.anchors[0, 0, 3])  # wta: winner mode, nearest sample
     model.pairing = "uniform"
-    pa, pm = obj._pair(model, base, nll, dist, None, None)
-    assert torch.equal(pa, base.anchors) and torch.equal(pm, base.mode)
+    pa, pm, ps = obj._pair(model, base, nll, dist, None, None)
+    assert torch.equal(pa, base.anchors) and torch.equal(pm, base.mode) and torch.equal(ps, base.slot)
     model.pairing, model.tau_pair = "posterior", 1.0
     g = torch.Generator().manual_seed(0)
     counts = torch.zeros(6)
     for _ in range(3000):
-        pa, _ = obj._pair(model, base, nll, dist, None, g)
+        pa, _, _ = obj._pair(model, base, nll, dist, None, g)
         counts[int(pa[0, 0, 0, 0, 0])] += 1
     assert torch.allclose(counts / 3000, torch.softmax(-dist[0, 0], 0), atol=0.03)
 
@@ -241,7 +242,7 @@ def test_student_teacher_context_gives_same_terms_when_teacher_is_student():
     batch = random_batch(seed=4)
     torch.manual_seed(0)
     model = FlowsModel.build(tiny_config()["model"])
-    torch.nn.init.normal_(model.field.out.weight, std=0.05)
+    activate_field(model)
     model.eval()
     out = {}
     for mode in ("ema", "student"):

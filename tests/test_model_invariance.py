@@ -6,7 +6,7 @@ import math
 
 import torch
 from batch_factory import random_batch
-from tiny_model import tiny_config
+from tiny_model import activate_field, tiny_config
 
 from flows.model.flows_model import FlowsModel
 from flows.model.frames import gather_target_pose, target_to_global
@@ -15,7 +15,7 @@ from flows.model.frames import gather_target_pose, target_to_global
 def _model():
     torch.manual_seed(0)
     model = FlowsModel.build(tiny_config()["model"])
-    torch.nn.init.normal_(model.field.out.weight, std=0.05)
+    activate_field(model)
     return model.eval()
 
 

@@ -34,12 +34,22 @@ def tiny_config(**model_overrides: dict) -> dict:
     return cfg
 
 
+def activate_field(model: FlowsModel, std: float = 0.05) -> FlowsModel:
+    """The field's output layer starts at zero (an untrained field is a no-op): give it random weights, and the
+    step tokens its objective would train (velocity and the consistency jumps, FlowsObjective defaults)."""
+    from flows.losses.objective import FlowsObjective
+
+    for p in model.field.out.parameters():
+        torch.nn.init.normal_(p, std=std)
+    model.set_step_tokens(FlowsObjective().trained_step_tokens(model.consistency))
+    return model
+
+
 def student_and_teacher(pairing: str = "wta"):
     """Two tiny FlowsModels (seed 0, in eval mode) whose field outputs are non-trivial: a student and its teacher."""
     torch.manual_seed(0)
     model = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
     teacher = FlowsModel.build(tiny_config(field={"pairing": pairing})["model"])
-    for m in (model, teacher):  # the field's output layer starts at zero; make it non-trivial
-        torch.nn.init.normal_(m.field.out.weight, std=0.05)
-        m.eval()
+    for m in (model, teacher):
+        activate_field(m).eval()
     return model, teacher

@@ -18,6 +18,8 @@ model:
     dropout: 0.1
     num_neighbors: 16
     memory_size: 32
+    pool_size: 0           # tokens nearest a point pool_ahead m ahead of each target, searched by the field's path memory
+    pool_ahead: 20.0
   prior:
     enabled: true          # false: base N(0, I) in normalised space (Gaussian CFM baseline)
     samples: 1             # S anchor samples per mode; Q = num_modes * samples candidates
@@ -41,6 +43,9 @@ model:
     num_heads: 8
     num_layers: 2
     dropout: 0.0
+    path_neighbors: 0      # > 0: each candidate also attends to the k pool tokens nearest each of its path_waypoints
+    path_waypoints: [9, 29, 49, 79]   # future step indices (1, 3, 5, 8 s)
+    output_control_points: 16         # cubic B-spline control points of the displacement (0: raw T x 2 output)
   scoring:
     hidden_dim: 128
     num_heads: 4
@@ -64,7 +69,7 @@ loss:
   tau_mix: 1.0
   div_margin: 3.0          # metres (paper: m in [3, 6])
   consistency_fraction: 0.25
-  consistency_levels: 3    # d in {1/2, 1/4, 1/8}
+  consistency_levels: 5    # teacher half-steps d in {1/2, ..., 1/32}: the student learns jumps 1, 1/2, ..., 1/16 (inference.steps 1-16)
   consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 14 literally
   rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
   teacher_context: ema     # ema: EMA encoder + field as teacher; student: EMA field on the student's context (cheaper)

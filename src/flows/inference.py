@@ -28,7 +28,12 @@ from flows.io.atomic import atomic_write
 
 INFERENCE_KIND = "inference"
 TRAINING_KIND = "training"
-INFERENCE_FORMAT_VERSION = 1
+INFERENCE_FORMAT_VERSION = 2
+# Version 1 files were written before the displacement field's redesign (issue 17: candidate query
+# identity, spline output, path memory, the trained step tokens saved with the weights).
+_FIELD_REDESIGN = ("written before the displacement field's redesign (candidate query identity, smooth spline "
+                   "output, trained step tokens saved with the weights): its weights do not fit this code and its "
+                   "field was queried on untrained step sizes; retrain it (same config) with this version")
 
 
 class CheckpointError(ValueError):
@@ -123,6 +128,8 @@ def _config_of(ckpt: dict[str, Any], hparams: dict[str, Any]) -> dict[str, Any]:
 
 def _load_training(ckpt: dict[str, Any], path: Path) -> Predictor:
     hparams = dict(ckpt.get("hyper_parameters") or {})
+    if "model.trained_step_tokens" not in (ckpt.get("state_dict") or {}):
+        raise CheckpointError(f"{path}: training checkpoint {_FIELD_REDESIGN}")
     module = _module_from_hparams(hparams, path)
     load_state_dict_strict(module, ckpt["state_dict"], path)
     return Predictor(module, _config_of(ckpt, hparams), TRAINING_KIND, path, hparams.get("normalization"),
@@ -131,6 +138,8 @@ def _load_training(ckpt: dict[str, Any], path: Path) -> Predictor:
 
 def _load_inference(ckpt: dict[str, Any], path: Path) -> Predictor:
     version = ckpt.get("format_version")
+    if version == 1:
+        raise CheckpointError(f"{path}: inference checkpoint format_version 1, {_FIELD_REDESIGN}")
     if version != INFERENCE_FORMAT_VERSION:
         raise CheckpointError(f"{path}: inference checkpoint format_version {version!r}, this code reads {INFERENCE_FORMAT_VERSION}")
     hparams = dict(ckpt["hyper_parameters"])

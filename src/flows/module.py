@@ -43,9 +43,11 @@ class FlowsModule(L.LightningModule):
         if self.optim_cfg["schedule"] not in SCHEDULES:
             raise ValueError(f"optim.schedule: expected one of {SCHEDULES}, got {self.optim_cfg['schedule']!r}")
         self.model = FlowsModel.build(dict(model), normalization)
+        self.objective = FlowsObjective(**dict(loss or {}))
+        # The field is queried only on the step tokens its objective trains (saved in the weights).
+        self.model.set_step_tokens(self.objective.trained_step_tokens(self.model.consistency))
         self.ema_model = make_ema(self.model)
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
-        self.objective = FlowsObjective(**dict(loss or {}))
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:

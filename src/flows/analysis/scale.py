@@ -12,8 +12,9 @@ raw velocity norm |s_psi|. Norms are l2 over R^{T x 2} in normalised space (rms 
 over targets with every future step valid.
 
 The paired start A is the candidate nearest to Y in that norm (the anchor behind the min-transport
-distance of eq. 9); for a checkpoint without the prior it is one N(0, I) draw per target, the
-Gaussian CFM pairing (eqs. 1-3).
+distance of eq. 5); for a checkpoint without the prior it is the N(0, I) draw of the candidate
+slot whose one-step prediction lands nearest to Y, the pairing its training uses (winner-take-all
+over the query slots, flows.losses.objective).
 """
 
 from __future__ import annotations
@@ -35,7 +36,9 @@ from flows.analysis.common import (
 )
 from flows.analysis.report import markdown_table
 
-DEFAULT_POINTS = ((0.0, 1.0), (0.25, 0.75), (0.5, 0.5), (0.75, 0.25))
+# t + d = 1 with jumps d the field is trained on (powers of two, FlowsModel.step_tokens); the paper's
+# (0.25, 0.75) row queries a jump no consistency level trains, so (0.875, 0.125) stands in its place.
+DEFAULT_POINTS = ((0.0, 1.0), (0.5, 0.5), (0.75, 0.25), (0.875, 0.125))
 PAPER = [  # t, d, |s|, |tgt|, cos, l2
     (0.00, 1.00, 0.729, 0.730, 0.96, 0.160),
     (0.25, 0.75, 0.556, 0.548, 0.93, 0.158),
@@ -45,15 +48,13 @@ PAPER = [  # t, d, |s|, |tgt|, cos, l2
 QUANTITIES = ("displacement", "target", "cosine", "l2", "velocity")
 
 
-def paired_start(model, base, y: torch.Tensor, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """(A [B, N, T, 2], mode [B, N]): the nearest anchor to y, or one N(0, I) draw without the prior."""
-    if not model.prior_enabled:
-        z = torch.randn(y.shape, generator=generator, device=y.device, dtype=y.dtype)
-        return z, torch.full(y.shape[:2], -1, dtype=torch.long, device=y.device)
-    idx = traj_l2(y[:, :, None] - base.anchors).argmin(-1)  # [B, N]
+def paired_start(model, base, y: torch.Tensor, ctx=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A [B, N, T, 2], slot [B, N]): the anchor nearest to y, or (no prior) the N(0, I) draw whose one-step prediction is."""
+    ref = base.anchors if model.prior_enabled else model.refine(base.anchors, base.slot, ctx, 1)
+    idx = traj_l2(y[:, :, None] - ref).argmin(-1)  # [B, N]
     T = y.shape[2]
     a = torch.gather(base.anchors, 2, idx[:, :, None, None, None].expand(-1, -1, 1, T, 2))[:, :, 0]
-    return a, torch.gather(base.mode, 2, idx[..., None])[..., 0]
+    return a, torch.gather(base.slot, 2, idx[..., None])[..., 0]
 
 
 @torch.no_grad()
@@ -64,12 +65,12 @@ def scale_batch(model, batch: dict, points: Sequence[tuple[float, float]], tau: 
     base = model.base(ctx, tau, generator)
     y = model.normalizer.normalize(batch["target_future"], batch["target_type"])  # [B, N, T, 2]
     sel = fully_valid_targets(batch)
-    a, mode = paired_start(model, base, y, generator)
+    a, slot = paired_start(model, base, y, ctx)
     out = {}
     for t, d in points:
         x_t = (1.0 - t) * a + t * y
         tt = torch.full(y.shape[:2] + (1,), float(t), device=y.device, dtype=y.dtype)
-        s = model.field(x_t[:, :, None], tt, torch.full_like(tt, float(d)), mode[..., None], ctx)[:, :, 0]
+        s = model.step_field(x_t[:, :, None], tt, float(d), slot[..., None], ctx)[:, :, 0]
         delta, target = d * s, d * (y - a)
         out[(t, d)] = {
             "displacement": traj_l2(delta)[sel], "target": traj_l2(target)[sel],

@@ -1,7 +1,8 @@
 """`flows analyze KIND --ckpt C --data SPLIT_DIR [--out DIR]`: the paper's analyses of a checkpoint.
 
 KIND: transport (Fig. 4), steps (Fig. 5), scale (Table 5), horizon (Table 6), density (Table 4),
-classes (Table 1). Each writes OUT/KIND.md, OUT/KIND.json and, for transport and steps, OUT/KIND.png.
+classes (Table 1), smoothness (mean |second difference| of the predictions beside the ground truth's).
+Each writes OUT/KIND.md, OUT/KIND.json and, for transport and steps, OUT/KIND.png.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import argparse
 
 from flows.cli._common import comma_list, device_arg, guarded, pick_device
 
-KINDS = ("transport", "steps", "scale", "horizon", "density", "classes")
+KINDS = ("transport", "steps", "scale", "horizon", "density", "classes", "smoothness")
 
 
 _int_list = comma_list(int, "integers")
@@ -29,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the Gaussian draws and anchor noise (default 0)")
     p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the checkpoint's inference.tau)")
     p.add_argument("--inference-steps", type=int, default=None,
-                   help="horizon/density/classes: steps of the predictions (default: the checkpoint's inference.steps)")
+                   help="horizon/density/classes/smoothness: steps of the predictions (default: the checkpoint's inference.steps)")
     p.add_argument("--steps", type=_int_list, default=[1, 2, 4, 8, 16], help="steps: the step counts (default 1,2,4,8,16)")
     p.add_argument("--timing-repeats", type=int, default=3, help="steps: time each batch this often, keep the minimum (default 3)")
     p.add_argument("--horizons", type=_int_list, default=[1, 3, 5, 8], help="horizon: seconds (default 1,3,5,8)")
@@ -42,7 +43,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_analysis(args: argparse.Namespace):
     """Load the checkpoint(s), run the chosen analysis, return its AnalysisResult."""
-    from flows.analysis import classes, density, horizon, scale, steps, transport
+    from flows.analysis import classes, density, horizon, scale, smoothness, steps, transport
     from flows.analysis.common import open_inputs
 
     if args.max_scenes is not None and args.max_scenes < 1:
@@ -62,6 +63,8 @@ def run_analysis(args: argparse.Namespace):
         return scale.analyze(inputs, tau=args.tau)
     if args.kind == "horizon":
         return horizon.analyze(inputs, args.horizons, args.inference_steps, args.tau)
+    if args.kind == "smoothness":
+        return smoothness.analyze(inputs, args.inference_steps, args.tau)
     if args.kind == "density":
         return density.analyze(inputs, density.parse_bins(args.bins), args.inference_steps, args.tau)
     return classes.analyze(inputs, args.inference_steps, args.tau)

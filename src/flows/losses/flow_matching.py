@@ -39,6 +39,11 @@ def consistency_target(
     return 0.5 * (s1 + s2)
 
 
+def consistency_step_tokens(num_levels: int) -> tuple[float, ...]:
+    """The student's jump tokens 2d for d in {1/2, ..., 1/2^m}: (1, 1/2, ..., 1/2^(m-1)), largest first."""
+    return tuple(0.5**j for j in range(num_levels))
+
+
 @dataclass
 class StepSample:
     """Flow time, the student's step token and the teacher's half step, per training pair."""

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import fields
-
 import torch
 
 from flows.data.collate import select_scenes
-from flows.losses.flow_matching import consistency_target, interpolant, sample_steps, velocity_target
+from flows.losses.flow_matching import (
+    consistency_step_tokens,
+    consistency_target,
+    interpolant,
+    sample_steps,
+    velocity_target,
+)
 from flows.losses.masking import ade, masked_mean, per_step_mean
 from flows.losses.prior_losses import (
     diversity_hinge,
@@ -25,7 +29,7 @@ LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
 
 
 def _detached(ctx: SceneContext) -> SceneContext:
-    return SceneContext(**{f.name: getattr(ctx, f.name).detach() for f in fields(ctx)})
+    return ctx.map(torch.Tensor.detach)
 
 
 class FlowsObjective:
@@ -44,7 +48,7 @@ class FlowsObjective:
         tau_mix: float = 1.0,
         div_margin: float = 3.0,
         consistency_fraction: float = 0.25,
-        consistency_levels: int = 3,
+        consistency_levels: int = 5,
         rank_top_m: int | None = None,
         teacher_context: str = "ema",
         consistency_base: str = "velocity",
@@ -70,17 +74,23 @@ class FlowsObjective:
         # literally, s(., d) at every level (the smallest d is then never trained directly).
         self.consistency_base = consistency_base
 
-    def _pair(self, model: FlowsModel, base, nll, dist_m, sup, generator):
-        """Which anchors carry L_flow / L_cons (DESIGN §9.1) -> (anchors [B, N, P, T, 2], mode [B, N, P])."""
-        a, mode = base.anchors.detach(), base.mode
+    def trained_step_tokens(self, consistency: bool) -> tuple[float, ...]:
+        """Every step token the field is trained on: 0 (L_flow) and, with L_cons, the student's jumps 2d."""
+        return (0.0, *consistency_step_tokens(self.consistency_levels)) if consistency else (0.0,)
+
+    def _pair(self, model: FlowsModel, base, nll, dist_m, cand_dist_m, generator):
+        """Which starts carry L_flow / L_cons (docs/decisions.md, pairing) -> (starts [B, N, P, T, 2], mode, slot [B, N, P])."""
+        a, mode, slot = base.anchors.detach(), base.mode, base.slot
         B, N, Q, T, _ = a.shape
         if base.prior is None:
-            # Gaussian CFM baseline: an independent N(0, I) sample per target (eqs. 1-3).
-            z = torch.randn((B, N, 1, T, 2), generator=generator, device=a.device, dtype=a.dtype)
-            return z, torch.full((B, N, 1), -1, dtype=torch.long, device=a.device)
-        if model.pairing == "uniform":
-            return a, mode
-        if model.pairing == "wta":
+            # Gaussian CFM with query identity (eqs. 1-3 and the decoder's N_q queries, eq. 20): each
+            # target draws one N(0, I) start per candidate slot (`base`); the slot whose current
+            # one-step prediction lands nearest the ground truth is trained on it (winner-take-all, as
+            # multi-shot decoders assign queries), so slots specialise and one step gives Q hypotheses.
+            idx = cand_dist_m.argmin(-1, keepdim=True)  # [B, N, 1]
+        elif model.pairing == "uniform":
+            return a, mode, slot
+        elif model.pairing == "wta":
             # Winner mode by NLL, then its sample nearest the ground truth.
             k_star = nll.argmin(-1)  # [B, N]
             score = dist_m.masked_fill(mode != k_star[..., None], float("inf"))
@@ -89,7 +99,7 @@ class FlowsObjective:
             probs = torch.softmax(-dist_m / model.tau_pair, -1).reshape(B * N, Q)
             idx = torch.multinomial(probs, 1, generator=generator).reshape(B, N, 1)
         pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
-        return pa, torch.gather(mode, 2, idx)
+        return pa, torch.gather(mode, 2, idx), torch.gather(slot, 2, idx)
 
     @torch.no_grad()
     def consistency_target(
@@ -99,7 +109,7 @@ class FlowsObjective:
         ctx: SceneContext,
         x_t: torch.Tensor,
         steps,
-        pmode: torch.Tensor,
+        pslot: torch.Tensor,
         cons_pairs: torch.Tensor,
         s: torch.Tensor,
         geometry: SceneGeometry | None = None,
@@ -129,20 +139,17 @@ class FlowsObjective:
         else:
             tctx, b_ctx = _detached(ctx), b
         # One row per pair: B' = R scenes of one target with one candidate each.
-        pair_ctx = SceneContext(
-            tokens=tctx.tokens[:0], token_pose=tctx.token_pose[:0], token_mask=tctx.token_mask[:0],  # unused by the field
-            target_context=tctx.target_context[b_ctx, n][:, None],  # [R, 1, D]
-            memory=tctx.memory[b_ctx, n][:, None],  # [R, 1, Km, D]
-            memory_mask=tctx.memory_mask[b_ctx, n][:, None],  # [R, 1, Km]
-        )
+        if self.teacher_context == "ema":
+            tctx.traj_mean, tctx.traj_std = ctx.traj_mean, ctx.traj_std  # per target: the same for both
+        pair_ctx = tctx.per_target(lambda x: x[b_ctx, n][:, None])  # [R, 1, ...]
         d_half = steps.d_half[b, n, q][:, None, None]  # [R, 1, 1]
         d_token = d_half
         if self.consistency_base == "velocity":
             smallest = 0.5**self.consistency_levels
             d_token = torch.where(d_half <= smallest, torch.zeros_like(d_token), d_token)
-        mode = pmode[b, n, q][:, None, None]
+        slot = pslot[b, n, q][:, None, None]
         pair_target = consistency_target(
-            lambda x, t, d: teacher.field(x, t, d, mode, pair_ctx),
+            lambda x, t, d: teacher.field(x, t, d, slot, pair_ctx),
             x_t[b, n, q][:, None, None],  # [R, 1, 1, T, 2]
             steps.t[b, n, q][:, None, None],
             d_half,
@@ -183,8 +190,14 @@ class FlowsObjective:
             mu_m = model.normalizer.denormalize(p.mu, target_type)
             losses["div"] = masked_mean(diversity_hinge(mu_m, self.div_margin), batch["target_mask"])
 
+        # The candidates exactly as one-step inference builds them (d = 1, no gradient): they train
+        # the scorer below and pick the trained slot of a Gaussian base.
+        with torch.no_grad():
+            cand = model.refine(base.anchors.detach(), base.slot, ctx, steps=1)
+        dist = ade(model.normalizer.denormalize(cand, target_type), y_m[:, :, None], q_valid)  # [B, N, Q]
+
         if model.field is not None:
-            pa, pmode = self._pair(model, base, nll, dist_anchor, sup, generator)
+            pa, pmode, pslot = self._pair(model, base, nll, dist_anchor, dist, generator)
             P = pa.shape[2]
             p_valid = valid[:, :, None].expand(-1, -1, P, -1)
             y_fill = torch.where(p_valid[..., None], y[:, :, None], pa)  # invalid steps stay on the anchor
@@ -192,7 +205,7 @@ class FlowsObjective:
             steps = sample_steps(pa.shape[:3], self.consistency_fraction if use_cons else 0.0,
                                  self.consistency_levels, y.device, generator)
             x_t = interpolant(pa, y_fill, steps.t)
-            s = model.field(x_t, steps.t, steps.d_student, pmode, ctx)  # [B, N, P, T, 2]
+            s = model.field(x_t, steps.t, steps.d_student, pslot, ctx)  # [B, N, P, T, 2]
             pair_sup = sup[..., None].expand(-1, -1, P)
             flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
@@ -200,15 +213,11 @@ class FlowsObjective:
                 cons_pairs = pair_sup & steps.is_consistency  # [B, N, P]
                 with torch.no_grad():
                     shared = geometry if teacher.geometry_key == model.geometry_key else None
-                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons_pairs, s, shared)
+                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pslot, cons_pairs, s, shared)
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, cons_pairs)
 
-        # Scoring is trained on the candidates exactly as inference builds them (one step, d = 1).
-        with torch.no_grad():
-            cand = model.refine(base.anchors.detach(), base.mode, ctx, steps=1)
         conf, selection = model.score(cand, base.init_logit.detach(), ctx)
-        dist = ade(model.normalizer.denormalize(cand, target_type), y_m[:, :, None], q_valid)
         losses["rank"] = masked_mean(plackett_luce_nll(selection, dist, self.rank_top_m), sup)
         losses["conf"] = masked_mean(confidence_loss(conf, dist), sup)
         losses["total"] = sum(self.weights[k] * losses[k] for k in LOSS_NAMES)

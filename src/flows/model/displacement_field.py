@@ -1,4 +1,4 @@
-"""Step-consistent displacement field s_psi(X_t, t, d, c) (paper 3.4, eqs. 12-16); d = 0 is v_phi."""
+"""Step-consistent displacement field s_psi(X_t, t, d, c) (paper 3.4, eqs. 12-17); d = 0 is v_phi."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ from torch import nn
 
 from flows.model.context import SceneContext
 from flows.model.embeddings import sinusoidal_embedding
+from flows.model.path_memory import PathMemory
+from flows.model.trajectory_basis import SplineHead
 
 
 def memory_attention_mask(memory_mask: torch.Tensor) -> torch.Tensor:
@@ -45,53 +47,168 @@ class CrossAttentionBlock(nn.Module):
 
 
 class DisplacementField(nn.Module):
-    """Per-candidate displacement over a fraction d of the remaining path; candidates never see each other."""
+    """s_psi(X_t, t, d, c) per candidate (eq. 12); candidates never see each other.
+
+    Inputs of each candidate: its trajectory X_t (normalised, flattened), its query identity (one
+    learned embedding per candidate slot, the decoder's N_q query tokens of eq. 20, so candidates
+    from one base sample still differ), the target context c, and sinusoidal t and d embeddings.
+    It attends over the target's memory (tokens nearest the agent) and, with `path_neighbors` > 0,
+    over its path memory (tokens nearest to waypoints of X_t, flows.model.path_memory). The output
+    is `output_control_points` control points of a cubic B-spline over the T steps (0: a raw
+    T x 2 linear output), so displacements are smooth by construction.
+    """
 
     def __init__(
         self,
         context_dim: int = 256,
         hidden_dim: int = 256,
-        num_modes: int = 6,
+        num_candidates: int = 6,
         future_steps: int = 80,
         time_embed_dim: int = 64,
         num_heads: int = 8,
         num_layers: int = 2,
         dropout: float = 0.0,
+        path_neighbors: int = 0,
+        path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
+        output_control_points: int = 16,
     ) -> None:
         super().__init__()
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
+        self.num_candidates = int(num_candidates)
         self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
-        # Index 0 is "no mode" (Gaussian base); mode k is index k + 1.
-        self.mode_embedding = nn.Embedding(num_modes + 1, hidden_dim)
+        self.query_embedding = nn.Embedding(self.num_candidates, hidden_dim)
         self.cond_in = nn.Sequential(
             nn.Linear(hidden_dim * 2 + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
         )
+        bad = [w for w in path_waypoints if not 0 <= int(w) < future_steps]
+        if path_neighbors > 0 and bad:
+            raise ValueError(f"field.path_waypoints: steps {bad} outside [0, {future_steps})")
+        self.path = PathMemory(context_dim, [int(w) for w in path_waypoints], path_neighbors) if path_neighbors > 0 else None
         self.blocks = nn.ModuleList(CrossAttentionBlock(hidden_dim, context_dim, num_heads, dropout) for _ in range(num_layers))
         self.out_norm = nn.LayerNorm(hidden_dim)
-        self.out = nn.Linear(hidden_dim, future_steps * 2)
         # Zero output at initialisation: an untrained field leaves the anchors where they are.
-        nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
+        if output_control_points > 0:
+            self.out = SplineHead(hidden_dim, min(output_control_points, future_steps), future_steps)
+        else:
+            self.out = nn.Linear(hidden_dim, future_steps * 2)
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+    def _memory(self, x_t: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
+        """Keys of each query row: [B*N, Km, D] shared by a target's Q candidates without path memory,
+        else per candidate the target memory then its path memory [B*N*Q, Km + W*k, D]; with the mask."""
+        B, N, Q = x_t.shape[:3]
+        if self.path is None:
+            mask = memory_attention_mask(ctx.memory_mask).reshape(B * N, -1)
+            return ctx.memory.reshape(B * N, ctx.memory.shape[2], -1), mask
+        if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:
+            raise ValueError("DisplacementField: path memory needs the encoder's pool (model.encoder.pool_size > 0) "
+                             "and the trajectory normalisation in the context")
+        traj_m = x_t * ctx.traj_std[:, :, None] + ctx.traj_mean[:, :, None]  # [B, N, Q, T, 2] metres
+        path, path_mask = self.path(traj_m, ctx.pool, ctx.pool_pose, ctx.pool_mask)  # [B, N, Q, W*k, D]
+        mem = torch.cat([ctx.memory[:, :, None].expand(-1, -1, Q, -1, -1), path], dim=3)
+        mask = torch.cat([ctx.memory_mask[:, :, None].expand(-1, -1, Q, -1), path_mask], dim=3)
+        M = mem.shape[3]
+        return mem.reshape(B * N * Q, M, -1), memory_attention_mask(mask.reshape(B * N * Q, M))
+
+    def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:
+        """x [R, Q, H], memory [R, Km, Dm], memory_mask [R, Km] -> [R, Q, H]."""
+        R, Q, H = x.shape
+        h = self.num_heads
+        q = self.q(self.norm_q(x)).reshape(R, Q, h, H // h).transpose(1, 2)
+        k, v = self.kv(self.norm_m(memory)).reshape(R, -1, 2, h, H // h).permute(2, 0, 3, 1, 4)
+        attn = F.scaled_dot_product_attention(
+            q, k, v, attn_mask=memory_mask[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
+        )
+        x = x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
+        return x + self.ffn(x)
+
+
+class DisplacementField(nn.Module):
+    """s_psi(X_t, t, d, c) per candidate (eq. 12); candidates never see each other.
+
+    Inputs of each candidate: its trajectory X_t (normalised, flattened), its query identity (one
+    learned embedding per candidate slot, the decoder's N_q query tokens of eq. 20, so candidates
+    from one base sample still differ), the target context c, and sinusoidal t and d embeddings.
+    It attends over the target's memory (tokens nearest the agent) and, with `path_neighbors` > 0,
+    over its path memory (tokens nearest to waypoints of X_t, flows.model.path_memory). The output
+    is `output_control_points` control points of a cubic B-spline over the T steps (0: a raw
+    T x 2 linear output), so displacements are smooth by construction.
+    """
+
+    def __init__(
+        self,
+        context_dim: int = 256,
+        hidden_dim: int = 256,
+        num_candidates: int = 6,
+        future_steps: int = 80,
+        time_embed_dim: int = 64,
+        num_heads: int = 8,
+        num_layers: int = 2,
+        dropout: float = 0.0,
+        path_neighbors: int = 0,
+        path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
+        output_control_points: int = 16,
+    ) -> None:
+        super().__init__()
+        self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
+        self.num_candidates = int(num_candidates)
+        self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.query_embedding = nn.Embedding(self.num_candidates, hidden_dim)
+        self.cond_in = nn.Sequential(
+            nn.Linear(hidden_dim * 2 + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
+        )
+        bad = [w for w in path_waypoints if not 0 <= int(w) < future_steps]
+        if path_neighbors > 0 and bad:
+            raise ValueError(f"field.path_waypoints: steps {bad} outside [0, {future_steps})")
+        self.path = PathMemory(context_dim, [int(w) for w in path_waypoints], path_neighbors) if path_neighbors > 0 else None
+        self.blocks = nn.ModuleList(CrossAttentionBlock(hidden_dim, context_dim, num_heads, dropout) for _ in range(num_layers))
+        self.out_norm = nn.LayerNorm(hidden_dim)
+        # Zero output at initialisation: an untrained field leaves the anchors where they are.
+        if output_control_points > 0:
+            self.out = SplineHead(hidden_dim, min(output_control_points, future_steps), future_steps)
+        else:
+            self.out = nn.Linear(hidden_dim, future_steps * 2)
+            nn.init.zeros_(self.out.weight)
+            nn.init.zeros_(self.out.bias)
+
+    def _memory(self, x_t: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-candidate keys: the target memory, then the path memory -> ([B*N*Q, M, D], [B*N*Q, M])."""
+        B, N, Q = x_t.shape[:3]
+        mem = ctx.memory[:, :, None].expand(-1, -1, Q, -1, -1)  # [B, N, Q, Km, D]
+        mask = ctx.memory_mask[:, :, None].expand(-1, -1, Q, -1)  # [B, N, Q, Km]
+        if self.path is not None:
+            if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:
+                raise ValueError("DisplacementField: path memory needs the encoder's pool (model.encoder.pool_size > 0) "
+                                 "and the trajectory normalisation in the context")
+            traj_m = x_t * ctx.traj_std[:, :, None] + ctx.traj_mean[:, :, None]  # [B, N, Q, T, 2] metres
+            path, path_mask = self.path(traj_m, ctx.pool, ctx.pool_pose, ctx.pool_mask)
+            mem = torch.cat([mem, path], dim=3)
+            mask = torch.cat([mask, path_mask], dim=3)
+        M = mem.shape[3]
+        mask = memory_attention_mask(mask.reshape(B * N * Q, M))
+        return mem.reshape(B * N * Q, M, -1), mask
 
     def forward(
-        self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, mode: torch.Tensor, ctx: SceneContext
+        self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, slot: torch.Tensor, ctx: SceneContext
     ) -> torch.Tensor:
-        """x_t [B, N, Q, T, 2], t/d [B, N, Q], mode [B, N, Q] (-1 none) -> s [B, N, Q, T, 2]."""
+        """x_t [B, N, Q, T, 2], t/d [B, N, Q], slot [B, N, Q] candidate index in [0, num_candidates) -> s [B, N, Q, T, 2]."""
         B, N, Q, T, _ = x_t.shape
         c = ctx.target_context[:, :, None, :].expand(B, N, Q, -1)
         feats = torch.cat(
             [
                 self.traj_in(x_t.reshape(B, N, Q, T * 2)),
-                self.mode_embedding(mode + 1),
+                self.query_embedding(slot),
                 c,
                 sinusoidal_embedding(t, self.time_embed_dim),
                 sinusoidal_embedding(d, self.time_embed_dim),
             ],
             dim=-1,
         )
-        h = self.cond_in(feats).reshape(B * N, Q, -1)
-        memory = ctx.memory.reshape(B * N, ctx.memory.shape[2], -1)
-        mask = memory_attention_mask(ctx.memory_mask).reshape(B * N, -1)
+        memory, mask = self._memory(x_t, ctx)
+        # Q queries over a target's shared keys, or one query per row when each candidate has its own.
+        h = self.cond_in(feats)
+        h = h.reshape(memory.shape[0], -1, h.shape[-1])
         for block in self.blocks:
             h = block(h, memory, mask)
         return self.out(self.out_norm(h)).reshape(B, N, Q, T, 2)

@@ -30,7 +30,9 @@ class SceneEncoder(nn.Module):
     "factored" (default: pose terms applied in the pose-embedding space, no [B, L, k, 2D] keys/values
     materialised), "sdpa" (materialised keys/values through torch scaled_dot_product_attention) or
     "math" (materialised, explicit softmax); all three compute the same function;
-    `check_inputs` validates shapes, codes and target rows (one host sync per forward).
+    `check_inputs` validates shapes, codes and target rows (one host sync per forward);
+    `pool_size` P tokens nearest to a point `pool_ahead` metres ahead of each target are handed to
+    the displacement field's path memory (0: none).
     """
 
     def __init__(
@@ -53,10 +55,15 @@ class SceneEncoder(nn.Module):
         num_agent_types: int = NUM_AGENT_TYPES,
         attention_backend: str = "factored",
         check_inputs: bool = True,
+        pool_size: int = 0,
+        pool_ahead: float = 20.0,
     ) -> None:
         super().__init__()
         if num_neighbors < 1 or memory_size < 1:
             raise ValueError(f"SceneEncoder: num_neighbors ({num_neighbors}) and memory_size ({memory_size}) must be >= 1")
+        if pool_size < 0:
+            raise ValueError(f"SceneEncoder: pool_size must be >= 0, got {pool_size}")
+        self.pool_size, self.pool_ahead = int(pool_size), float(pool_ahead)
         self.d_model = d_model
         self.num_neighbors = num_neighbors
         self.memory_size = memory_size
@@ -118,7 +125,12 @@ class SceneEncoder(nn.Module):
 
     def geometry(self, batch: dict) -> SceneGeometry:
         """The weight-free neighbourhoods this encoder attends over (shareable by models of equal k, Km)."""
-        return scene_geometry(batch, self.num_neighbors, self.memory_size)
+        return scene_geometry(batch, *self.geometry_key)
+
+    @property
+    def geometry_key(self) -> tuple[int, int, int, float]:
+        """Encoders with equal keys can share one geometry: (num_neighbors, memory_size, pool_size, pool_ahead)."""
+        return (self.num_neighbors, self.memory_size, self.pool_size, self.pool_ahead)
 
     def forward(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5).
@@ -130,10 +142,10 @@ class SceneEncoder(nn.Module):
             self._check(batch)
         if geometry is None:
             geometry = self.geometry(batch)
-        elif (geometry.num_neighbors, geometry.memory_size) != (self.num_neighbors, self.memory_size):
+        elif (geometry.num_neighbors, geometry.memory_size, geometry.pool_size) != self.geometry_key[:3]:
             raise ValueError(
-                f"SceneEncoder: geometry has k={geometry.num_neighbors}, Km={geometry.memory_size}; "
-                f"this encoder needs num_neighbors={self.num_neighbors}, memory_size={self.memory_size}"
+                f"SceneEncoder: geometry has k={geometry.num_neighbors}, Km={geometry.memory_size}, P={geometry.pool_size}; "
+                f"this encoder needs num_neighbors={self.num_neighbors}, memory_size={self.memory_size}, pool_size={self.pool_size}"
             )
         B, A = batch["agent_mask"].shape
         L = A + batch["map_mask"].shape[1]
@@ -170,6 +182,7 @@ class SceneEncoder(nn.Module):
         mem_valid = geometry.mem_valid  # [B, N, Km]
         memory = gather_tokens(tokens, geometry.mem_index) + self.memory_pose(geometry.mem_rel_pose)
         memory = self.memory_norm(memory) * mem_valid[..., None].to(memory.dtype)  # [B, N, Km, D]
+        pool = gather_tokens(tokens, geometry.pool_index)  # [B, N, P, D]
         return SceneContext(
             tokens=tokens,
             token_pose=geometry.token_pose,
@@ -177,4 +190,7 @@ class SceneEncoder(nn.Module):
             target_context=target_context,
             memory=memory,
             memory_mask=mem_valid,
+            pool=pool,
+            pool_pose=geometry.pool_rel_pose,
+            pool_mask=geometry.pool_valid,
         )

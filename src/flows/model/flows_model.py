@@ -16,6 +16,9 @@ from flows.model.scene_geometry import SceneGeometry
 from flows.model.scoring import ScoringHead
 
 PAIRINGS = ("wta", "posterior", "uniform")
+# Step tokens of a field trained by flow matching only: the velocity v = s(., 0) (eqs. 2-4).
+VELOCITY_TOKENS = (0.0,)
+MAX_STEP_TOKENS = 16  # capacity of the saved trained-token set (padded with -1)
 
 
 @dataclass
@@ -24,6 +27,7 @@ class BaseSample:
 
     anchors: torch.Tensor  # [B, N, Q, T, 2]
     mode: torch.Tensor  # [B, N, Q] int, -1 for the Gaussian base
+    slot: torch.Tensor  # [B, N, Q] int: the candidate's query identity q in [0, Q)
     init_logit: torch.Tensor  # [B, N, Q] log pi_k of the candidate's mode (0 for the Gaussian base)
     prior: PriorOutput | None
 
@@ -45,6 +49,7 @@ class FlowsModel(nn.Module):
         pairing: str = "wta",
         tau_pair: float = 1.0,
         nms_args: dict | None = None,
+        step_tokens: tuple[float, ...] | list[float] | None = None,
     ) -> None:
         super().__init__()
         # A disabled part is None (no unused parameters under DDP).
@@ -62,6 +67,56 @@ class FlowsModel(nn.Module):
         self.consistency = consistency and field_enabled
         self.pairing, self.tau_pair = pairing, tau_pair
         self.nms_args = dict(nms_args or {})
+        # The step tokens d the field was trained on, saved with the weights so that inference and
+        # analyses never query an untrained token (issue 17). Set by the training module from its
+        # objective (FlowsModule); a bare model assumes velocity only.
+        self.register_buffer("trained_step_tokens", torch.full((MAX_STEP_TOKENS,), -1.0))
+        self.set_step_tokens(VELOCITY_TOKENS if step_tokens is None else step_tokens)
+
+    def set_step_tokens(self, tokens) -> None:
+        """Record the step tokens the field is trained on (0 = velocity; d > 0 = a step-consistent jump)."""
+        tokens = sorted({float(t) for t in tokens})
+        if not tokens or tokens[0] != 0.0 or len(tokens) > MAX_STEP_TOKENS or any(t < 0 or t > 1 for t in tokens):
+            raise ValueError(f"step tokens must include 0, lie in [0, 1] and number <= {MAX_STEP_TOKENS}; got {tokens}")
+        buf = torch.full((MAX_STEP_TOKENS,), -1.0)
+        buf[: len(tokens)] = torch.tensor(tokens)
+        self.trained_step_tokens.copy_(buf)
+
+    @property
+    def step_tokens(self) -> tuple[float, ...]:
+        """The trained step tokens, ascending (always 0 first)."""
+        return tuple(float(t) for t in self.trained_step_tokens.tolist() if t >= 0)
+
+    @property
+    def step_consistent(self) -> bool:
+        """True when the field was trained on jumps d > 0 (L_cons), False for a velocity-only (flow-matching) field."""
+        return len(self.step_tokens) > 1
+
+    def step_token(self, d: float) -> float:
+        """The token a jump of size d is queried with: d itself for a step-consistent field, 0 for a velocity field.
+
+        Raises ValueError naming the trained set when d is a jump the field never learnt.
+        """
+        if not self.step_consistent:
+            return 0.0
+        for tok in self.step_tokens:
+            if abs(tok - d) <= 1e-6:
+                return tok
+        raise ValueError(
+            f"step size d = {d:g} was never trained: this field knows jumps {[t for t in self.step_tokens if t > 0]} "
+            f"(and the velocity d = 0); use inference.steps in {self.trainable_step_counts()} or retrain with more "
+            f"loss.consistency_levels")
+
+    def trainable_step_counts(self) -> list[int]:
+        """The inference.steps values this model answers with trained tokens only."""
+        if not self.step_consistent:
+            return [n for n in (1, 2, 4, 8, 16, 32)]
+        return [round(1 / t) for t in self.step_tokens if t > 0 and abs(1 / t - round(1 / t)) < 1e-6]
+
+    def step_field(self, x: torch.Tensor, t: torch.Tensor, d: float, slot: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
+        """s(x, t, token(d)) [B, N, Q, T, 2]: the displacement per unit step for a jump of size d (trained tokens only)."""
+        tok = self.step_token(float(d))
+        return self.field(x, t, torch.full_like(t, tok), slot, ctx)
 
     @property
     def num_candidates(self) -> int:
@@ -89,8 +144,10 @@ class FlowsModel(nn.Module):
         future_steps = int(prior_cfg.get("future_steps", 80))
         num_modes = int(prior_cfg.get("num_modes", 6))
         prior = LearnedPrior(context_dim=d, **prior_cfg) if prior_enabled else None
+        if field_enabled and int(field_cfg.get("path_neighbors", 0)) > 0 and encoder.pool_size == 0:
+            raise ValueError("model.field.path_neighbors > 0 needs model.encoder.pool_size > 0 (the tokens it searches)")
         field = (
-            DisplacementField(context_dim=d, num_modes=num_modes, future_steps=future_steps, **field_cfg)
+            DisplacementField(context_dim=d, num_candidates=num_modes * samples, future_steps=future_steps, **field_cfg)
             if field_enabled
             else None
         )
@@ -106,38 +163,46 @@ class FlowsModel(nn.Module):
         return self.encoder.geometry(batch)
 
     @property
-    def geometry_key(self) -> tuple[int, int]:
-        """Models with equal keys can share one `geometry(batch)`: (num_neighbors, memory_size)."""
-        return (self.encoder.num_neighbors, self.encoder.memory_size)
+    def geometry_key(self) -> tuple:
+        """Models with equal keys can share one `geometry(batch)` (SceneEncoder.geometry_key)."""
+        return self.encoder.geometry_key
 
     def encode(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
-        """Scene encoder pass; `geometry` (of this batch) is computed here when None."""
-        return self.encoder(batch, geometry)
+        """Scene encoder pass (+ each target's trajectory normalisation); `geometry` is computed here when None."""
+        ctx = self.encoder(batch, geometry)
+        ctx.traj_mean, ctx.traj_std = self.normalizer.stats(batch["target_type"])  # [B, N, T, 2] each
+        return ctx
 
     def base(self, ctx: SceneContext, tau: float, generator: torch.Generator | None = None) -> BaseSample:
-        """Anchors from the prior (eq. 9), or K*S samples of N(0, I) when the prior is disabled."""
+        """Anchors from the prior (eq. 7), or K*S samples of N(0, I) when the prior is disabled."""
         c = ctx.target_context
         B, N, _ = c.shape
         Q, T = self.num_candidates, self.future_steps
+        slot = torch.arange(Q, device=c.device).expand(B, N, Q)
         if not self.prior_enabled:
             z = torch.randn((B, N, Q, T, 2), generator=generator, device=c.device, dtype=c.dtype)
             mode = torch.full((B, N, Q), -1, dtype=torch.long, device=c.device)
-            return BaseSample(z, mode, torch.zeros(B, N, Q, device=c.device, dtype=c.dtype), None)
+            return BaseSample(z, mode, slot, torch.zeros(B, N, Q, device=c.device, dtype=c.dtype), None)
         out = self.prior(c)
         a, mode = anchors(out, tau, self.samples, generator)
         init = torch.gather(torch.log_softmax(out.logits, -1), 2, mode)
-        return BaseSample(a, mode, init, out)
+        return BaseSample(a, mode, slot, init, out)
 
-    def refine(self, x: torch.Tensor, mode: torch.Tensor, ctx: SceneContext, steps: int = 1) -> torch.Tensor:
-        """n equal Euler steps X <- X + (1/n) s(X, i/n, 1/n); n = 1 is Y = A + s(A, 0, 1). [B, N, Q, T, 2]."""
+    def refine(self, x: torch.Tensor, slot: torch.Tensor, ctx: SceneContext, steps: int = 1) -> torch.Tensor:
+        """n equal steps X <- X + (1/n) s(X, i/n, token) [B, N, Q, T, 2] (eq. 18 for n = 1: Y = A + s(A, 0, 1)).
+
+        token = 1/n for a step-consistent field, 0 (Euler steps of the velocity v, eqs. 2-4) for a
+        field trained by flow matching only; a jump never trained is an error (`step_token`).
+        """
         if not self.field_enabled:
             return x
         if steps < 1:
             raise ValueError(f"inference.steps must be >= 1, got {steps}")
         h = 1.0 / steps
+        self.step_token(h)  # fail before any work
         for i in range(steps):
             t = torch.full(x.shape[:3], i * h, device=x.device, dtype=x.dtype)
-            x = x + h * self.field(x, t, torch.full_like(t, h), mode, ctx)
+            x = x + h * self.step_field(x, t, h, slot, ctx)
         return x
 
     def score(self, candidates: torch.Tensor, init_logit: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
@@ -180,14 +245,9 @@ class FlowsModel(nn.Module):
             full[rows] = x[:, 0]
             return full.reshape(B, N, *x.shape[2:])
 
-        packed = SceneContext(
-            tokens=ctx.tokens[:0], token_pose=ctx.token_pose[:0], token_mask=ctx.token_mask[:0],  # per-target parts only
-            target_context=per_target(ctx.target_context),  # [R, 1, D]
-            memory=per_target(ctx.memory),  # [R, 1, Km, D]
-            memory_mask=per_target(ctx.memory_mask),  # [R, 1, Km]
-        )
+        packed = ctx.per_target(per_target)  # [R, 1, ...] per-target parts only
         base = self.base(packed, tau, generator)
-        cand = self.refine(base.anchors, base.mode, packed, steps)
+        cand = self.refine(base.anchors, base.slot, packed, steps)
         conf, selection = self.score(cand, base.init_logit, packed)
         cand_m = self.normalizer.denormalize(cand, batch["target_type"].reshape(B * N, 1)[rows])  # [R, 1, Q, T, 2]
         return scattered(cand_m), scattered(conf), scattered(selection)

@@ -53,6 +53,10 @@ class TrajectoryNormalizer(nn.Module):
         shape = rows.shape + (1,) * extra_dims + self.mean.shape[1:]
         return mean.reshape(shape), std.reshape(shape)
 
+    def stats(self, target_type: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(mean, std) of each target's type, [B, N, T, 2] each (metres)."""
+        return self._stats(target_type, 0)
+
     def normalize(self, traj: torch.Tensor, target_type: torch.Tensor) -> torch.Tensor:
         """[B, N, ..., T, 2] metres -> standardised units."""
         mean, std = self._stats(target_type, traj.ndim - target_type.ndim - 2)

@@ -29,6 +29,11 @@ class SceneGeometry:
     mem_index: torch.Tensor  # [B, N, Km] into the token axis
     mem_valid: torch.Tensor  # [B, N, Km] (False for padded targets)
     mem_rel_pose: torch.Tensor  # [B, N, Km, 5] memory token pose in the target's frame
+    # The displacement field's path pool (flows.model.path_memory): P tokens nearest to a point
+    # `pool_ahead` metres ahead of each target; P = 0 when the field gathers no path memory.
+    pool_index: torch.Tensor  # [B, N, P] into the token axis
+    pool_valid: torch.Tensor  # [B, N, P]
+    pool_rel_pose: torch.Tensor  # [B, N, P, 5] pool token pose in the target's frame
 
     def select_scenes(self, scenes: torch.Tensor) -> SceneGeometry:
         """The geometry of the sub-batch of the given scene rows (every field is per scene)."""
@@ -44,9 +49,16 @@ class SceneGeometry:
         """Km of the target memories."""
         return int(self.mem_index.shape[-1])
 
+    @property
+    def pool_size(self) -> int:
+        """P of the path pools."""
+        return int(self.pool_index.shape[-1])
 
-def scene_geometry(batch: dict, num_neighbors: int, memory_size: int) -> SceneGeometry:
-    """Geometry of a collated batch (docs/contracts.md §4) for neighbourhoods of k = num_neighbors and Km = memory_size."""
+
+def scene_geometry(
+    batch: dict, num_neighbors: int, memory_size: int, pool_size: int = 0, pool_ahead: float = 0.0
+) -> SceneGeometry:
+    """Geometry of a collated batch (docs/contracts.md §4): neighbourhoods of k = num_neighbors, Km = memory_size, path pools of P = pool_size."""
     token_mask = torch.cat([batch["agent_mask"], batch["map_mask"]], dim=1)  # [B, L]
     token_pose = torch.cat([batch["agent_pose"], batch["map_pose"]], dim=1)  # [B, L, 3]
     nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, num_neighbors)
@@ -58,6 +70,17 @@ def scene_geometry(batch: dict, num_neighbors: int, memory_size: int) -> SceneGe
     mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, memory_size)
     mem_valid = mem_valid & target_mask[..., None]  # [B, N, Km]
     mem_rel_pose = relative_pose(target_pose[:, :, None, :], gather_tokens(token_pose, mem_index))  # [B, N, Km, 5]
+    if pool_size > 0:
+        heading = target_pose[..., 2]
+        ahead = target_pose[..., :2] + pool_ahead * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
+        pool_index, pool_valid = nearest_valid(ahead, token_pose[..., :2], token_mask, pool_size)
+        pool_valid = pool_valid & target_mask[..., None]  # [B, N, P]
+        pool_rel_pose = relative_pose(target_pose[:, :, None, :], gather_tokens(token_pose, pool_index))  # [B, N, P, 5]
+    else:
+        B, N = target_mask.shape
+        pool_index = target_index.new_zeros(B, N, 0)
+        pool_valid = target_mask.new_zeros(B, N, 0)
+        pool_rel_pose = token_pose.new_zeros(B, N, 0, 5)
     return SceneGeometry(
         token_pose=token_pose,
         token_mask=token_mask,
@@ -69,4 +92,7 @@ def scene_geometry(batch: dict, num_neighbors: int, memory_size: int) -> SceneGe
         mem_index=mem_index,
         mem_valid=mem_valid,
         mem_rel_pose=mem_rel_pose,
+        pool_index=pool_index,
+        pool_valid=pool_valid,
+        pool_rel_pose=pool_rel_pose,
     )
