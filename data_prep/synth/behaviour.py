@@ -24,6 +24,8 @@ LATERAL_ACCEL = 2.5  # m/s^2 drivers accept in curves
 PROFILE_DECEL = 2.5  # m/s^2 used to slow ahead of curves
 CONTROL_NONE, CONTROL_SIGNAL, CONTROL_STOP = 0, 1, 2
 BASE_TURN_WEIGHT = {"left": 0.4, "straight": 0.33, "right": 0.35}
+TURN_PRIORITY = {"straight": 2.0, "right": 1.0, "left": 0.0}  # vehicles: who goes first in a mutual conflict
+STOP_WAIT_RANGE = {"vehicle": (0.2, 1.5), "cyclist": (0.0, 1.5)}  # s a driver waits at a stop sign (uniform)
 
 
 @dataclass
@@ -40,6 +42,9 @@ class Route:
     turn: str
     arm: int
     is_bike: bool
+    approach_id: int = -1  # lane ids of the route (the oracle re-draws the connector)
+    connector_id: int = -1
+    offset: float = 0.0  # lateral shift of the path (cyclists at the kerb)
 
 
 @dataclass
@@ -96,7 +101,8 @@ def build_route(net: RoadNetwork, approach_id: int, connector_id: int, offset: f
     heading = np.arctan2(d[:, 1], d[:, 0])
     lat, decel = np.array(LATERAL_ACCEL), np.array(PROFILE_DECEL)
     vlim_full = speed_limit_profile(heading, lat, decel)
-    return Route(path, heading, vlim_full, s_line, s_exit, EXTEND_IN, s_map_end, c.turn or "straight", a.arm, a.is_bike)
+    return Route(path, heading, vlim_full, s_line, s_exit, EXTEND_IN, s_map_end, c.turn or "straight", a.arm, a.is_bike,
+                 approach_id, connector_id, offset)
 
 
 def _length(polyline: np.ndarray) -> float:
@@ -108,16 +114,35 @@ def turn_bias(rng: np.random.Generator) -> dict[str, float]:
     return {t: BASE_TURN_WEIGHT[t] * float(np.exp(rng.normal(0.0, 0.6))) for t in TURNS}
 
 
+def connector_probabilities(net: RoadNetwork, approach_id: int, bias: dict[str, float]) -> tuple[list[int], np.ndarray]:
+    """Connector ids leaving an approach lane and the chance of each under the scene's turn bias."""
+    options = net.connectors_from(approach_id)
+    w = np.array([bias[c.turn] for c in options])
+    return [c.id for c in options], w / w.sum()
+
+
 def choose_connector(rng: np.random.Generator, net: RoadNetwork, approach_id: int,
                      bias: dict[str, float]) -> int:
     """Draw the connector (turn) a driver on this approach lane takes."""
-    options = net.connectors_from(approach_id)
-    w = np.array([bias[c.turn] for c in options])
-    return options[int(rng.choice(len(options), p=w / w.sum()))].id
+    ids, p = connector_probabilities(net, approach_id, bias)
+    return ids[int(rng.choice(len(ids), p=p))]
+
+
+@dataclass
+class Traffic:
+    """A scene's vehicles and cyclists and the per-scene turn bias their routes were drawn with."""
+
+    agents: list[AgentSpec]
+    bias: dict[str, float]
 
 
 def spawn_agents(rng: np.random.Generator, net: RoadNetwork, routes: dict) -> list[AgentSpec]:
     """Vehicles queued or driving on every approach lane, a few cyclists, and the SDC."""
+    return spawn_traffic(rng, net, routes).agents
+
+
+def spawn_traffic(rng: np.random.Generator, net: RoadNetwork, routes: dict) -> Traffic:
+    """`spawn_agents` with the scene's turn bias (the oracle re-draws turns from it)."""
     bias = turn_bias(rng)
     density = rng.uniform(0.8, 3.0)  # vehicles per approach lane
     agents: list[AgentSpec] = []
@@ -155,7 +180,7 @@ def spawn_agents(rng: np.random.Generator, net: RoadNetwork, routes: dict) -> li
         # without a bike lane a cyclist rides at the kerb side of the outer lane
         offset = 0.0 if lane.is_bike else 0.5 * arm.lane_width - 0.6
         agents.append(_cyclist(rng, net, route_for(lane.id, offset), s))
-    return _drop_overlaps(agents)
+    return Traffic(_drop_overlaps(agents), bias)
 
 
 def _control(net: RoadNetwork, arm: int) -> tuple[int, int]:
@@ -173,10 +198,10 @@ def _vehicle(rng, net, route: Route, s: float, limit_mph: float, is_sdc: bool) -
     height = rng.uniform(2.8, 3.4) if big else rng.uniform(1.4, 1.9)
     control, road = _control(net, route.arm)
     v_des = limit_mph * MPH * rng.uniform(0.8, 1.1)
-    turn_priority = {"straight": 2.0, "right": 1.0, "left": 0.0}[route.turn]
+    turn_priority = TURN_PRIORITY[route.turn]
     return AgentSpec("vehicle", route, s, v_des * rng.uniform(0.6, 1.0), v_des, rng.uniform(1.4, 2.6),
                      rng.uniform(2.0, 3.0), rng.uniform(1.0, 1.8), rng.uniform(1.5, 3.0), length, width,
-                     height, control, road, rng.random(), rng.uniform(0.2, 1.5),
+                     height, control, road, rng.random(), rng.uniform(*STOP_WAIT_RANGE["vehicle"]),
                      turn_priority + rng.random(), is_sdc)
 
 
@@ -186,7 +211,7 @@ def _cyclist(rng, net, route: Route, s: float) -> AgentSpec:
     return AgentSpec("cyclist", route, s, v_des * rng.uniform(0.7, 1.0), v_des, rng.uniform(0.8, 1.5),
                      rng.uniform(1.5, 2.5), rng.uniform(0.8, 1.5), rng.uniform(1.0, 2.0),
                      rng.uniform(1.6, 2.0), rng.uniform(0.6, 0.9), rng.uniform(1.5, 1.9), control, road,
-                     rng.random(), rng.uniform(0.0, 1.5), 1.5 + rng.random())
+                     rng.random(), rng.uniform(*STOP_WAIT_RANGE["cyclist"]), 1.5 + rng.random())
 
 
 def _drop_overlaps(agents: list[AgentSpec]) -> list[AgentSpec]:

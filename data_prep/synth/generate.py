@@ -16,12 +16,12 @@ import numpy as np
 
 from data_prep.proto import scenario_pb2
 from data_prep.synth import scenario_builder as sb
-from data_prep.synth.behaviour import spawn_agents
+from data_prep.synth.behaviour import spawn_traffic
 from data_prep.synth.geometry import wrap_angle
-from data_prep.synth.pedestrians import simulate_pedestrians
+from data_prep.synth.pedestrians import PedestrianPlan, draw_pedestrians, move_pedestrians
 from data_prep.synth.road_network import PARKING_OFFSET, RoadNetwork, build_network
 from data_prep.synth.traffic_lights import signal_plan
-from data_prep.synth.traffic_sim import SimScene, simulate
+from data_prep.synth.traffic_sim import SimResult, SimScene, simulate
 
 NUM_STEPS = 91
 CURRENT_INDEX = 10
@@ -29,6 +29,7 @@ WARMUP = 30  # simulated steps before the first recorded one (queues form, speed
 BATCH = 16
 MAX_TARGETS = 8
 VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+NOISE_SIGMA, NOISE_RHO = 0.02, 0.9  # AR(1) measurement noise of positions (m, per-step correlation)
 
 
 @dataclass
@@ -59,20 +60,67 @@ class _Setup:
     net: RoadNetwork
     sim: SimScene
     feature_ids: Iterator[int]
+    bias: dict[str, float]  # per-scene turn preference the routes were drawn with
+    ped_plans: list[PedestrianPlan]
+    times: np.ndarray  # [WARMUP + NUM_STEPS] s, 0 = first recorded step
+
+
+@dataclass
+class Frame:
+    """Local scene frame -> global frame: rotation by phi, then translation; z of the ground."""
+
+    phi: float
+    origin: np.ndarray  # [2]
+    z0: float
+
+    def to_global(self, p: np.ndarray) -> np.ndarray:
+        """Local xy [..., 2] -> global xy."""
+        c, si = np.cos(self.phi), np.sin(self.phi)
+        rot = np.array([[c, -si], [si, c]])
+        return p @ rot.T + self.origin
+
+
+@dataclass
+class Observation:
+    """How the simulated scene became the Scenario: track order and ids, measurement noise, frame, targets."""
+
+    order: list[int]  # simulated object (vehicles + cyclists, then pedestrians, then parked) of each track
+    track_ids: np.ndarray  # [len(order)]
+    noise_xy: np.ndarray  # [A, NUM_STEPS, 2] AR(1) position noise of every simulated object (local frame)
+    frame: Frame
+    targets: list[int]  # track rows of tracks_to_predict
+
+
+@dataclass
+class SceneWorld:
+    """Everything the generator knew about one scene: inputs, simulation (state at the current step), output."""
+
+    seed: int
+    index: int
+    net: RoadNetwork
+    sim: SimScene
+    bias: dict[str, float]
+    ped_plans: list[PedestrianPlan]
+    times: np.ndarray
+    result: SimResult  # every simulated step; `result.state` at the start of step WARMUP + CURRENT_INDEX
+    observation: Observation
+    payload: bytes
+    info: SceneInfo
 
 
 def _setup(seed: int, index: int) -> _Setup:
     rng = np.random.default_rng([seed, index])
     ids = itertools.count(int(rng.integers(1, 400)))
     net = build_network(rng, lambda: next(ids))
-    agents = spawn_agents(rng, net, {})
+    traffic = spawn_traffic(rng, net, {})
     times = (np.arange(WARMUP + NUM_STEPS) - WARMUP) * 0.1
-    peds = simulate_pedestrians(rng, net, times)
+    plans = draw_pedestrians(rng, net, times)
+    peds = move_pedestrians(net, plans, times)
     signal = signal_plan(rng, WARMUP + NUM_STEPS, -WARMUP) if net.control == "signal" else None
-    return _Setup(index, rng, net, SimScene(agents, peds, signal), ids)
+    return _Setup(index, rng, net, SimScene(traffic.agents, peds, signal), ids, traffic.bias, plans, times)
 
 
-def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rho: float = 0.9) -> np.ndarray:
+def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rho: float = NOISE_RHO) -> np.ndarray:
     """Temporally correlated measurement noise along axis 1 (so finite differences stay smooth)."""
     e = rng.normal(0.0, sigma * np.sqrt(1 - rho**2), size=shape)
     out = np.empty(shape)
@@ -82,8 +130,21 @@ def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rh
     return out
 
 
-def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo]:
-    rng = np.random.default_rng([seed, setup.index, 1])
+@dataclass
+class _Objects:
+    """Recorded steps of every simulated object (vehicles + cyclists, pedestrians, parked), local frame."""
+
+    xy: np.ndarray  # [A, NUM_STEPS, 2]
+    heading: np.ndarray
+    vel: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray  # [A, 3]
+    types: np.ndarray  # [A]
+    infos: list[TrackInfo]
+
+
+def _objects(setup: _Setup, rng: np.random.Generator, sim_xy, sim_h, sim_vel, sim_s) -> _Objects:
+    """The recorded window of the simulation, the pedestrians and the (drawn here) parked cars."""
     net, sc = setup.net, setup.sim
     rec = slice(WARMUP, WARMUP + NUM_STEPS)
     agents = sc.agents
@@ -106,31 +167,49 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
                        float(a.route.s_line - s[i, CURRENT_INDEX])) for i, a in enumerate(agents)]
     infos += [TrackInfo("pedestrian", None, -1, -1, 0, float("nan")) for _ in range(npd)]
     infos += [TrackInfo("parked", None, -1, -1, 0, float("nan")) for _ in range(npk)]
+    return _Objects(xy, heading, vel, valid, size, types, infos)
 
-    # measurement noise: smooth position error, small velocity and heading jitter
+
+def _measure(rng: np.random.Generator, obj: _Objects) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement noise: smooth position error, small velocity and heading jitter -> xy, vel, heading, xy noise."""
+    n = len(obj.types)
+    noise_xy = _ar_noise(rng, (n, NUM_STEPS, 2), NOISE_SIGMA)
+    xy = obj.xy + noise_xy
+    vel = obj.vel + rng.normal(0.0, 0.02, size=obj.vel.shape)
+    heading = obj.heading + rng.normal(0.0, 0.004, size=obj.heading.shape)
+    return xy, vel, heading, noise_xy
+
+
+def _frame(rng: np.random.Generator) -> Frame:
+    """A random global pose of the scene."""
+    phi = rng.uniform(-np.pi, np.pi)
+    origin = rng.uniform(-8000.0, 8000.0, size=2)
+    z0 = rng.uniform(-200.0, 200.0)
+    return Frame(phi, origin, z0)
+
+
+def _finish_world(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo, Observation]:
+    rng = np.random.default_rng([seed, setup.index, 1])
+    net, sc = setup.net, setup.sim
+    agents = sc.agents
+    obj = _objects(setup, rng, sim_xy, sim_h, sim_vel, sim_s)
+    types, valid, size, infos = obj.types, obj.valid, obj.size, obj.infos
+    xy, vel, heading, noise_xy = _measure(rng, obj)
+
     n = len(types)
-    xy = xy + _ar_noise(rng, (n, NUM_STEPS, 2), 0.02)
-    vel = vel + rng.normal(0.0, 0.02, size=vel.shape)
-    heading = heading + rng.normal(0.0, 0.004, size=heading.shape)
-
     keep = valid.any(axis=1)
     sdc_agent = next(i for i, a in enumerate(agents) if a.is_sdc)
     order = [int(i) for i in rng.permutation(n) if keep[i]]
     track_ids = rng.choice(np.arange(1, 10000), size=len(order), replace=False)
 
-    # global frame
-    phi = rng.uniform(-np.pi, np.pi)
+    frame = _frame(rng)
+    phi, z0 = frame.phi, frame.z0
     c, si = np.cos(phi), np.sin(phi)
     rot = np.array([[c, -si], [si, c]])
-    origin = rng.uniform(-8000.0, 8000.0, size=2)
-    z0 = rng.uniform(-200.0, 200.0)
-
-    def to_global(p: np.ndarray) -> np.ndarray:
-        return p @ rot.T + origin
 
     tracks = []
     for row, i in enumerate(order):
-        g = to_global(xy[i])
+        g = frame.to_global(xy[i])
         v = vel[i] @ rot.T
         vals = np.zeros((NUM_STEPS, 9))
         vals[:, 0:2] = g
@@ -157,10 +236,15 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
         objects_of_interest=ooi,
         tracks_to_predict=ttp,
     )
-    data.map_features, stop_points = _map_features(net, setup.feature_ids, to_global, z0)
+    data.map_features, stop_points = _map_features(net, setup.feature_ids, frame.to_global, z0)
     data.dynamic_states = _dynamic_states(net, sc.signal, stop_points)
     info = SceneInfo("4way" if len(net.arms) == 4 else "T", net.control, [infos[i] for i in order])
-    return sb.encode_scenario(data), info
+    return sb.encode_scenario(data), info, Observation(order, track_ids, noise_xy, frame, list(targets))
+
+
+def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo]:
+    payload, info, _ = _finish_world(setup, sim_xy, sim_h, sim_vel, sim_s, seed)
+    return payload, info
 
 
 def _parked_cars(rng: np.random.Generator, net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -253,6 +337,14 @@ def generate_batch(seed: int, indices: list[int]) -> list[tuple[bytes, SceneInfo
     setups = [_setup(seed, i) for i in indices]
     results = simulate([st.sim for st in setups], WARMUP + NUM_STEPS, WARMUP)
     return [_finish(st, r.xy, r.heading, r.velocity, r.s, seed) for st, r in zip(setups, results, strict=True)]
+
+
+def regenerate(seed: int, index: int) -> SceneWorld:
+    """Scene `index` of `seed` again, with everything the generator knew (the oracle's starting point)."""
+    st = _setup(seed, index)
+    res = simulate([st.sim], WARMUP + NUM_STEPS, WARMUP, capture=WARMUP + CURRENT_INDEX)[0]
+    payload, info, obs = _finish_world(st, res.xy, res.heading, res.velocity, res.s, seed)
+    return SceneWorld(seed, index, st.net, st.sim, st.bias, st.ped_plans, st.times, res, obs, payload, info)
 
 
 def generate_scenario_bytes(num_scenes: int, seed: int, start: int = 0) -> Iterator[bytes]:
