@@ -2,7 +2,9 @@
 
 Scene `index` of seed `seed` depends only on (seed, index): its random draws come from
 `numpy.random.default_rng([seed, index])` and the batched simulation treats scenes independently,
-so any batching or sharding gives the same bytes.
+so any batching or sharding gives the same bytes. Its scenario_id is `f"{seed:08x}{index:08x}"`
+(`synth_scenario_id`, `parse_scenario_id`), so `regenerate(seed, index)` rebuilds it from the id alone
+with everything the generator knew (the oracle's input, `data_prep.synth.oracle`).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ WARMUP = 30  # simulated steps before the first recorded one (queues form, speed
 BATCH = 16
 MAX_TARGETS = 8
 VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+ID_LIMIT = 2**32  # seeds and indices fit the 8 hex digits each of the scenario_id
 NOISE_SIGMA, NOISE_RHO = 0.02, 0.9  # AR(1) measurement noise of positions (m, per-step correlation)
 
 
@@ -106,6 +109,24 @@ class SceneWorld:
     observation: Observation
     payload: bytes
     info: SceneInfo
+
+
+def synth_scenario_id(seed: int, index: int) -> str:
+    """The scenario_id of scene `index` of `seed`: 16 hex digits, seed then index (WOMD ids are 16 hex digits too)."""
+    if not (0 <= seed < ID_LIMIT and 0 <= index < ID_LIMIT):
+        raise ValueError(f"synthetic scenes need 0 <= seed, index < 2**32 (got seed {seed}, index {index})")
+    return f"{seed:08x}{index:08x}"
+
+
+def parse_scenario_id(scenario_id: str) -> tuple[int, int]:
+    """(seed, index) that a synthetic scenario_id names; ValueError if it is not 16 hex digits.
+
+    Any 16-hex-digit id parses (real WOMD ids too): whether the scene really is that synthetic
+    scene is for the caller to check (`regenerate(seed, index).payload` against its bytes).
+    """
+    if len(scenario_id) != 16 or any(c not in "0123456789abcdef" for c in scenario_id):
+        raise ValueError(f"scenario_id {scenario_id!r} is not a flows synth id (16 lower-case hex digits: seed, index)")
+    return int(scenario_id[:8], 16), int(scenario_id[8:], 16)
 
 
 def _setup(seed: int, index: int) -> _Setup:
@@ -228,7 +249,7 @@ def _finish_world(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tu
         ooi = [int(track_ids[r]) for r in rng.choice(targets, size=2, replace=False)]
 
     data = sb.ScenarioData(
-        scenario_id=rng.bytes(8).hex(),
+        scenario_id=synth_scenario_id(seed, setup.index),
         timestamps=np.arange(NUM_STEPS) / 10.0,
         current_time_index=CURRENT_INDEX,
         tracks=tracks,
@@ -334,6 +355,8 @@ def _dynamic_states(net: RoadNetwork, signal: np.ndarray | None, stop_points) ->
 
 def generate_batch(seed: int, indices: list[int]) -> list[tuple[bytes, SceneInfo]]:
     """Serialised scenes (and their ground-truth info) for the given scene indices of a seed."""
+    for i in indices:
+        synth_scenario_id(seed, i)  # range check before any work
     setups = [_setup(seed, i) for i in indices]
     results = simulate([st.sim for st in setups], WARMUP + NUM_STEPS, WARMUP)
     return [_finish(st, r.xy, r.heading, r.velocity, r.s, seed) for st, r in zip(setups, results, strict=True)]
@@ -384,6 +407,8 @@ def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1
     """
     if num_scenes < 0 or shards < 1 or workers < 1:
         raise ValueError(f"num_scenes must be >= 0, shards and workers >= 1 (got {num_scenes}, {shards}, {workers})")
+    if not 0 <= seed < ID_LIMIT or num_scenes > ID_LIMIT:
+        raise ValueError(f"seed must be in 0 .. 2**32 - 1 and num_scenes <= 2**32 (got {seed}, {num_scenes})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bounds = np.linspace(0, num_scenes, shards + 1).round().astype(int)

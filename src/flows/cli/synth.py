@@ -36,8 +36,9 @@ def run(args: argparse.Namespace) -> int:
     if args.workers < 1:
         print(f"flows synth: --workers must be >= 1 (got {args.workers})", file=sys.stderr)
         return 2
-    if args.seed < 0:
-        print(f"flows synth: --seed must be >= 0 (got {args.seed})", file=sys.stderr)
+    if not 0 <= args.seed < 2**32:
+        print(f"flows synth: --seed must be in 0 .. 2**32 - 1 (got {args.seed}; the scenario_id holds it in 8 hex digits)",
+              file=sys.stderr)
         return 2
     t0 = time.perf_counter()
     paths = write_synth(args.out, args.num_scenes, args.seed, args.shards, args.workers)
