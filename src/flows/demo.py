@@ -42,6 +42,21 @@ def constant_velocity(batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
     return traj[:, None], torch.ones(traj.shape[0], 1, dtype=torch.float64, device=cur.device)
 
 
+def constant_velocity_predictions(scenario_paths) -> dict[str, np.ndarray]:
+    """`constant_velocity` for the tracks_to_predict of Scenario TFRecords: contracts §6 arrays (global frame, K = 1)."""
+    from flows.metrics.evaluate import iter_scenario_protos
+    from flows.metrics.ground_truth import from_scenarios
+
+    scenarios = list(iter_scenario_protos(scenario_paths))
+    gt = from_scenarios(scenarios, official_float32=False)
+    current = torch.zeros(1, gt.states.shape[0], 7, dtype=torch.float64)
+    current[0, :, :5] = gt.states[:, 0]
+    traj, score = constant_velocity({"gt": {"target_current": current},
+                                     "target_mask": torch.ones(1, current.shape[1], dtype=torch.bool)})
+    return {"scenario_id": np.array([gt.scenario_ids[i] for i in gt.scene_index.tolist()], dtype=str),
+            "object_id": gt.object_id.numpy().astype(np.int64), "trajectory": traj.numpy(), "score": score.numpy()}
+
+
 @torch.no_grad()
 def baseline_report(loader) -> dict:
     """Official metrics of the constant-velocity baseline over `loader` (same code as the model's)."""
