@@ -291,6 +291,16 @@ def pm(s: dict[str, Any] | None, digits: int = 4) -> str:
     return f"{s['mean']:.{digits}f} ± {s['std']:.{digits}f} (n={s['n']})"
 
 
+def _oracle():
+    """bench/oracle.py (oracle and constant-velocity reference rows), loaded by path like the tests load this file."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("bench_oracle", Path(__file__).with_name("oracle.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
 def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> None:
     """docs/results.md from the bench result (figures: name -> PNG path, linked relative to the doc)."""
     s, agg, per = result["settings"], result["aggregate"], result["analyses_mean"]
@@ -332,6 +342,7 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
             p = PAPER_TABLE3[name]
             rows.append([LABELS[name], pm(agg[name]["mAP"]), pm(agg[name]["minADE"]), p[0], p[1]])
     lines += [markdown_table(["config", "mAP (ours)", "minADE (ours, m)", "mAP (paper, WOMD)", "minADE (paper, WOMD)"], rows), ""]
+    lines += _oracle().doc_lines(result, LABELS)  # floor and ceiling rows (constant velocity, oracle), gaps to them
 
     lines += ["## Anchor pairing (prior + field) and the anchors-only diagnostic", ""]
     rows = []
@@ -427,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     try:
         data_root = make_data(work, sz, env)
+        references = _oracle().reference_rows(work / "raw" / "val", work)  # oracle + constant velocity on the val scenes
         bins = tertile_bins(data_root / "val")
         per_run: dict[str, list[dict[str, Any]]] = {}
         ckpts: dict[str, Path] = {}
@@ -469,6 +481,7 @@ def main(argv: list[str] | None = None) -> int:
                          "git": git_state(),
                          "data": "synthetic scenes (flows synth seeds 1 train / 2 val), flows prep"},
             "claims": claims(agg),
+            "references": references,
             "best_pairing": max(pair, key=pair.get) if pair else None,
             "pairing_mAP": pair,
             "aggregate": agg,
