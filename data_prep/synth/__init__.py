@@ -9,7 +9,10 @@ Scene `index` depends only on (seed, index), so sharding and batching never chan
 Files, one concept each: `road_network` (4-way / T intersections, lanes, lines, edges, crosswalks,
 stop signs), `traffic_lights` (signal plan), `behaviour` (routes, turn choice, IDM terms, yellow
 choice), `kinematics` (bicycle model, pure pursuit, curve-speed profile), `traffic_sim` (lock-step
-simulation), `pedestrians`, `scenario_builder` (wire format), `generate` (scenes, shards).
+simulation, in named steps; `simulate_from` continues a captured state), `pedestrians` (draw, then move),
+`scenario_builder` (wire format), `generate` (scenes, shards; scenario_id = seed and index, `regenerate`),
+and the oracle predictor (`flows synth oracle`): `hidden` (the choices a history cannot reveal and their
+re-draws), `oracle` (re-simulation of a scene M times), `modes` (6 trajectories and scores from M futures).
 """
 
 from data_prep.synth.generate import generate_scenarios, generate_scene, write_synth
