@@ -2,7 +2,9 @@
 
 Scene `index` of seed `seed` depends only on (seed, index): its random draws come from
 `numpy.random.default_rng([seed, index])` and the batched simulation treats scenes independently,
-so any batching or sharding gives the same bytes.
+so any batching or sharding gives the same bytes. Its scenario_id is `f"{seed:08x}{index:08x}"`
+(`synth_scenario_id`, `parse_scenario_id`), so `regenerate(seed, index)` rebuilds it from the id alone
+with everything the generator knew (the oracle's input, `data_prep.synth.oracle`).
 """
 
 from __future__ import annotations
@@ -16,12 +18,12 @@ import numpy as np
 
 from data_prep.proto import scenario_pb2
 from data_prep.synth import scenario_builder as sb
-from data_prep.synth.behaviour import spawn_agents
+from data_prep.synth.behaviour import spawn_traffic
 from data_prep.synth.geometry import wrap_angle
-from data_prep.synth.pedestrians import simulate_pedestrians
+from data_prep.synth.pedestrians import PedestrianPlan, draw_pedestrians, move_pedestrians
 from data_prep.synth.road_network import PARKING_OFFSET, RoadNetwork, build_network
 from data_prep.synth.traffic_lights import signal_plan
-from data_prep.synth.traffic_sim import SimScene, simulate
+from data_prep.synth.traffic_sim import SimResult, SimScene, simulate
 
 NUM_STEPS = 91
 CURRENT_INDEX = 10
@@ -29,6 +31,8 @@ WARMUP = 30  # simulated steps before the first recorded one (queues form, speed
 BATCH = 16
 MAX_TARGETS = 8
 VEHICLE, PEDESTRIAN, CYCLIST = 1, 2, 3
+ID_LIMIT = 2**32  # seeds and indices fit the 8 hex digits each of the scenario_id
+NOISE_SIGMA, NOISE_RHO = 0.02, 0.9  # AR(1) measurement noise of positions (m, per-step correlation)
 
 
 @dataclass
@@ -59,20 +63,85 @@ class _Setup:
     net: RoadNetwork
     sim: SimScene
     feature_ids: Iterator[int]
+    bias: dict[str, float]  # per-scene turn preference the routes were drawn with
+    ped_plans: list[PedestrianPlan]
+    times: np.ndarray  # [WARMUP + NUM_STEPS] s, 0 = first recorded step
+
+
+@dataclass
+class Frame:
+    """Local scene frame -> global frame: rotation by phi, then translation; z of the ground."""
+
+    phi: float
+    origin: np.ndarray  # [2]
+    z0: float
+
+    def to_global(self, p: np.ndarray) -> np.ndarray:
+        """Local xy [..., 2] -> global xy."""
+        c, si = np.cos(self.phi), np.sin(self.phi)
+        rot = np.array([[c, -si], [si, c]])
+        return p @ rot.T + self.origin
+
+
+@dataclass
+class Observation:
+    """How the simulated scene became the Scenario: track order and ids, measurement noise, frame, targets."""
+
+    order: list[int]  # simulated object (vehicles + cyclists, then pedestrians, then parked) of each track
+    track_ids: np.ndarray  # [len(order)]
+    noise_xy: np.ndarray  # [A, NUM_STEPS, 2] AR(1) position noise of every simulated object (local frame)
+    frame: Frame
+    targets: list[int]  # track rows of tracks_to_predict
+
+
+@dataclass
+class SceneWorld:
+    """Everything the generator knew about one scene: inputs, simulation (state at the current step), output."""
+
+    seed: int
+    index: int
+    net: RoadNetwork
+    sim: SimScene
+    bias: dict[str, float]
+    ped_plans: list[PedestrianPlan]
+    times: np.ndarray
+    result: SimResult  # every simulated step; `result.state` at the start of step WARMUP + CURRENT_INDEX
+    observation: Observation
+    payload: bytes
+    info: SceneInfo
+
+
+def synth_scenario_id(seed: int, index: int) -> str:
+    """The scenario_id of scene `index` of `seed`: 16 hex digits, seed then index (WOMD ids are 16 hex digits too)."""
+    if not (0 <= seed < ID_LIMIT and 0 <= index < ID_LIMIT):
+        raise ValueError(f"synthetic scenes need 0 <= seed, index < 2**32 (got seed {seed}, index {index})")
+    return f"{seed:08x}{index:08x}"
+
+
+def parse_scenario_id(scenario_id: str) -> tuple[int, int]:
+    """(seed, index) that a synthetic scenario_id names; ValueError if it is not 16 hex digits.
+
+    Any 16-hex-digit id parses (real WOMD ids too): whether the scene really is that synthetic
+    scene is for the caller to check (`regenerate(seed, index).payload` against its bytes).
+    """
+    if len(scenario_id) != 16 or any(c not in "0123456789abcdef" for c in scenario_id):
+        raise ValueError(f"scenario_id {scenario_id!r} is not a flows synth id (16 lower-case hex digits: seed, index)")
+    return int(scenario_id[:8], 16), int(scenario_id[8:], 16)
 
 
 def _setup(seed: int, index: int) -> _Setup:
     rng = np.random.default_rng([seed, index])
     ids = itertools.count(int(rng.integers(1, 400)))
     net = build_network(rng, lambda: next(ids))
-    agents = spawn_agents(rng, net, {})
+    traffic = spawn_traffic(rng, net, {})
     times = (np.arange(WARMUP + NUM_STEPS) - WARMUP) * 0.1
-    peds = simulate_pedestrians(rng, net, times)
+    plans = draw_pedestrians(rng, net, times)
+    peds = move_pedestrians(net, plans, times)
     signal = signal_plan(rng, WARMUP + NUM_STEPS, -WARMUP) if net.control == "signal" else None
-    return _Setup(index, rng, net, SimScene(agents, peds, signal), ids)
+    return _Setup(index, rng, net, SimScene(traffic.agents, peds, signal), ids, traffic.bias, plans, times)
 
 
-def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rho: float = 0.9) -> np.ndarray:
+def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rho: float = NOISE_RHO) -> np.ndarray:
     """Temporally correlated measurement noise along axis 1 (so finite differences stay smooth)."""
     e = rng.normal(0.0, sigma * np.sqrt(1 - rho**2), size=shape)
     out = np.empty(shape)
@@ -82,8 +151,21 @@ def _ar_noise(rng: np.random.Generator, shape: tuple[int, ...], sigma: float, rh
     return out
 
 
-def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo]:
-    rng = np.random.default_rng([seed, setup.index, 1])
+@dataclass
+class _Objects:
+    """Recorded steps of every simulated object (vehicles + cyclists, pedestrians, parked), local frame."""
+
+    xy: np.ndarray  # [A, NUM_STEPS, 2]
+    heading: np.ndarray
+    vel: np.ndarray
+    valid: np.ndarray
+    size: np.ndarray  # [A, 3]
+    types: np.ndarray  # [A]
+    infos: list[TrackInfo]
+
+
+def _objects(setup: _Setup, rng: np.random.Generator, sim_xy, sim_h, sim_vel, sim_s) -> _Objects:
+    """The recorded window of the simulation, the pedestrians and the (drawn here) parked cars."""
     net, sc = setup.net, setup.sim
     rec = slice(WARMUP, WARMUP + NUM_STEPS)
     agents = sc.agents
@@ -106,31 +188,49 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
                        float(a.route.s_line - s[i, CURRENT_INDEX])) for i, a in enumerate(agents)]
     infos += [TrackInfo("pedestrian", None, -1, -1, 0, float("nan")) for _ in range(npd)]
     infos += [TrackInfo("parked", None, -1, -1, 0, float("nan")) for _ in range(npk)]
+    return _Objects(xy, heading, vel, valid, size, types, infos)
 
-    # measurement noise: smooth position error, small velocity and heading jitter
+
+def _measure(rng: np.random.Generator, obj: _Objects) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Measurement noise: smooth position error, small velocity and heading jitter -> xy, vel, heading, xy noise."""
+    n = len(obj.types)
+    noise_xy = _ar_noise(rng, (n, NUM_STEPS, 2), NOISE_SIGMA)
+    xy = obj.xy + noise_xy
+    vel = obj.vel + rng.normal(0.0, 0.02, size=obj.vel.shape)
+    heading = obj.heading + rng.normal(0.0, 0.004, size=obj.heading.shape)
+    return xy, vel, heading, noise_xy
+
+
+def _frame(rng: np.random.Generator) -> Frame:
+    """A random global pose of the scene."""
+    phi = rng.uniform(-np.pi, np.pi)
+    origin = rng.uniform(-8000.0, 8000.0, size=2)
+    z0 = rng.uniform(-200.0, 200.0)
+    return Frame(phi, origin, z0)
+
+
+def _finish_world(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo, Observation]:
+    rng = np.random.default_rng([seed, setup.index, 1])
+    net, sc = setup.net, setup.sim
+    agents = sc.agents
+    obj = _objects(setup, rng, sim_xy, sim_h, sim_vel, sim_s)
+    types, valid, size, infos = obj.types, obj.valid, obj.size, obj.infos
+    xy, vel, heading, noise_xy = _measure(rng, obj)
+
     n = len(types)
-    xy = xy + _ar_noise(rng, (n, NUM_STEPS, 2), 0.02)
-    vel = vel + rng.normal(0.0, 0.02, size=vel.shape)
-    heading = heading + rng.normal(0.0, 0.004, size=heading.shape)
-
     keep = valid.any(axis=1)
     sdc_agent = next(i for i, a in enumerate(agents) if a.is_sdc)
     order = [int(i) for i in rng.permutation(n) if keep[i]]
     track_ids = rng.choice(np.arange(1, 10000), size=len(order), replace=False)
 
-    # global frame
-    phi = rng.uniform(-np.pi, np.pi)
+    frame = _frame(rng)
+    phi, z0 = frame.phi, frame.z0
     c, si = np.cos(phi), np.sin(phi)
     rot = np.array([[c, -si], [si, c]])
-    origin = rng.uniform(-8000.0, 8000.0, size=2)
-    z0 = rng.uniform(-200.0, 200.0)
-
-    def to_global(p: np.ndarray) -> np.ndarray:
-        return p @ rot.T + origin
 
     tracks = []
     for row, i in enumerate(order):
-        g = to_global(xy[i])
+        g = frame.to_global(xy[i])
         v = vel[i] @ rot.T
         vals = np.zeros((NUM_STEPS, 9))
         vals[:, 0:2] = g
@@ -149,7 +249,7 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
         ooi = [int(track_ids[r]) for r in rng.choice(targets, size=2, replace=False)]
 
     data = sb.ScenarioData(
-        scenario_id=rng.bytes(8).hex(),
+        scenario_id=synth_scenario_id(seed, setup.index),
         timestamps=np.arange(NUM_STEPS) / 10.0,
         current_time_index=CURRENT_INDEX,
         tracks=tracks,
@@ -157,10 +257,15 @@ def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[by
         objects_of_interest=ooi,
         tracks_to_predict=ttp,
     )
-    data.map_features, stop_points = _map_features(net, setup.feature_ids, to_global, z0)
+    data.map_features, stop_points = _map_features(net, setup.feature_ids, frame.to_global, z0)
     data.dynamic_states = _dynamic_states(net, sc.signal, stop_points)
     info = SceneInfo("4way" if len(net.arms) == 4 else "T", net.control, [infos[i] for i in order])
-    return sb.encode_scenario(data), info
+    return sb.encode_scenario(data), info, Observation(order, track_ids, noise_xy, frame, list(targets))
+
+
+def _finish(setup: _Setup, sim_xy, sim_h, sim_vel, sim_s, seed: int) -> tuple[bytes, SceneInfo]:
+    payload, info, _ = _finish_world(setup, sim_xy, sim_h, sim_vel, sim_s, seed)
+    return payload, info
 
 
 def _parked_cars(rng: np.random.Generator, net: RoadNetwork) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -250,9 +355,19 @@ def _dynamic_states(net: RoadNetwork, signal: np.ndarray | None, stop_points) ->
 
 def generate_batch(seed: int, indices: list[int]) -> list[tuple[bytes, SceneInfo]]:
     """Serialised scenes (and their ground-truth info) for the given scene indices of a seed."""
+    for i in indices:
+        synth_scenario_id(seed, i)  # range check before any work
     setups = [_setup(seed, i) for i in indices]
     results = simulate([st.sim for st in setups], WARMUP + NUM_STEPS, WARMUP)
     return [_finish(st, r.xy, r.heading, r.velocity, r.s, seed) for st, r in zip(setups, results, strict=True)]
+
+
+def regenerate(seed: int, index: int) -> SceneWorld:
+    """Scene `index` of `seed` again, with everything the generator knew (the oracle's starting point)."""
+    st = _setup(seed, index)
+    res = simulate([st.sim], WARMUP + NUM_STEPS, WARMUP, capture=WARMUP + CURRENT_INDEX)[0]
+    payload, info, obs = _finish_world(st, res.xy, res.heading, res.velocity, res.s, seed)
+    return SceneWorld(seed, index, st.net, st.sim, st.bias, st.ped_plans, st.times, res, obs, payload, info)
 
 
 def generate_scenario_bytes(num_scenes: int, seed: int, start: int = 0) -> Iterator[bytes]:
@@ -292,6 +407,8 @@ def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1
     """
     if num_scenes < 0 or shards < 1 or workers < 1:
         raise ValueError(f"num_scenes must be >= 0, shards and workers >= 1 (got {num_scenes}, {shards}, {workers})")
+    if not 0 <= seed < ID_LIMIT or num_scenes > ID_LIMIT:
+        raise ValueError(f"seed must be in 0 .. 2**32 - 1 and num_scenes <= 2**32 (got {seed}, {num_scenes})")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     bounds = np.linspace(0, num_scenes, shards + 1).round().astype(int)
