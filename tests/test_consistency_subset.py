@@ -31,9 +31,9 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
     cons[1] = False  # a scene without any consistency pair: the teacher's encoder skips it
     cons[2, 0, 0] = cons[3, 0, 0] = True  # later scenes present: their rows shift in the sub-batch
     assert cons.any()
-    got = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons, s)
+    got = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, pa, cons, s)
     # The student's geometry handed to the teacher (as FlowsObjective.__call__ does) changes nothing.
-    shared = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, cons, s, model.geometry(batch))
+    shared = obj.consistency_target(teacher, batch, ctx, x_t, steps, pmode, pa, cons, s, model.geometry(batch))
     torch.testing.assert_close(shared, got, atol=0, rtol=0)
 
     # Reference: the whole teacher network on every pair, as eq. 14 reads.
@@ -58,5 +58,5 @@ def test_no_consistency_pair_leaves_the_teacher_idle():
     steps = sample_steps(pa.shape[:3], 0.5, 3, pa.device, torch.Generator().manual_seed(0))
     s = model.field(pa, steps.t, steps.d_student, pmode, ctx)
     none = torch.zeros(pa.shape[:3], dtype=torch.bool)
-    got = FlowsObjective().consistency_target(teacher, batch, ctx, pa, steps, pmode, none, s)
+    got = FlowsObjective().consistency_target(teacher, batch, ctx, pa, steps, pmode, pa, none, s)
     assert calls == [] and torch.equal(got, s.detach())

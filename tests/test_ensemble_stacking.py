@@ -93,7 +93,7 @@ def test_stacking_is_saved_loaded_and_validated(paths, tmp_path, capsys):
         build_from_files(paths, stacking="sometimes")
 
 
-@pytest.mark.parametrize(("overrides", "steps"), [({"field": {"enabled": False}}, 1), ({}, 3), ({"prior": {"samples": 2}}, 2)])
+@pytest.mark.parametrize(("overrides", "steps"), [({"field": {"enabled": False}}, 1), ({}, 4), ({"prior": {"samples": 2}}, 2)])
 def test_stacked_equals_sequential_for_other_members_and_steps(overrides, steps, batch):
     """Prior-only members, several field steps, several samples per mode: the folded pass still equals the sequence."""
     models = [_module(70 + seed, **overrides).ema_model.eval() for seed in range(2)]

@@ -10,7 +10,14 @@ import torch
 from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
 
 from flows.cli import main
-from flows.inference import CheckpointError, load_predictor, predict_split, read_checkpoint, register_kind
+from flows.inference import (
+    INFERENCE_FORMAT_VERSION,
+    CheckpointError,
+    load_predictor,
+    predict_split,
+    read_checkpoint,
+    register_kind,
+)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +33,7 @@ def trained(tmp_path_factory):
 def test_export_contents(trained):
     _, run = trained
     exp = read_checkpoint(run / "export" / "flows.ckpt")
-    assert exp["kind"] == "inference" and exp["format_version"] == 1 and exp["config_schema_version"] >= 1
+    assert exp["kind"] == "inference" and exp["format_version"] == INFERENCE_FORMAT_VERSION and exp["config_schema_version"] >= 1
     assert "optimizer_states" not in exp and "lr_schedulers" not in exp
     assert exp["config"]["run"]["dir"] == str(run) and exp["normalization"]["types"][0] == "VEHICLE"
     assert exp["weights"] == "ema" and exp["global_step"] == 6

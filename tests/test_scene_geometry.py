@@ -39,7 +39,7 @@ def test_select_scenes_is_the_geometry_of_the_sub_batch(batch):
 
 def test_geometry_of_other_sizes_or_another_batch_is_refused(batch):
     model = _module(61).ema_model.eval()
-    k, km = model.geometry_key
+    k, km, *_ = model.geometry_key
     with pytest.raises(ValueError, match="num_neighbors"):
         model.encode(batch, scene_geometry(batch, k + 1, km))
     other = random_batch(batch_size=2, num_agents=10, num_map=14, num_targets=3, seed=22)
@@ -52,9 +52,9 @@ def test_ensemble_computes_the_geometry_once_per_neighbourhood_size(batch, monke
     c = _module(64, encoder={"num_neighbors": 4}).ema_model
     calls = []
 
-    def counted(batch, num_neighbors, memory_size):
-        calls.append((num_neighbors, memory_size))
-        return scene_geometry(batch, num_neighbors, memory_size)
+    def counted(batch, *key):
+        calls.append(tuple(key))
+        return scene_geometry(batch, *key)
 
     monkeypatch.setattr(ensemble_model, "scene_geometry", counted)
     monkeypatch.setattr(encoder, "scene_geometry", counted)  # a member computing its own would show here

@@ -37,9 +37,9 @@ class TokenRecorder:
         self._forward = field.forward
         field.forward = self  # instance attribute: only this field records
 
-    def __call__(self, x, t, d, slot, ctx):
+    def __call__(self, x, t, d, slot, ctx, start=None):
         self.tokens.update(round(float(v), 6) for v in torch.unique(d))
-        return self._forward(x, t, d, slot, ctx)
+        return self._forward(x, t, d, slot, ctx, start)
 
 
 def _module(config: Path) -> FlowsModule:

@@ -46,6 +46,7 @@ model:
     path_neighbors: 0      # > 0: each candidate also attends to the k pool tokens nearest each of its path_waypoints
     path_waypoints: [9, 29, 49, 79]   # future step indices (1, 3, 5, 8 s)
     output_control_points: 16         # cubic B-spline control points of the displacement (0: raw T x 2 output)
+    start_conditioning: false         # the path's start (anchor) as an input of the field
   scoring:
     hidden_dim: 128
     num_heads: 4

@@ -71,6 +71,20 @@ def baseline_report(loader) -> dict:
     return metric.compute()
 
 
+def field_diagnostics(ckpt: Path, val: Path) -> dict[str, float]:
+    """The displacement field's cosine and norm ratio to its target at (t = 0, d = 1) and the one-step roughness ratio."""
+    from flows.analysis import scale, smoothness
+    from flows.analysis.common import open_inputs
+
+    inputs = open_inputs(ckpt, val, batch_size=32)
+    rough = smoothness.analyze(inputs).data["rows"][0]
+    out = {"roughness_ratio": rough["ratio"], "roughness": rough["prediction"], "roughness_gt": rough["ground_truth"]}
+    if inputs.model.field_enabled:
+        row = scale.analyze(open_inputs(ckpt, val, batch_size=32), points=((0.0, 1.0),)).data["rows"][0]
+        out.update(cosine_t0_d1=row["cosine"], norm_ratio_t0_d1=row["displacement_rms"] / row["target_rms"])
+    return out
+
+
 def _averages(report: dict) -> dict[str, float]:
     return {k: float(report["average"][k]) for k in SUMMARY_KEYS}
 
@@ -162,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     loader = eval_loader(predictor, data / "val", num_workers=0)
     model_report = evaluate_loader(predictor, loader)
     base_report = baseline_report(loader)
-    summary = {"model": _averages(model_report), "baseline_constant_velocity": _averages(base_report)}
+    summary = {"model": _averages(model_report), "baseline_constant_velocity": _averages(base_report),
+               "field": field_diagnostics(export, data / "val")}
     write_json_atomic({**summary, "num_train": args.num_train, "num_val": args.num_val,
                        "seconds": round(time.time() - start, 1)}, out / "summary.json")
     reports = {"model": model_report, "baseline_constant_velocity": base_report}
@@ -170,6 +185,11 @@ def main(argv: list[str] | None = None) -> int:
 
     print("\nFlowS (demo config) on the synthetic validation scenes:\n" + format_table(model_report))
     print("\nconstant-velocity baseline, same scenes:\n" + format_table(base_report))
+    fd = summary["field"]
+    if "cosine_t0_d1" in fd:
+        print(f"\nthe field at (t = 0, d = 1): cosine to its target {fd['cosine_t0_d1']:.3f}, norm ratio "
+              f"{fd['norm_ratio_t0_d1']:.3f}")
+    print(f"one-step roughness (mean |second difference|): {fd['roughness_ratio']:.2f}x the ground truth's")
     print(f"\n{'':<12}" + "".join(f"{k:>12}" for k in SUMMARY_KEYS))
     for name, row in (("FlowS", summary["model"]), ("const. vel.", summary["baseline_constant_velocity"])):
         print(f"{name:<12}" + "".join(f"{row[k]:>12.4f}" for k in SUMMARY_KEYS))

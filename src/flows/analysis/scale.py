@@ -70,7 +70,7 @@ def scale_batch(model, batch: dict, points: Sequence[tuple[float, float]], tau: 
     for t, d in points:
         x_t = (1.0 - t) * a + t * y
         tt = torch.full(y.shape[:2] + (1,), float(t), device=y.device, dtype=y.dtype)
-        s = model.step_field(x_t[:, :, None], tt, float(d), slot[..., None], ctx)[:, :, 0]
+        s = model.step_field(x_t[:, :, None], tt, float(d), slot[..., None], ctx, a[:, :, None])[:, :, 0]
         delta, target = d * s, d * (y - a)
         out[(t, d)] = {
             "displacement": traj_l2(delta)[sel], "target": traj_l2(target)[sel],

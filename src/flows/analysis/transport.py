@@ -50,7 +50,7 @@ def transport_batch(model, batch: dict, tau: float, generator: torch.Generator |
         out["prior"] = traj_l2(y[:, :, None] - base.anchors).min(-1).values[sel]
     if model.field_enabled:
         t = torch.zeros((B, N, Q), device=y.device, dtype=y.dtype)
-        s = model.step_field(base.anchors, t, 1.0, base.slot, ctx)  # [B, N, Q, T, 2]
+        s = model.step_field(base.anchors, t, 1.0, base.slot, ctx, base.anchors)  # [B, N, Q, T, 2]
         out["displacement"] = traj_l2(s)[sel].reshape(-1)
     return out
 

@@ -110,6 +110,7 @@ class FlowsObjective:
         x_t: torch.Tensor,
         steps,
         pslot: torch.Tensor,
+        start: torch.Tensor,
         cons_pairs: torch.Tensor,
         s: torch.Tensor,
         geometry: SceneGeometry | None = None,
@@ -148,8 +149,9 @@ class FlowsObjective:
             smallest = 0.5**self.consistency_levels
             d_token = torch.where(d_half <= smallest, torch.zeros_like(d_token), d_token)
         slot = pslot[b, n, q][:, None, None]
+        pair_start = start[b, n, q][:, None, None]  # [R, 1, 1, T, 2]
         pair_target = consistency_target(
-            lambda x, t, d: teacher.field(x, t, d, slot, pair_ctx),
+            lambda x, t, d: teacher.field(x, t, d, slot, pair_ctx, pair_start),
             x_t[b, n, q][:, None, None],  # [R, 1, 1, T, 2]
             steps.t[b, n, q][:, None, None],
             d_half,
@@ -205,7 +207,7 @@ class FlowsObjective:
             steps = sample_steps(pa.shape[:3], self.consistency_fraction if use_cons else 0.0,
                                  self.consistency_levels, y.device, generator)
             x_t = interpolant(pa, y_fill, steps.t)
-            s = model.field(x_t, steps.t, steps.d_student, pslot, ctx)  # [B, N, P, T, 2]
+            s = model.field(x_t, steps.t, steps.d_student, pslot, ctx, pa)  # [B, N, P, T, 2]
             pair_sup = sup[..., None].expand(-1, -1, P)
             flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
@@ -213,7 +215,7 @@ class FlowsObjective:
                 cons_pairs = pair_sup & steps.is_consistency  # [B, N, P]
                 with torch.no_grad():
                     shared = geometry if teacher.geometry_key == model.geometry_key else None
-                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pslot, cons_pairs, s, shared)
+                    target = self.consistency_target(teacher, batch, ctx, x_t, steps, pslot, pa, cons_pairs, s, shared)
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, cons_pairs)
 

@@ -71,14 +71,20 @@ class DisplacementField(nn.Module):
         path_neighbors: int = 0,
         path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
         output_control_points: int = 16,
+        start_conditioning: bool = False,
     ) -> None:
         super().__init__()
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
         self.num_candidates = int(num_candidates)
         self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
         self.query_embedding = nn.Embedding(self.num_candidates, hidden_dim)
+        # The path's start (the anchor A, or the N(0, I) draw) as conditioning: with it the field
+        # need not rebuild the prior to know where X_t's path began (X_t - A = t (Y - A)).
+        self.start_in = (nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+                         if start_conditioning else None)
+        n_traj = 3 if start_conditioning else 2
         self.cond_in = nn.Sequential(
-            nn.Linear(hidden_dim * 2 + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
+            nn.Linear(hidden_dim * n_traj + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
         )
         bad = [w for w in path_waypoints if not 0 <= int(w) < future_steps]
         if path_neighbors > 0 and bad:
@@ -149,14 +155,20 @@ class DisplacementField(nn.Module):
         path_neighbors: int = 0,
         path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
         output_control_points: int = 16,
+        start_conditioning: bool = False,
     ) -> None:
         super().__init__()
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
         self.num_candidates = int(num_candidates)
         self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
         self.query_embedding = nn.Embedding(self.num_candidates, hidden_dim)
+        # The path's start (the anchor A, or the N(0, I) draw) as conditioning: with it the field
+        # need not rebuild the prior to know where X_t's path began (X_t - A = t (Y - A)).
+        self.start_in = (nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+                         if start_conditioning else None)
+        n_traj = 3 if start_conditioning else 2
         self.cond_in = nn.Sequential(
-            nn.Linear(hidden_dim * 2 + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
+            nn.Linear(hidden_dim * n_traj + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
         )
         bad = [w for w in path_waypoints if not 0 <= int(w) < future_steps]
         if path_neighbors > 0 and bad:
@@ -190,20 +202,20 @@ class DisplacementField(nn.Module):
         return mem.reshape(B * N * Q, M, -1), mask
 
     def forward(
-        self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, slot: torch.Tensor, ctx: SceneContext
+        self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, slot: torch.Tensor, ctx: SceneContext,
+        start: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """x_t [B, N, Q, T, 2], t/d [B, N, Q], slot [B, N, Q] candidate index in [0, num_candidates) -> s [B, N, Q, T, 2]."""
+        """x_t [B, N, Q, T, 2], t/d [B, N, Q], slot [B, N, Q] candidate index in [0, num_candidates),
+        start [B, N, Q, T, 2] the path's start X_0 (needed with start_conditioning) -> s [B, N, Q, T, 2]."""
         B, N, Q, T, _ = x_t.shape
         c = ctx.target_context[:, :, None, :].expand(B, N, Q, -1)
+        parts = [self.traj_in(x_t.reshape(B, N, Q, T * 2)), self.query_embedding(slot)]
+        if self.start_in is not None:
+            if start is None:
+                raise ValueError("DisplacementField: start_conditioning needs the path's start X_0")
+            parts.append(self.start_in(start.reshape(B, N, Q, T * 2)))
         feats = torch.cat(
-            [
-                self.traj_in(x_t.reshape(B, N, Q, T * 2)),
-                self.query_embedding(slot),
-                c,
-                sinusoidal_embedding(t, self.time_embed_dim),
-                sinusoidal_embedding(d, self.time_embed_dim),
-            ],
-            dim=-1,
+            [*parts, c, sinusoidal_embedding(t, self.time_embed_dim), sinusoidal_embedding(d, self.time_embed_dim)], dim=-1
         )
         memory, mask = self._memory(x_t, ctx)
         # Q queries over a target's shared keys, or one query per row when each candidate has its own.

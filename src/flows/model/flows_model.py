@@ -110,13 +110,15 @@ class FlowsModel(nn.Module):
     def trainable_step_counts(self) -> list[int]:
         """The inference.steps values this model answers with trained tokens only."""
         if not self.step_consistent:
-            return [n for n in (1, 2, 4, 8, 16, 32)]
-        return [round(1 / t) for t in self.step_tokens if t > 0 and abs(1 / t - round(1 / t)) < 1e-6]
+            return [1, 2, 4, 8, 16, 32]  # any count: Euler steps of the velocity
+        return sorted(round(1 / t) for t in self.step_tokens if t > 0 and abs(1 / t - round(1 / t)) < 1e-6)
 
-    def step_field(self, x: torch.Tensor, t: torch.Tensor, d: float, slot: torch.Tensor, ctx: SceneContext) -> torch.Tensor:
-        """s(x, t, token(d)) [B, N, Q, T, 2]: the displacement per unit step for a jump of size d (trained tokens only)."""
+    def step_field(self, x: torch.Tensor, t: torch.Tensor, d: float, slot: torch.Tensor, ctx: SceneContext,
+                   start: torch.Tensor | None = None) -> torch.Tensor:
+        """s(x, t, token(d)) [B, N, Q, T, 2]: the displacement per unit step for a jump of size d (trained tokens only);
+        `start` is the path's start X_0 (the anchor), which a start-conditioned field reads."""
         tok = self.step_token(float(d))
-        return self.field(x, t, torch.full_like(t, tok), slot, ctx)
+        return self.field(x, t, torch.full_like(t, tok), slot, ctx, start)
 
     @property
     def num_candidates(self) -> int:
@@ -200,9 +202,10 @@ class FlowsModel(nn.Module):
             raise ValueError(f"inference.steps must be >= 1, got {steps}")
         h = 1.0 / steps
         self.step_token(h)  # fail before any work
+        start = x
         for i in range(steps):
             t = torch.full(x.shape[:3], i * h, device=x.device, dtype=x.dtype)
-            x = x + h * self.step_field(x, t, h, slot, ctx)
+            x = x + h * self.step_field(x, t, h, slot, ctx, start)
         return x
 
     def score(self, candidates: torch.Tensor, init_logit: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
