@@ -9,29 +9,44 @@ Progress and re-runs: after an input file's shards are renamed into place, the j
 `.prep/file-{i:05d}.json` (atomically): the file's shards (name, scenes, sha256, bytes), skipped
 records, target count and normalisation sums. When the job has done all its files it writes
 `.prep/job-{j:03d}-of-{n:03d}.json` (its split, assigned files, `complete: true`). A re-run skips an
-input file whose entry exists and whose shards still match their sha256, and redoes any other
-(a crash leaves only `*.tmp` files and unlisted shards, which are deleted first).
+input file whose entry exists, was made with the same settings (split, `scenes_per_shard`,
+`max_map_segments`, shard schema) from an input of the same size, mtime and sha256, and whose shards
+still match their sha256; it redoes any other (a crash leaves only temp files and unlisted shards,
+which are deleted first; only names prep itself writes are ever deleted). A job holds a lock on
+`.prep/job-{j:03d}-of-{n:03d}.lock` while it runs: a second run of the same job is refused.
+An output directory holding files prep did not write is refused unless `overwrite=True`
+(`--overwrite`; those files are left untouched).
 
 Merging: when a job finishes it looks for the completion records of all `num_shards` jobs; if all
 are there it merges the per-file entries (in input order) into `manifest.json`, written
 atomically (merging twice gives the same file, so two jobs finishing together is harmless). If
 another job is still running, that job merges when it ends; `flows prep merge --output DIR
---num-shards n` (`merge_manifests`) does it by hand.
+--num-shards n` (`merge_manifests`) does it by hand. Every job record carries a `run_key` (digest
+of the sorted input paths and the settings): records of another run (other inputs or settings)
+are never merged, nor a file entry whose input changed since (size or mtime). A merge that finds
+a real problem (the same scenario twice, a missing entry) is an error, not "pending".
 
 Bad records: a corrupt record (bad CRC, truncation, payload that is not a Scenario, a scenario
 the scene extraction rejects) is reported with file / record / byte offset. With
 `on_error="fail"` the job stops (the shard being written is dropped); with `"skip"` it is logged
 in the manifest's `skipped` and counted in `num_skipped_records`. After a bad data CRC the file
 framing is intact and reading goes on with the next record; after a truncation or a bad length
-the rest of the file cannot be located, so reading that file stops there.
+the next record is searched for (a position whose length CRC and data CRC both hold): reading goes
+on from there and the skipped entry says how many bytes were passed over; when none is found the
+entry says the rest of the file is unreadable. A gzip or text file given as input is named as such.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import glob
+import hashlib
 import json
+import mmap
 import multiprocessing
 import os
+import re
 import struct
 import sys
 import time
@@ -43,15 +58,26 @@ from data_prep import shards as shards_mod
 from data_prep.normalization import NormalizationAccumulator
 from data_prep.scenario_features import SceneError, extract_scene
 from data_prep.scenarios import SPLITS, parse_scenario
-from data_prep.tfrecord import Record, TFRecordError, masked_crc32c
+from data_prep.tfrecord import Record, TFRecordError, describe_bad_start, masked_crc32c
 
 STATE_DIR = ".prep"
 JOB_PATTERN = "job-{job:03d}-of-{num:03d}.json"
 FILE_PATTERN = "file-{index:05d}.json"
+LOCK_PATTERN = "job-{job:03d}-of-{num:03d}.lock"
+# Every name prep writes in a split directory (shards, their temp names, old and new, the manifest's
+# temp name): nothing else there is ever deleted, and a directory holding anything else is refused.
+OWN_NAMES = re.compile(
+    r"^(manifest\.json|\.manifest\.json\.\d+\.tmp|" + re.escape(STATE_DIR) + r"|"
+    r"shard-\d{5}-\d{3}\.shard(\.tmp)?|\.shard-\d{5}-\d{3}\.shard\.\d+\.tmp)$"
+)
 
 
 class PrepError(RuntimeError):
     """The prep job cannot go on (bad arguments, a corrupt record under on_error=fail, ...)."""
+
+
+class MergePending(PrepError):
+    """The split cannot be merged yet: a job has not finished (or must be re-run on these inputs)."""
 
 
 def list_inputs(inputs: str | os.PathLike | list) -> list[str]:
@@ -66,8 +92,28 @@ def list_inputs(inputs: str | os.PathLike | list) -> list[str]:
     return sorted(files)
 
 
+def _find_next_record(mm: mmap.mmap, start: int, size: int) -> int | None:
+    """First offset >= start where a whole record (length CRC and data CRC both valid) begins."""
+    for pos in range(start, size - 15):
+        header = mm[pos:pos + 12]
+        if masked_crc32c(header[:8]) != struct.unpack("<I", header[8:])[0]:
+            continue
+        (length,) = struct.unpack("<Q", header[:8])
+        if length > size - pos - 16:
+            continue
+        (data_crc,) = struct.unpack("<I", mm[pos + 12 + length:pos + 16 + length])
+        if masked_crc32c(mm[pos + 12:pos + 12 + length]) == data_crc:
+            return pos
+    return None
+
+
 def iter_records_tolerant(path: str | os.PathLike) -> Iterator[Record | TFRecordError]:
-    """Like `iter_records`, but yields a TFRecordError for a record with a bad data CRC and goes on."""
+    """Like `iter_records`, but yields a TFRecordError for a bad record and goes on with the next one.
+
+    After a bad data CRC the framing is intact; after a bad length CRC the next record is searched
+    for byte by byte (`_find_next_record`), so one damaged length field loses one record, not the
+    rest of the file. The error says how many bytes were passed over.
+    """
     path = Path(path)
     try:
         f = open(path, "rb")
@@ -81,6 +127,7 @@ def iter_records_tolerant(path: str | os.PathLike) -> Iterator[Record | TFRecord
             return
         index = offset = 0
         while True:
+            f.seek(offset)
             header = f.read(12)
             if not header:
                 return
@@ -91,8 +138,29 @@ def iter_records_tolerant(path: str | os.PathLike) -> Iterator[Record | TFRecord
             (length,) = struct.unpack("<Q", header[:8])
             (length_crc,) = struct.unpack("<I", header[8:])
             if masked_crc32c(header[:8]) != length_crc:
-                yield TFRecordError(path, index, offset, f"bad length CRC: stored 0x{length_crc:08x}")
-                return
+                if offset == 0:
+                    what = describe_bad_start(_head(path))
+                    if what is not None:
+                        yield TFRecordError(path, index, offset, what)
+                        return
+                with mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) as mm:
+                    found = _find_next_record(mm, offset + 1, size)
+                message = f"bad length CRC: stored 0x{length_crc:08x}"
+                if found is None:
+                    yield TFRecordError(
+                        path, index, offset,
+                        f"{message}; no valid record after it: the remaining {size - offset} bytes of the "
+                        "file are unreadable (records in them are lost)",
+                    )
+                    return
+                yield TFRecordError(
+                    path, index, offset,
+                    f"{message}; next valid record found at byte offset {found} ({found - offset} bytes "
+                    "passed over, counted as this one record)",
+                )
+                index += 1
+                offset = found
+                continue
             if length > size - offset - 12:
                 yield TFRecordError(
                     path, index, offset,
@@ -116,6 +184,11 @@ def iter_records_tolerant(path: str | os.PathLike) -> Iterator[Record | TFRecord
             offset += 16 + length
 
 
+def _head(path: Path, n: int = 64) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(n)
+
+
 def shard_name(file_index: int, chunk: int) -> str:
     """File name of chunk `chunk` of input file `file_index`."""
     return f"shard-{file_index:05d}-{chunk:03d}{shards_mod.SHARD_SUFFIX}"
@@ -135,6 +208,10 @@ def process_file(
                              "num_targets": 0, "timing_s": {"parse": 0.0, "extract": 0.0, "write": 0.0}}
     norm = NormalizationAccumulator()
     timing = entry["timing_s"]
+    try:
+        identity: dict[str, Any] = input_stat(path)  # before reading: a change while it runs shows at resume
+    except OSError:
+        identity = {}
     writer: shards_mod.ShardWriter | None = None
     chunk = 0
 
@@ -188,6 +265,8 @@ def process_file(
             writer.abort()
         raise
     entry["normalization_state"] = norm.state()
+    if identity:
+        entry["input"] = {**identity, "sha256": shards_mod.sha256_file(path)}
     entry["num_scenes"] = sum(s["num_scenes"] for s in entry["shards"])
     return entry
 
@@ -238,28 +317,96 @@ def _entry_is_done(output: Path, entry: dict[str, Any]) -> bool:
     return True
 
 
-def merge_manifests(output: str | os.PathLike, num_shards: int, created_by: dict | None = None) -> Path:
-    """Merge the `num_shards` complete partial manifests of a split into `manifest.json`."""
+def _settings(split: str, scenes_per_shard: int | None, max_map_segments: int) -> dict[str, Any]:
+    """Everything besides the input bytes that decides what a file's shards hold."""
+    return {"split": split, "scenes_per_shard": scenes_per_shard, "max_map_segments": max_map_segments,
+            "schema_version": shards_mod.SCHEMA_VERSION}
+
+
+def input_stat(path: str | os.PathLike) -> dict[str, int]:
+    """Size and mtime (ns) of an input file: the cheap test that it changed."""
+    st = os.stat(path)
+    return {"size": st.st_size, "mtime_ns": st.st_mtime_ns}
+
+
+def run_key(files: list[str], settings: dict[str, Any], num_shards: int) -> str:
+    """Digest of one prep run's identity (sorted inputs, settings, job count): job records of another run differ."""
+    blob = json.dumps({"files": files, "settings": settings, "num_shards": num_shards}, sort_keys=True)
+    return hashlib.sha256(blob.encode("utf-8")).hexdigest()
+
+
+def _entry_matches(entry: dict[str, Any] | None, path: str, settings: dict[str, Any]) -> bool:
+    """The entry was made from this very input (path, size, mtime, sha256) with these settings."""
+    if entry is None or entry.get("file") != path or entry.get("settings") != settings:
+        return False
+    recorded = entry.get("input") or {}
+    try:
+        current = input_stat(path)
+    except OSError:
+        return False
+    if {k: recorded.get(k) for k in current} != current:
+        return False
+    return recorded.get("sha256") == shards_mod.sha256_file(path)
+
+
+def _stale_input(entry: dict[str, Any]) -> str | None:
+    """Why an entry's input no longer matches (at merge: size and mtime only), or None."""
+    path = entry.get("file")
+    recorded = entry.get("input")
+    if recorded is None:
+        return f"{path}: its entry was written by an older flows prep (no input identity)"
+    try:
+        current = input_stat(path)
+    except OSError:
+        return None  # merged where the inputs are not: the shards' own checksums still hold
+    if {k: recorded.get(k) for k in current} != current:
+        return f"{path}: changed since it was prepared (size/mtime {recorded.get('size')}/{recorded.get('mtime_ns')} " \
+               f"then, {current['size']}/{current['mtime_ns']} now)"
+    return None
+
+
+def merge_manifests(output: str | os.PathLike, num_shards: int, created_by: dict | None = None,
+                    expected_run_key: str | None = None) -> Path:
+    """Merge the `num_shards` complete partial manifests of a split into `manifest.json`.
+
+    MergePending when a job has not finished, or finished as part of another run (other inputs or
+    settings than `expected_run_key`, or than the other jobs); PrepError for a real problem.
+    """
     output = Path(output)
     parts = []
     for job in range(num_shards):
         path = _job_path(output, job, num_shards)
         part = _load_json(path)
         if part is None or not part.get("complete"):
-            raise PrepError(
+            raise MergePending(
                 f"{path}: missing; job --shard-index {job} --num-shards {num_shards} has not finished"
             )
         parts.append(part)
+    keys = [p.get("run_key") for p in parts]
+    reference = expected_run_key or keys[0]
+    for job, key in enumerate(keys):
+        if key != reference or key is None:
+            raise MergePending(
+                f"{_job_path(output, job, num_shards)}: job {job} finished on other inputs or settings than "
+                f"{'this job' if expected_run_key else 'job 0'} (another prep run); re-run --shard-index {job} "
+                f"--num-shards {num_shards} on the same inputs"
+            )
     splits = {p["split"] for p in parts}
     if len(splits) != 1:
         raise PrepError(f"{output}: the jobs disagree on the split: {sorted(splits)}")
     entries = []
     for part in parts:
-        for index in part["file_indices"]:
+        for index, file in zip(part["file_indices"], part.get("files", [None] * len(part["file_indices"])),
+                               strict=True):
             path = _file_path(output, index)
             entry = _load_json(path)
             if entry is None:
                 raise PrepError(f"{path}: missing although job {part['job']} says it is complete; re-run it")
+            if file is not None and entry.get("file") != file:
+                raise MergePending(f"{path}: describes {entry.get('file')}, job {part['job']} says {file}; re-run it")
+            stale = _stale_input(entry)
+            if stale is not None:
+                raise MergePending(f"{stale}; re-run job {part['job']} (--shard-index {part['job']})")
             entries.append(entry)
     entries.sort(key=lambda e: e["file_index"])
     norm = NormalizationAccumulator()
@@ -290,6 +437,37 @@ def merge_manifests(output: str | os.PathLike, num_shards: int, created_by: dict
     return shards_mod.write_manifest(output, manifest)
 
 
+def foreign_files(output: Path) -> list[str]:
+    """Names in a split directory that prep did not write (sorted)."""
+    if not output.is_dir():
+        return []
+    return sorted(p.name for p in output.iterdir() if not OWN_NAMES.match(p.name))
+
+
+@contextlib.contextmanager
+def job_lock(output: Path, job: int, num: int) -> Iterator[None]:
+    """Hold `.prep/job-j-of-n.lock` (flock) for the job's run: a second run of the same job is refused."""
+    path = output / STATE_DIR / LOCK_PATTERN.format(job=job, num=num)
+    handle = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise PrepError(
+                f"{output}: another `flows prep` is running job --shard-index {job} --num-shards {num} into this "
+                f"directory ({path} is locked); wait for it to end"
+            ) from None
+        yield
+    finally:
+        handle.close()
+
+
+def _own_leftovers(output: Path, index: int) -> list[Path]:
+    """Shards and temp files of input file `index` (exact names prep writes, nothing else)."""
+    pattern = re.compile(rf"^\.?shard-{index:05d}-\d{{3}}\.shard(\.tmp|\.\d+\.tmp)?$")
+    return [p for p in output.iterdir() if pattern.match(p.name)]
+
+
 def _poll(results, bar, counter) -> Iterator[dict[str, Any]]:
     """Yield pool results while refreshing the bar from the workers' scene counter."""
     while True:
@@ -313,8 +491,12 @@ def run_prep(
     scenes_per_shard: int | None = None,
     max_map_segments: int = 1024,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
-    """Run (or resume) one prep job; returns a summary (and `manifest` when it was merged)."""
+    """Run (or resume) one prep job; returns a summary (and `manifest` when it was merged).
+
+    `overwrite` lets it write into a directory that holds files prep did not write (left untouched).
+    """
     if split not in SPLITS:
         raise PrepError(f"--split must be one of {SPLITS}, got {split!r}")
     if on_error not in ("skip", "fail"):
@@ -325,7 +507,18 @@ def run_prep(
         raise PrepError(f"scenes_per_shard must be >= 1, got {scenes_per_shard}")
     files = list_inputs(inputs)
     output = Path(output)
+    if output.exists() and not output.is_dir():
+        raise PrepError(f"--output {output}: is a file, expected a directory")
+    foreign = foreign_files(output)
+    if foreign and not overwrite:
+        listed = ", ".join(foreign[:8]) + (f" and {len(foreign) - 8} more" if len(foreign) > 8 else "")
+        raise PrepError(
+            f"--output {output}: holds files prep did not write ({listed}); choose an empty directory, or pass "
+            "--overwrite to prep into it anyway (those files are left untouched)"
+        )
     output.mkdir(parents=True, exist_ok=True)
+    settings = _settings(split, scenes_per_shard, max_map_segments)
+    key = run_key(files, settings, num_shards)
     mine = [(i, f) for i, f in enumerate(files) if i % num_shards == shard_index]
     created_by = {
         "tool": "flows prep",
@@ -337,21 +530,32 @@ def run_prep(
         "python": sys.version.split()[0],
     }
     (output / STATE_DIR).mkdir(exist_ok=True)
+    with job_lock(output, shard_index, num_shards):
+        return _run_locked(output, files, mine, split, workers, shard_index, num_shards, on_error,
+                           scenes_per_shard, max_map_segments, progress, created_by, settings, key)
+
+
+def _run_locked(output: Path, files: list[str], mine: list[tuple[int, str]], split: str, workers: int,
+                shard_index: int, num_shards: int, on_error: str, scenes_per_shard: int | None,
+                max_map_segments: int, progress: bool, created_by: dict[str, Any], settings: dict[str, Any],
+                key: str) -> dict[str, Any]:
     job_path = _job_path(output, shard_index, num_shards)
     job_path.unlink(missing_ok=True)  # not complete until this run ends
     done = 0
     todo = []
     for i, f in mine:
         entry = _load_json(_file_path(output, i))
-        if (entry is not None and entry.get("file") == f and entry.get("split") == split
-                and entry.get("scenes_per_shard") == scenes_per_shard and _entry_is_done(output, entry)):
+        if _entry_matches(entry, f, settings) and _entry_is_done(output, entry):
             done += 1
         else:
             _file_path(output, i).unlink(missing_ok=True)
             todo.append((i, f))
+    if todo:
+        # the split is about to change: a manifest of its former state must not outlive it
+        (output / shards_mod.MANIFEST_NAME).unlink(missing_ok=True)
     # leftovers of an interrupted run of these files (temp files, shards never listed)
     for i, _ in todo:
-        for stale in output.glob(f"shard-{i:05d}-*"):
+        for stale in _own_leftovers(output, i):
             stale.unlink()
 
     bar = None
@@ -377,7 +581,7 @@ def run_prep(
             results = _poll(pool.imap_unordered(_process_star, args), bar, counter)
         try:
             for entry in results:
-                entry.update(split=split, scenes_per_shard=scenes_per_shard)
+                entry.update(split=split, scenes_per_shard=scenes_per_shard, settings=settings)
                 _write_json(_file_path(output, entry["file_index"]), entry)
                 new_scenes += entry["num_scenes"]
                 skipped += len(entry["skipped"])
@@ -401,7 +605,7 @@ def run_prep(
             bar.close()
     _write_json(job_path, {"split": split, "job": shard_index, "num_shards": num_shards, "complete": True,
                            "file_indices": [i for i, _ in mine], "files": [f for _, f in mine],
-                           "created_by": created_by})
+                           "run_key": key, "created_by": created_by})
     elapsed = time.perf_counter() - t0
     summary: dict[str, Any] = {
         "output": os.fspath(output), "split": split, "job": shard_index, "num_shards": num_shards,
@@ -409,8 +613,9 @@ def run_prep(
         "seconds": elapsed, "scenes_per_s": new_scenes / elapsed if elapsed > 0 else 0.0,
     }
     try:
-        merge_manifests(output, num_shards, created_by)
+        merge_manifests(output, num_shards, created_by, expected_run_key=key)
         summary["manifest"] = shards_mod.read_manifest(output)
-    except PrepError as exc:
+    except MergePending as exc:
         summary["merge_pending"] = str(exc)
+    # any other PrepError (the same scenario twice ...) propagates: the split has no manifest
     return summary

@@ -460,7 +460,7 @@ def extract_scene(
             tl = np.where(is_lane, feat_tl[seg_feat], 0).astype(np.int8)
 
     interest = set(scenario.objects_of_interest)
-    return {
+    scene = {
         "scenario_id": sid,
         "origin": np.array([x0, y0, h0], dtype=np.float64),
         "track_ids": track_ids[kept],
@@ -486,3 +486,41 @@ def extract_scene(
         "box_future_xy_um": box_um,
         "map_points_xy_um": map_um,
     }
+    check_finite(scene)
+    return scene
+
+
+# Column names of the float arrays of a scene record (contracts section 2), for the error message.
+FLOAT_COLUMNS = {
+    "origin": ("x", "y", "heading"),
+    "history": ("x", "y", "z", "length", "width", "height", "heading", "vx", "vy"),
+    "future": ("x", "y", "heading", "vx", "vy"),
+    "box_future": ("x", "y", "length", "width", "heading"),
+    "map_points": ("x", "y", "z"),
+}
+
+
+def check_finite(scene: dict) -> None:
+    """SceneError naming the scenario, field, row, step and column of the first NaN/inf of a scene record.
+
+    Every numeric field is checked where a scenario enters the pipeline: a NaN heading or size
+    would otherwise pass prep and make the loss NaN from the first step.
+    """
+    sid = scene.get("scenario_id")
+    for name, value in scene.items():
+        arr = np.asarray(value) if isinstance(value, np.ndarray) else None
+        if arr is None or arr.dtype.kind != "f" or np.isfinite(arr).all():
+            continue
+        where = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        columns = FLOAT_COLUMNS.get(name)
+        column = f" column {columns[where[-1]]!r}" if columns and where[-1] < len(columns) else ""
+        if name in ("history", "box_future") and "track_ids" in scene:
+            row = f" (track id {int(scene['track_ids'][where[0]])})"
+        elif name == "future" and "track_ids" in scene and "target_index" in scene:
+            row = f" (track id {int(scene['track_ids'][scene['target_index'][where[0]]])})"
+        else:
+            row = ""
+        raise SceneError(
+            f"scenario {sid!r}: field {name!r} has a non-finite value {float(arr[where])!r} at index "
+            f"{list(where)}{row}{column}"
+        )

@@ -74,12 +74,22 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to a temp name in the same directory, fsync, then rename over `path`."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        # a full disk (or any failure) leaves neither a truncated file nor a hidden temp behind
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def temp_path(path: Path) -> Path:
+    """The hidden temp name `path` is written under: unique per process, so two writers never share one."""
+    return path.with_name(f".{path.name}.{os.getpid()}{TEMP_SUFFIX}")
 
 
 def write_manifest(directory: str | os.PathLike, manifest: dict[str, Any]) -> Path:
@@ -105,7 +115,31 @@ def read_manifest(directory: str | os.PathLike) -> dict[str, Any]:
         raise ShardError(
             f"{path}: schema_version {manifest['schema_version']} but this code reads {SCHEMA_VERSION}"
         )
+    if manifest.get("normalization") is not None:
+        check_normalization(manifest["normalization"], path)
     return manifest
+
+
+def check_normalization(norm: Any, path: str | os.PathLike) -> None:
+    """ShardError naming the manifest and the entry when `normalization` is malformed, not finite or has std <= 0."""
+    if not isinstance(norm, dict):
+        raise ShardError(f"{path}: normalization must be a mapping, got {type(norm).__name__}")
+    for key in ("mean", "std"):
+        if key not in norm:
+            raise ShardError(f"{path}: normalization lacks the key {key!r}")
+        try:
+            arr = np.asarray(norm[key], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ShardError(f"{path}: normalization.{key} is not a numeric [3][80][2] array ({exc})") from exc
+        if arr.ndim != 3 or arr.shape[-1] != 2:
+            raise ShardError(f"{path}: normalization.{key} has shape {list(arr.shape)}, expected [types][steps][2]")
+        bad = ~np.isfinite(arr) if key == "mean" else ~(np.isfinite(arr) & (arr > 0))
+        if bad.any():
+            where = "][".join(str(int(i)) for i in np.argwhere(bad)[0])
+            value = float(arr[tuple(np.argwhere(bad)[0])])
+            expected = "a finite value" if key == "mean" else "a finite value > 0"
+            raise ShardError(f"{path}: normalization.{key}[{where}] is {value!r}, expected {expected} "
+                             "(re-run `flows prep`)")
 
 
 def quantize_xy(xy: np.ndarray, context: str) -> np.ndarray:
@@ -164,7 +198,7 @@ class ShardWriter:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
-        self.tmp_path = self.path.with_name(self.path.name + TEMP_SUFFIX)
+        self.tmp_path = temp_path(self.path)
         self._file = open(self.tmp_path, "wb")
         self._hash = hashlib.sha256()
         self._pos = 0

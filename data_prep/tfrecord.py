@@ -43,6 +43,20 @@ class Record:
     data: bytes
 
 
+GZIP_MAGIC = b"\x1f\x8b"
+
+
+def describe_bad_start(head: bytes) -> str | None:
+    """What a file whose first record header is bad looks like instead (gzip, text), or None."""
+    if head.startswith(GZIP_MAGIC):
+        return ("not a TFRecord file: gzip-compressed (starts with 1f 8b); decompress it first "
+                "(inputs must be uncompressed TFRecord files)")
+    sample = head[:64]
+    if sample and all(32 <= b < 127 or b in (9, 10, 13) for b in sample):
+        return f"not a TFRecord file: it starts with text {sample[:32]!r}"
+    return None
+
+
 def masked_crc32c(data: bytes | memoryview) -> int:
     """TFRecord's masked CRC-32C of `data`."""
     crc = google_crc32c.value(bytes(data)) if isinstance(data, memoryview) else google_crc32c.value(data)
@@ -79,6 +93,9 @@ def iter_records(path: str | os.PathLike, verify: bool = True) -> Iterator[Recor
             (length,) = struct.unpack("<Q", length_bytes)
             (length_crc,) = struct.unpack("<I", header[8:12])
             if verify and masked_crc32c(length_bytes) != length_crc:
+                what = describe_bad_start(header) if offset == 0 else None
+                if what is not None:
+                    raise TFRecordError(path, index, offset, what)
                 raise TFRecordError(
                     path, index, offset,
                     f"bad length CRC: stored 0x{length_crc:08x}, computed 0x{masked_crc32c(length_bytes):08x}",

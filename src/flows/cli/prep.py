@@ -12,7 +12,9 @@ Prepare one split of WOMD Scenario TFRecords into memory-mapped shards + manifes
   flows prep --input 'DIR/*.tfrecord*' --output data/val --split val [--workers N]
              [--shard-index i --num-shards n] [--on-error skip|fail] [--scenes-per-shard K]
 
-A re-run skips finished shards (checked by sha256) and redoes partial ones. With --num-shards n,
+A re-run skips finished shards (checked by sha256, made from the same input bytes with the same
+settings) and redoes any other. An output directory holding files prep did not write is refused
+unless --overwrite (they are left untouched; prep only ever deletes names it writes itself). With --num-shards n,
 run the n jobs (--shard-index 0..n-1, e.g. a SLURM array); the last one to finish merges their
 partial manifests into manifest.json (or run `flows prep merge`).
 
@@ -36,7 +38,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = run_prep(
             args.input, args.output, args.split, workers=args.workers, shard_index=args.shard_index,
             num_shards=args.num_shards, on_error=args.on_error, scenes_per_shard=args.scenes_per_shard,
-            max_map_segments=args.max_map_segments, progress=not args.no_progress,
+            max_map_segments=args.max_map_segments, progress=not args.no_progress, overwrite=args.overwrite,
         )
     except PrepError as exc:
         print(f"flows prep: {exc}", file=sys.stderr)
@@ -92,6 +94,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="cut an input file into shards of this many scenes (default: one shard per file)")
     p.add_argument("--max-map-segments", type=int, default=1024)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--overwrite", action="store_true",
+                   help="prep into a directory that holds files prep did not write (they are left untouched)")
     p.set_defaults(func=_run)
     sub = p.add_subparsers(dest="prep_command", metavar="{dump,merge}")
     d = sub.add_parser("dump", help="one prepared scene back in the global frame, as npz")

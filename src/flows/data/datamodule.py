@@ -30,7 +30,7 @@ import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader
 
-from data_prep.shards import read_manifest
+from data_prep.shards import ShardError, read_manifest
 from flows.data.collate import collate_scenes
 from flows.data.dataset import SceneDataset
 from flows.data.sampler import EvalSampler, TrainSampler
@@ -98,7 +98,7 @@ class FlowsDataModule(pl.LightningDataModule):
             path = self.split_dir("train")
             manifest = read_manifest(path)
             if "normalization" not in manifest:
-                raise KeyError(f"{path / 'manifest.json'} has no 'normalization' entry")
+                raise ShardError(f"{path / 'manifest.json'} has no 'normalization' entry (re-run `flows prep`)")
             self._normalization = manifest["normalization"]
         return self._normalization
 
