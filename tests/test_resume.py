@@ -90,7 +90,7 @@ def test_signal_saves_and_resume_loses_nothing(signame, data_root, reference, tm
     assert last.is_file(), "training never reached its first checkpoint"
     proc.send_signal(getattr(signal, signame))
     out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 0, out[-3000:]
+    assert proc.returncode == 128 + getattr(signal, signame), out[-3000:]  # interrupted: 143 for SIGTERM
     assert "pre-empted" in out or "interrupted" in out
     ckpt = torch.load(last, map_location="cpu", weights_only=False)
     stopped = ckpt["global_step"]

@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = out / "run"
     seconds = int(args.minutes * 60)
     max_time = f"00:{seconds // 3600:02d}:{(seconds % 3600) // 60:02d}:{seconds % 60:02d}"
-    _run(["fit", "--config", args.config, f"data.root={data}", f"run.dir={run_dir}", f"seed={args.seed}",
+    # the demo owns out/run: each demo trains afresh
+    _run(["fit", "--overwrite", "--config", args.config, f"data.root={data}", f"run.dir={run_dir}", f"seed={args.seed}",
           f"trainer.max_epochs={args.max_epochs}", f"trainer.max_steps={args.max_steps}",
           f"trainer.max_time={max_time}", *extra])
 

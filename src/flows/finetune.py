@@ -67,8 +67,8 @@ def build_finetune_module(source: str | os.PathLike, cfg: DictConfig):
     return module, src
 
 
-def finetune(source: str | os.PathLike, config_path: str | None, overrides: list[str]):
-    """Run a finetune (new optimizer and schedule) and return the RunResult."""
+def finetune(source: str | os.PathLike, config_path: str | None, overrides: list[str], overwrite: bool = False):
+    """Run a finetune (new optimizer and schedule) and return the RunResult (`overwrite`: see `flows.train.fit`)."""
     from flows.train import check_config_for_fit, fit
 
     src_cfg = load_predictor(source).config
@@ -76,4 +76,4 @@ def finetune(source: str | os.PathLike, config_path: str | None, overrides: list
     cfg.finetune.source = str(source)
     check_config_for_fit(cfg)
     module, _ = build_finetune_module(source, cfg)
-    return fit(cfg, module=module)
+    return fit(cfg, module=module, overwrite=overwrite)

@@ -1,20 +1,33 @@
 """Build a run from a config: DataModule, FlowsModule, callbacks, loggers, Trainer; fit and finetune.
 
 Every run writes into `run.dir`: `config.yaml` (resolved), `checkpoints/last.ckpt` (periodically,
-at the end of fit and on SIGTERM/SIGUSR1), `checkpoints/best.ckpt` (on `callbacks.checkpoint.monitor`),
-`export/flows.ckpt` (inference checkpoint, end of fit) and `export/best.ckpt` (on each new best),
-`plots/`, `logs/` (CSV, one `version_i` per launch) and `wandb/`.
+at the end of fit, on SIGTERM/SIGUSR1/SIGINT and at the first non-finite loss),
+`checkpoints/best.ckpt` (on `callbacks.checkpoint.monitor`), `export/flows.ckpt` (inference
+checkpoint, end of fit) and `export/best.ckpt` (on each new best), `plots/`, `logs/` (CSV, one
+`version_i` per launch) and `wandb/`.
+
+A run directory is never silently reused: a fit into a `run.dir` that already holds a run needs
+`--resume` (continue it) or `overwrite=True` (`--overwrite`: its checkpoints, exports and config
+are deleted first); `--resume last` continues only run.dir's own last.ckpt, except when run.dir is
+named per launch (`${now:...}`, the default), where it takes the newest sibling run's. One fit at a
+time per run.dir (`.fit.lock`). Checkpoints are written by `AtomicCheckpointIO` (temp file in the
+checkpoint's directory, fsync, rename): a full disk never leaves a truncated checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import os
+import secrets
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
+from lightning.fabric.plugins.io.torch_io import TorchCheckpointIO
 from lightning.pytorch.callbacks import Callback, LearningRateMonitor, ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.loggers import CSVLogger, Logger
 from lightning.pytorch.utilities.rank_zero import rank_zero_info, rank_zero_only
@@ -28,6 +41,12 @@ BEST = "best.ckpt"
 EXPORT_DIR = "export"
 EXPORT_FINAL = "flows.ckpt"
 EXPORT_BEST = "best.ckpt"
+LOCK_NAME = ".fit.lock"
+WANDB_ID_FILE = "wandb_id.txt"
+
+
+class RunError(RuntimeError):
+    """A fit that must not start or go on (run directory in use or already holding a run, bad resume ...)."""
 
 
 @dataclass
@@ -40,6 +59,24 @@ class RunResult:
     export: Path | None
     interrupted: bool
     global_step: int
+    signal: int | None = None  # the signal that interrupted the run (SIGTERM, SIGUSR1, SIGINT), if any
+
+
+class AtomicCheckpointIO(TorchCheckpointIO):
+    """Lightning checkpoints written to a temp file in their own directory, fsynced, then renamed.
+
+    (Lightning's default writes through a temp file in $TMPDIR moved across file systems: a full
+    disk there leaves a truncated checkpoint under the final name.)
+    """
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
+        """torch.save into `path` atomically."""
+        from flows.io.atomic import atomic_write
+
+        if storage_options is not None:
+            raise TypeError(f"AtomicCheckpointIO takes no storage_options, got {storage_options!r}")
+        with atomic_write(path) as handle:
+            torch.save(checkpoint, handle)
 
 
 def run_paths(run_dir: str | os.PathLike) -> dict[str, Path]:
@@ -89,16 +126,23 @@ def _wandb_logger(cfg: DictConfig, run_dir: Path, resume: bool) -> Logger:
     w = cfg.logger.wandb
     # the user's WANDB_MODE wins; otherwise the config's mode (offline by default: no network needed)
     os.environ.setdefault("WANDB_MODE", str(w.mode))
-    id_file = run_dir / "wandb_id.txt"
-    run_id = id_file.read_text().strip() if (resume and id_file.is_file()) else None
+    id_file = run_dir / WANDB_ID_FILE
+    run_id = id_file.read_text().strip() if (resume and id_file.is_file()) else ""
+    resumed = bool(run_id)
+    if not run_id:
+        # our own id, known before the wandb run exists (the logger's `version` is None until then):
+        # a resumed fit continues the same wandb run with it
+        run_id = secrets.token_hex(4)
     logger = WandbLogger(
         project=w.project, entity=w.entity, group=w.group, name=w.name or run_dir.name, tags=list(w.tags),
-        save_dir=str(run_dir), id=run_id, resume="allow" if run_id else None, log_model=w.log_model,
+        save_dir=str(run_dir), id=run_id, resume="allow" if resumed else None, log_model=w.log_model,
         offline=os.environ["WANDB_MODE"] == "offline",
     )
-    if rank_zero_only.rank == 0 and run_id is None:
+    if rank_zero_only.rank == 0 and not resumed:
+        from flows.io.atomic import atomic_write_text
+
         try:
-            id_file.write_text(str(logger.version or ""))
+            atomic_write_text(id_file, run_id + "\n")
         except OSError:
             pass  # the id only lets a resumed run continue the same wandb run
     return logger
@@ -115,7 +159,10 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
 
     cb = cfg.callbacks
     paths = run_paths(run_dir)
-    callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed)), FinalStepCheckpoint(paths["last"])]
+    from flows.callbacks.finite_loss import FiniteLossGuard
+
+    callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed)), FinalStepCheckpoint(paths["last"]),
+                                 FiniteLossGuard(paths["last"])]
     if cb.metrics and with_validation:
         from flows.callbacks.validation_metrics import ValidationMetrics
 
@@ -137,8 +184,9 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
     if cb.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=cb.progress_refresh_rate))
     if cb.preemption.enabled:
-        callbacks.append(PreemptionCheckpoint(paths["last"], signals=list(cb.preemption.signals),
-                                              requeue=cb.preemption.requeue))
+        # Ctrl-C too: Lightning would exit without last.ckpt (a second Ctrl-C still aborts at once)
+        signals = list(cb.preemption.signals) + (["SIGINT"] if "SIGINT" not in cb.preemption.signals else [])
+        callbacks.append(PreemptionCheckpoint(paths["last"], signals=signals, requeue=cb.preemption.requeue))
     monitor = cb.checkpoint.monitor
     best_enabled = bool(monitor) and cb.metrics and with_validation
     if cb.export.enabled:
@@ -189,7 +237,7 @@ def build_trainer(cfg: DictConfig, run_dir: Path, callbacks: list[Callback], log
         enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in callbacks),
         enable_progress_bar=bool(cfg.callbacks.progress_bar),
         use_distributed_sampler=False,
-        plugins=_plugins(),
+        plugins=[*_plugins(), AtomicCheckpointIO()],
     )
 
 
@@ -203,8 +251,9 @@ def maybe_compile(module: pl.LightningModule, enabled: bool) -> None:
             child.compile(dynamic=True)
 
 
-def resolve_resume(resume: str | None, cfg: DictConfig) -> str | None:
-    """`last` -> run.dir/checkpoints/last.ckpt (or the newest last.ckpt among sibling runs); a path -> itself."""
+def resolve_resume(resume: str | None, cfg: DictConfig, per_launch_dir: bool = True) -> str | None:
+    """`last` -> run.dir/checkpoints/last.ckpt (or, when run.dir is named per launch, the newest last.ckpt
+    among sibling runs); a path -> itself."""
     if resume is None:
         return None
     if resume != "last":
@@ -215,6 +264,11 @@ def resolve_resume(resume: str | None, cfg: DictConfig) -> str | None:
     own = run_paths(cfg.run.dir)["last"]
     if own.is_file():
         return str(own)
+    if not per_launch_dir:
+        # an explicit run.dir names the run to continue: never another one (it would be overwritten
+        # with this config)
+        raise FileNotFoundError(f"--resume last: no {own} (run.dir={cfg.run.dir} is the run to continue); "
+                                f"pass --resume PATH to start from another run's checkpoint")
     siblings = sorted(Path(cfg.run.dir).parent.glob(f"*/{CHECKPOINTS}/{LAST}"), key=lambda p: p.stat().st_mtime)
     if not siblings:
         raise FileNotFoundError(f"--resume last: no {own} and no */{CHECKPOINTS}/{LAST} under {Path(cfg.run.dir).parent}")
@@ -229,6 +283,85 @@ def resume_run_dir(ckpt_path: str) -> Path | None:
     return None
 
 
+def existing_run_files(run_dir: Path) -> list[Path]:
+    """The files of a previous run in `run_dir` (config, checkpoints, exports, wandb id)."""
+    paths = run_paths(run_dir)
+    found = [p for p in (paths["config"], run_dir / WANDB_ID_FILE) if p.is_file()]
+    for sub in (CHECKPOINTS, EXPORT_DIR):
+        if (run_dir / sub).is_dir():
+            found.extend(sorted((run_dir / sub).glob("*.ckpt")))
+    return found
+
+
+@contextlib.contextmanager
+def run_dir_lock(run_dir: Path) -> Iterator[None]:
+    """Hold `run_dir/.fit.lock` (flock) on rank zero for the fit: a second fit into the same run.dir is refused."""
+    if rank_zero_only.rank != 0:
+        yield
+        return
+    run_dir.mkdir(parents=True, exist_ok=True)
+    handle = open(run_dir / LOCK_NAME, "a+")
+    try:
+        try:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunError(f"run.dir={run_dir}: another `flows fit` is writing this run ({run_dir / LOCK_NAME} is "
+                           "locked); wait for it, or choose another run.dir") from None
+        yield
+    finally:
+        handle.close()
+
+
+def claim_run_dir(run_dir: Path, resuming: bool, overwrite: bool) -> None:
+    """Refuse a run.dir holding another run unless resuming it or told to overwrite (then clear its files)."""
+    if rank_zero_only.rank != 0 or resuming:
+        return  # DDP workers re-run the command after rank zero wrote the directory
+    found = existing_run_files(run_dir)
+    if not found:
+        return
+    if not overwrite:
+        listed = ", ".join(str(p.relative_to(run_dir)) for p in found[:4]) + (" ..." if len(found) > 4 else "")
+        raise RunError(f"run.dir={run_dir} already holds a run ({listed}): continue it with --resume last, "
+                       "choose another run.dir, or pass --overwrite to replace it")
+    for path in found:
+        path.unlink(missing_ok=True)  # nothing of the old run may be taken for the new one's
+
+
+def check_resume_checkpoint(path: str, module: pl.LightningModule) -> None:
+    """RunError in one line when the checkpoint cannot be read or its weights do not fit `module`."""
+    import pickle
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:
+        first = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise RunError(f"--resume {path}: cannot be read as a checkpoint (truncated or damaged?): {first}") from e
+    state = ckpt.get("state_dict") if isinstance(ckpt, dict) else None
+    if not isinstance(state, dict):
+        raise RunError(f"--resume {path}: not a training checkpoint (no state_dict)")
+    summary = mismatch_summary(module.state_dict(), state)
+    if summary:
+        raise RunError(f"--resume {path}: its weights do not fit the model of this config ({summary}); "
+                       "resume with the config it was trained with")
+
+
+def mismatch_summary(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> str:
+    """'' when `state` fits `own` (names and shapes); else one line: counts and the first difference of each kind."""
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = [k for k in sorted(set(own) & set(state)) if tuple(own[k].shape) != tuple(state[k].shape)]
+    parts = []
+    if shapes:
+        k = shapes[0]
+        parts.append(f"{len(shapes)} shape differences, e.g. {k}: checkpoint {tuple(state[k].shape)} "
+                     f"vs model {tuple(own[k].shape)}")
+    if missing:
+        parts.append(f"{len(missing)} missing keys, e.g. {missing[0]}")
+    if unexpected:
+        parts.append(f"{len(unexpected)} unexpected keys, e.g. {unexpected[0]}")
+    return "; ".join(parts)
+
+
 @rank_zero_only
 def _prepare_run_dir(cfg: DictConfig, run_dir: Path) -> None:
     for sub in (CHECKPOINTS, EXPORT_DIR, "plots", "logs"):
@@ -236,38 +369,55 @@ def _prepare_run_dir(cfg: DictConfig, run_dir: Path) -> None:
     save_config(cfg, run_dir / "config.yaml")
 
 
-def fit(cfg: DictConfig, resume: str | None = None, module: pl.LightningModule | None = None) -> RunResult:
-    """Train as configured; `resume` = checkpoint path or 'last' (exact continuation); `module` = a pre-built one (finetune)."""
-    from lightning.pytorch.utilities.exceptions import SIGTERMException
+def fit(cfg: DictConfig, resume: str | None = None, module: pl.LightningModule | None = None,
+        overwrite: bool = False, per_launch_dir: bool = True) -> RunResult:
+    """Train as configured; `resume` = checkpoint path or 'last' (exact continuation); `module` = a pre-built one (finetune).
 
-    ckpt_path = resolve_resume(resume, cfg)
+    `overwrite` replaces a run already in run.dir; `per_launch_dir` (run.dir named per launch) lets
+    `--resume last` continue the newest sibling run. Raises RunError / NonFiniteLossError.
+    """
+    ckpt_path = resolve_resume(resume, cfg, per_launch_dir)
     if ckpt_path is not None and resume == "last":
         # `last` continues that run in its own directory
         found = resume_run_dir(ckpt_path)
         if found is not None and Path(cfg.run.dir).resolve() != found:
             cfg.run.dir = str(found)
     run_dir = Path(cfg.run.dir)
+    with run_dir_lock(run_dir):
+        claim_run_dir(run_dir, resuming=ckpt_path is not None, overwrite=overwrite)
+        return _fit_locked(cfg, run_dir, ckpt_path, module)
+
+
+def _fit_locked(cfg: DictConfig, run_dir: Path, ckpt_path: str | None, module: pl.LightningModule | None) -> RunResult:
+    from lightning.pytorch.utilities.exceptions import SIGTERMException
+
     pl.seed_everything(int(cfg.seed), workers=True, verbose=False)
-    _prepare_run_dir(cfg, run_dir)
     datamodule = build_datamodule(cfg)
     if module is None:
         module = build_module(cfg, datamodule.normalization)
+    if ckpt_path is not None:
+        check_resume_checkpoint(ckpt_path, module)
+    _prepare_run_dir(cfg, run_dir)
     maybe_compile(module, bool(cfg.trainer.compile))
     callbacks = build_callbacks(cfg, run_dir)
     loggers = build_loggers(cfg, run_dir, resume_wandb=ckpt_path is not None)
     trainer = build_trainer(cfg, run_dir, callbacks, loggers)
     paths = run_paths(run_dir)
     interrupted = False
+    signum: int | None = None
     try:
         trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except SIGTERMException:
-        interrupted = True
+        import signal
+
+        interrupted, signum = True, int(signal.SIGTERM)
     from flows.callbacks.last_checkpoint import FinalStepCheckpoint
     from flows.callbacks.preemption import PreemptionCheckpoint
 
-    preempted = any(isinstance(c, PreemptionCheckpoint) and c.saved for c in callbacks)
+    preempted = [c for c in callbacks if isinstance(c, PreemptionCheckpoint) and c.saved]
     final_saved = any(isinstance(c, FinalStepCheckpoint) and c.saved for c in callbacks)
-    interrupted = interrupted or preempted
+    if preempted:
+        interrupted, signum = True, preempted[0].received
     if not interrupted and not final_saved and not trainer.fast_dev_run:
         # the state right after fit: resuming from it with a larger max_steps/max_epochs continues exactly
         trainer.save_checkpoint(str(paths["last"]))
@@ -275,12 +425,18 @@ def fit(cfg: DictConfig, resume: str | None = None, module: pl.LightningModule |
         rank_zero_info(f"pre-empted: checkpoint saved to {paths['last']}; continue with --resume {paths['last']}")
     best = paths["best"] if paths["best"].is_file() else None
     export = paths["export"] if paths["export"].is_file() else None
-    return RunResult(run_dir, paths["last"], best, export, interrupted, int(trainer.global_step))
+    return RunResult(run_dir, paths["last"], best, export, interrupted, int(trainer.global_step), signum)
 
 
 def check_config_for_fit(cfg: DictConfig) -> None:
     """Refuse settings that cannot work before anything starts (clear message naming the key)."""
+    from data_prep.shards import read_manifest
+
     root = Path(cfg.data.root)
     for split in (cfg.data.train_split, cfg.data.val_split):
         if not (root / split / "manifest.json").is_file():
             raise ConfigError(f"data.root={root}: no prepared split '{split}' ({root / split / 'manifest.json'} missing; run `flows prep`)")
+    train = root / cfg.data.train_split
+    if int(read_manifest(train).get("num_scenes", 0)) == 0:
+        raise ConfigError(f"data.root={root}: the train split {train / 'manifest.json'} holds 0 scenes "
+                          "(every input record was skipped?): nothing to train on")

@@ -1,4 +1,5 @@
-"""SIGTERM / SIGUSR1 (SLURM pre-emption): write last.ckpt at the next batch boundary, then stop cleanly.
+"""SIGTERM / SIGUSR1 (SLURM pre-emption) / SIGINT (Ctrl-C): write last.ckpt at the next batch boundary,
+then stop cleanly (`flows fit` then exits with 128 + the signal number, e.g. 143 for SIGTERM).
 
 The handler only sets a flag; the checkpoint is written from `on_train_batch_end`, where the
 loop state is consistent, so resuming from it continues with the next batch (nothing lost or
@@ -30,6 +31,8 @@ class PreemptionCheckpoint(Callback):
         self._previous: dict[int, Any] = {}
 
     def _handler(self, signum: int, frame: Any) -> None:
+        if signum == signal.SIGINT and self.received == signal.SIGINT and not self.saved:
+            raise KeyboardInterrupt  # a second Ctrl-C before the save: stop at once
         self.received = signum
         prev = self._previous.get(signum)
         if callable(prev) and prev not in (signal.default_int_handler,):

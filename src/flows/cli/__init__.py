@@ -29,7 +29,15 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 0 if args.command is None else 2
-    result = args.func(args)
+    try:
+        result = args.func(args)
+    except Exception as e:
+        # every subcommand: an unusable input is one line and a non-zero status, never a traceback
+        from flows.cli._common import expected_errors, report_error
+
+        if isinstance(e, expected_errors()):
+            return report_error(args.command, e)
+        raise
     return int(result or 0)
 
 

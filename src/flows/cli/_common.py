@@ -15,17 +15,40 @@ def add_config_args(parser: argparse.ArgumentParser, required: bool = True) -> N
                         help="dotlist overrides (trainer.max_steps=100) or group choices (trainer=cpu)")
 
 
-def guarded(command: str, fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
-    """Run `fn`; the expected failures (bad config, missing file, bad checkpoint) print one line and return 2."""
+def expected_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean "this input cannot be used" (reported as one line, not a traceback)."""
+    from data_prep.prep import PrepError
+    from data_prep.scenario_features import SceneError
+    from data_prep.shards import ShardError
+    from data_prep.tfrecord import TFRecordError
+    from flows.callbacks.finite_loss import NonFiniteLossError
     from flows.config import ConfigError
     from flows.inference import CheckpointError
+    from flows.io.predictions import PredictionsError
+    from flows.metrics.checks import MetricsError
+    from flows.train import RunError
+
+    # OSError: a missing file, a read-only or full disk, a file where a directory was expected ...
+    return (ConfigError, CheckpointError, ShardError, TFRecordError, PrepError, SceneError, PredictionsError,
+            MetricsError, RunError, NonFiniteLossError, OSError)
+
+
+def report_error(command: str, error: BaseException) -> int:
+    """Print `flows COMMAND: error: ...` on stderr; the exit status of an expected failure (2)."""
+    print(f"flows {command}: error: {error}", file=sys.stderr)
+    return 2
+
+
+def guarded(command: str, fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
+    """Run `fn`; the expected failures (bad config, data, checkpoint, missing file) print one line and return 2."""
 
     def wrapper(args: argparse.Namespace) -> int:
         try:
             return int(fn(args) or 0)
-        except (ConfigError, CheckpointError, FileNotFoundError) as e:
-            print(f"flows {command}: error: {e}", file=sys.stderr)
-            return 2
+        except Exception as e:
+            if isinstance(e, expected_errors()):
+                return report_error(command, e)
+            raise
 
     return wrapper
 

@@ -14,6 +14,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--from", dest="source", required=True, help="training or exported checkpoint")
     p.add_argument("--config", default=None, help="config YAML (default: the source run's stored config)")
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotlist overrides")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in a run.dir that already holds a run (its checkpoints, exports and config are deleted)")
     p.set_defaults(func=guarded("finetune", _run))
 
 
@@ -21,5 +23,6 @@ def _run(args: argparse.Namespace) -> int:
     from flows.cli.fit import _report
     from flows.finetune import finetune
 
-    _report(finetune(args.source, args.config, args.overrides))
-    return 0
+    result = finetune(args.source, args.config, args.overrides, overwrite=args.overwrite)
+    _report(result)
+    return 128 + result.signal if result.interrupted and result.signal else 0

@@ -1,4 +1,8 @@
-"""`flows fit --config C [overrides] [--resume PATH|last]`: train as configured."""
+"""`flows fit --config C [overrides] [--resume PATH|last] [--overwrite]`: train as configured.
+
+Exit status: 0 when training ended as configured; 128 + the signal number when a signal (SIGTERM 143,
+SIGUSR1 138, SIGINT 130) stopped it after saving checkpoints/last.ckpt; 2 when it could not start
+or stopped at a non-finite loss (one line on stderr saying why)."""
 
 from __future__ import annotations
 
@@ -13,19 +17,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__)
     add_config_args(p)
     p.add_argument("--resume", default=None, metavar="PATH|last",
-                   help="continue exactly from a checkpoint, or 'last' (run.dir's checkpoints/last.ckpt, else the newest sibling run's)")
+                   help="continue exactly from a checkpoint, or 'last' (run.dir's checkpoints/last.ckpt; when run.dir "
+                        "is named per launch, the default, else the newest sibling run's)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="start afresh in a run.dir that already holds a run (its checkpoints, exports and config are deleted)")
     p.set_defaults(func=guarded("fit", _run))
 
 
 def _run(args: argparse.Namespace) -> int:
-    from flows.config import load_config
+    from flows.config.checks import check_values
+    from flows.config.compose import compose_config, resolve, run_dir_is_per_launch
     from flows.train import check_config_for_fit, fit
 
-    cfg = load_config(args.config, args.overrides)
+    raw = compose_config(args.config, args.overrides)
+    per_launch = run_dir_is_per_launch(raw)
+    cfg = resolve(raw)
+    check_values(cfg)
     check_config_for_fit(cfg)
-    result = fit(cfg, resume=args.resume)
+    result = fit(cfg, resume=args.resume, overwrite=args.overwrite, per_launch_dir=per_launch)
     _report(result)
-    return 0
+    return 128 + result.signal if result.interrupted and result.signal else 0
 
 
 def _report(result) -> None:

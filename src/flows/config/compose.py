@@ -34,6 +34,7 @@ from omegaconf.errors import (
     ValidationError,
 )
 
+from flows.config.checks import check_values
 from flows.config.errors import ConfigError
 from flows.config.schema import build_schema
 from flows.io.atomic import atomic_write_text
@@ -198,6 +199,19 @@ def _reference_model(root: Path, used: dict[str, str | None]) -> dict[str, Any] 
 
 def load_config(config_path: str | os.PathLike, overrides: Sequence[str] = ()) -> DictConfig:
     """Compose `config_path` with its defaults and `overrides`, check it against the schema, resolve it."""
+    cfg = resolve(compose_config(config_path, overrides))
+    check_values(cfg)
+    return cfg
+
+
+def run_dir_is_per_launch(cfg: DictConfig) -> bool:
+    """Whether an unresolved config's `run.dir` names a new directory each launch (holds `${now:...}`)."""
+    raw = OmegaConf.to_container(cfg.run, resolve=False).get("dir")  # type: ignore[union-attr]
+    return isinstance(raw, str) and "${now:" in raw
+
+
+def compose_config(config_path: str | os.PathLike, overrides: Sequence[str] = ()) -> DictConfig:
+    """`load_config` before resolving and the value checks (for `run_dir_is_per_launch`)."""
     path = Path(config_path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
@@ -223,7 +237,7 @@ def load_config(config_path: str | os.PathLike, overrides: Sequence[str] = ()) -
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
         except OmegaConfBaseException as e:
             raise explain_error(e, cfg, f"override '{item}'") from e
-    return resolve(cfg)
+    return cfg
 
 
 def resolve(cfg: DictConfig) -> DictConfig:
