@@ -42,8 +42,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from flows.ensemble.io import build_from_files, save_ensemble
+    import os
 
+    from flows.ensemble.io import build_from_files, save_ensemble
+    from flows.inference import CheckpointError
+
+    out = os.path.realpath(args.out)
+    for member in args.members:
+        if os.path.realpath(member) == out:
+            # the ensemble file would replace the member it was built from
+            raise CheckpointError(f"--out {args.out} is one of the members ({member}); write the ensemble elsewhere")
     payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, ranking=args.ranking, merge_tol=args.merge_tol,
                                steps=args.steps, tau=args.tau, stacking=args.stacking)
     path = save_ensemble(payload, args.out)

@@ -37,6 +37,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _check_out(out: str) -> str | None:
+    """Why `--out` cannot be written as a file (a directory, a missing or read-only parent), or None."""
+    import os
+    from pathlib import Path
+
+    path = Path(out)
+    if path.is_dir():
+        return f"--out {out} is a directory; expected the path of the .tar.gz to write"
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        return f"--out {out}: {parent} is a file, not a directory"
+    if parent.is_dir() and not os.access(parent, os.W_OK | os.X_OK):
+        return f"--out {out}: the directory {parent} is not writable"
+    return None
+
+
 def _required_from_split(data_dir: str) -> dict[str, list[int]]:
     from data_prep.shards import open_split
 
@@ -60,6 +76,15 @@ def run(args: argparse.Namespace) -> int:
     )
     from flows.metrics.evaluate import iter_scenario_protos
 
+    problem = _check_out(args.out)
+    if problem is None and args.shards < 1:
+        problem = f"--shards must be >= 1, got {args.shards}"
+    for flag, value in (("--account-name", args.account_name), ("--method-name", args.method_name)):
+        if problem is None and not value.strip():
+            problem = f"{flag} is empty: the challenge server needs it"
+    if problem is not None:
+        print(f"flows submit: error: {problem}", file=sys.stderr)
+        return 2
     try:
         if args.predictions and args.scenarios and not (args.ckpt or args.data):
             pred = read_predictions(args.predictions)
@@ -86,10 +111,10 @@ def run(args: argparse.Namespace) -> int:
             num_model_parameters=str(args.num_model_parameters),
         )
         shards = build_submissions(pred, required, meta, num_shards=args.shards, source=source)
+        write_submission(args.out, shards)
     except (PredictionsError, TFRecordError, ValueError, OSError) as err:
         print(f"flows submit: error: {err}", file=sys.stderr)
         return 1
-    write_submission(args.out, shards)
     targets = sum(len(v) for v in required.values())
     print(f"wrote {args.out}: {len(required)} scenarios, {targets} targets, {len(shards)} shards")
     return 0

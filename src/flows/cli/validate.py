@@ -44,12 +44,18 @@ def write_json(obj: dict, path: str | os.PathLike) -> None:
 
 def run_eval(args: argparse.Namespace, split_key: str) -> int:
     """Load, evaluate, print the table, write the JSON."""
+    from data_prep.shards import read_manifest
     from flows.inference import eval_loader, evaluate_loader, load_predictor
+    from flows.metrics.checks import MetricsError, require_ground_truth
     from flows.metrics.report import format_table
 
     predictor = load_predictor(args.ckpt, device=pick_device(args.device))
     data = Path(args.data) if args.data else default_split_dir(predictor.config, split_key)
+    if (data / "manifest.json").is_file() and read_manifest(data).get("split") == "test":
+        raise MetricsError(f"--data {data}: a test split (manifest.json says split 'test'): it has no ground truth; "
+                           "use `flows predict` / `flows submit`")
     report = evaluate_loader(predictor, eval_loader(predictor, data, args.batch_size, args.num_workers))
+    require_ground_truth(report, f"--data {data}")
     print(f"{args.ckpt} on {data}:\n{format_table(report)}")
     if args.json:
         write_json(report, args.json)

@@ -81,9 +81,15 @@ def build_submissions(
     Each target keeps its first 6 modes in the given order, at 2 Hz; scenarios are split evenly
     over the shards in the order of `required`.
     """
+    for name, value in (("--account-name", meta.account_name), ("--method-name", meta.unique_method_name)):
+        if not str(value).strip():
+            raise ValueError(f"{name} is empty: the challenge server needs it")
     check_coverage(pred, required, source)
     if num_shards < 1:
         raise ValueError(f"--shards must be >= 1, got {num_shards}")
+    if num_shards > max(len(required), 1):
+        raise ValueError(f"--shards {num_shards} but only {len(required)} scenarios: every shard must hold at least "
+                         f"one (use --shards {max(len(required), 1)} or fewer)")
     points = to_two_hz(pred["trajectory"])[:, :MAX_TRAJECTORIES]  # [R, <=6, 16, 2]
     scores = pred["score"][:, :MAX_TRAJECTORIES]
     row = {k: i for i, k in enumerate(zip(pred["scenario_id"].tolist(), pred["object_id"].tolist(), strict=True))}

@@ -9,6 +9,7 @@ from torchmetrics.utilities import dim_zero_cat
 from flows.metrics import config as C
 from flows.metrics.agent_stats import compute_agent_stats
 from flows.metrics.average_precision import mean_average_precision
+from flows.metrics.checks import check_finite_ground_truth, check_finite_predictions
 from flows.metrics.ground_truth import TargetGroundTruth
 from flows.metrics.report import build_report
 
@@ -45,7 +46,12 @@ class MotionMetrics(Metric):
         self.add_state("sample_duplicate", [], dist_reduce_fx="cat")
 
     def update(self, trajectory: torch.Tensor, score: torch.Tensor, gt: TargetGroundTruth) -> None:
-        """Add R agents: trajectory [R, K, 80|16, 2], score [R, K], both in the frame of `gt`."""
+        """Add R agents: trajectory [R, K, 80|16, 2], score [R, K], both in the frame of `gt`.
+
+        Raises MetricsError when a row is not finite (a NaN distance would silently drop the row).
+        """
+        check_finite_predictions(trajectory, score, gt)
+        check_finite_ground_truth(gt)
         stats = compute_agent_stats(trajectory, score, gt)
         device = self.sums.device
         codes = torch.tensor(C.OBJECT_TYPE_CODES, device=stats.object_type.device)
