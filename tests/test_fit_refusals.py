@@ -111,7 +111,29 @@ def test_resume_from_a_checkpoint_of_another_size_or_truncated_is_one_line(data_
     cut.write_bytes(last.read_bytes()[: last.stat().st_size // 2])
     assert _fit(data_root, tmp_path / "r2", "trainer.max_steps=3", "--resume", str(cut)) == 2
     err = capsys.readouterr().err.strip()
-    assert "cannot be read as a checkpoint" in err and len(err.splitlines()) == 1, err
+    assert "truncated or damaged" in err and len(err.splitlines()) == 1, err
+
+
+def test_a_flipped_byte_is_refused_everywhere(data_root, trained, tmp_path, capsys):
+    from flows.io.checksum import ChecksumError, verify_checksum
+
+    for name in ("checkpoints/last.ckpt", "export/flows.ckpt"):
+        good = trained / name
+        assert verify_checksum(good) is True  # every checkpoint flows writes carries the trailer
+        raw = bytearray(good.read_bytes())
+        raw[len(raw) // 2] ^= 0x01
+        bad = tmp_path / good.name
+        bad.write_bytes(bytes(raw))
+        with pytest.raises(ChecksumError, match="checksum mismatch"):
+            verify_checksum(bad)
+    assert _fit(data_root, tmp_path / "r", "trainer.max_steps=3", "--resume", str(tmp_path / "last.ckpt")) == 2
+    assert "checksum mismatch" in capsys.readouterr().err
+    assert main(["validate", "--ckpt", str(tmp_path / "flows.ckpt"), "--data", str(data_root / "val")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "checksum mismatch" in err and len(err.splitlines()) == 1
+    legacy = tmp_path / "legacy.ckpt"
+    torch.save({"a": 1}, legacy)  # written by another tool: no trailer, accepted
+    assert verify_checksum(legacy) is False
 
 
 def test_bad_shard_is_one_line_not_a_traceback(data_root, tmp_path, capsys):

@@ -24,7 +24,7 @@ import torch
 
 import flows
 from flows.config.schema import SCHEMA_VERSION
-from flows.io.atomic import atomic_write
+from flows.io.checksum import ChecksumError, save_with_checksum, verify_checksum
 
 INFERENCE_KIND = "inference"
 TRAINING_KIND = "training"
@@ -71,6 +71,10 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        verify_checksum(path)  # issue 13: a flipped byte is refused, never loaded
+    except ChecksumError as e:
+        raise CheckpointError(str(e)) from e
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=False)
     except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:
@@ -204,10 +208,7 @@ def inference_payload(module: torch.nn.Module, config: dict[str, Any], extra: di
 
 def save_atomic(obj: Any, path: str | os.PathLike) -> Path:
     """torch.save to a temp name in the same directory, then rename."""
-    path = Path(path)
-    with atomic_write(path) as handle:
-        torch.save(obj, handle)
-    return path
+    return save_with_checksum(obj, path)  # issue 13: with the integrity trailer
 
 
 def export_inference_checkpoint(path: str | os.PathLike, module: torch.nn.Module, config: dict[str, Any],

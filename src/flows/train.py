@@ -70,13 +70,22 @@ class AtomicCheckpointIO(TorchCheckpointIO):
     """
 
     def save_checkpoint(self, checkpoint: dict[str, Any], path: Any, storage_options: Any | None = None) -> None:
-        """torch.save into `path` atomically."""
-        from flows.io.atomic import atomic_write
+        """torch.save into `path` atomically, with the integrity trailer of `flows.io.checksum`."""
+        from flows.io.checksum import save_with_checksum
 
         if storage_options is not None:
             raise TypeError(f"AtomicCheckpointIO takes no storage_options, got {storage_options!r}")
-        with atomic_write(path) as handle:
-            torch.save(checkpoint, handle)
+        save_with_checksum(checkpoint, path)
+
+    def load_checkpoint(self, path: Any, map_location: Any | None = None, weights_only: bool | None = None) -> dict[str, Any]:
+        """Refuse a checkpoint whose checksum does not match (a flipped byte), then load it as Lightning does."""
+        from flows.io.checksum import ChecksumError, verify_checksum
+
+        try:
+            verify_checksum(path)
+        except ChecksumError as e:
+            raise RunError(str(e)) from e
+        return super().load_checkpoint(path, map_location=map_location, weights_only=weights_only)
 
 
 def run_paths(run_dir: str | os.PathLike) -> dict[str, Path]:
@@ -331,6 +340,12 @@ def check_resume_checkpoint(path: str, module: pl.LightningModule) -> None:
     """RunError in one line when the checkpoint cannot be read or its weights do not fit `module`."""
     import pickle
 
+    from flows.io.checksum import ChecksumError, verify_checksum
+
+    try:
+        verify_checksum(path)
+    except ChecksumError as e:
+        raise RunError(f"--resume {e}") from e
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
     except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as e:

@@ -7,15 +7,13 @@ from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-import torch
-
 import flows
 from flows.ensemble.aggregate import normalize_weights
 from flows.ensemble.ensemble_model import STACKING, EnsembleModel
 from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible, read_members
 from flows.ensemble.module import EnsembleModule
 from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
-from flows.io.atomic import atomic_write
+from flows.io.checksum import save_with_checksum
 
 FORMAT_VERSION = 1
 _KEYS = ("format_version", "members", "weights", "aggregation", "inference")
@@ -87,10 +85,7 @@ def build_from_files(paths: list[str | os.PathLike], weights: list[float] | None
 
 def save_ensemble(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     """torch.save to a temp file in the same directory, then rename (never half-written)."""
-    path = Path(path)
-    with atomic_write(path) as handle:
-        torch.save(payload, handle)
-    return path
+    return save_with_checksum(payload, path)  # with the integrity trailer (flows.io.checksum)
 
 
 def _check_payload(ckpt: dict[str, Any], path: Path | str) -> None:
