@@ -6,7 +6,8 @@ at the end of fit, on SIGTERM/SIGUSR1/SIGINT and at the first non-finite loss),
 checkpoint, end of fit) and `export/best.ckpt` (on each new best), `plots/`, `logs/` (CSV, one
 `version_i` per launch) and `wandb/`.
 
-A run directory is never silently reused: a fit into a `run.dir` that already holds a run needs
+A run directory is never silently reused: a fit into a `run.dir` that already holds a run (any
+checkpoint or export) needs
 `--resume` (continue it) or `overwrite=True` (`--overwrite`: its checkpoints, exports and config
 are deleted first); `--resume last` continues only run.dir's own last.ckpt, except when run.dir is
 named per launch (`${now:...}`, the default), where it takes the newest sibling run's. One fit at a
@@ -293,9 +294,8 @@ def resume_run_dir(ckpt_path: str) -> Path | None:
 
 
 def existing_run_files(run_dir: Path) -> list[Path]:
-    """The files of a previous run in `run_dir` (config, checkpoints, exports, wandb id)."""
-    paths = run_paths(run_dir)
-    found = [p for p in (paths["config"], run_dir / WANDB_ID_FILE) if p.is_file()]
+    """The checkpoints and exports of a previous run in `run_dir` (what a new fit would overwrite)."""
+    found: list[Path] = []
     for sub in (CHECKPOINTS, EXPORT_DIR):
         if (run_dir / sub).is_dir():
             found.extend(sorted((run_dir / sub).glob("*.ckpt")))
@@ -327,12 +327,12 @@ def claim_run_dir(run_dir: Path, resuming: bool, overwrite: bool) -> None:
         return  # DDP workers re-run the command after rank zero wrote the directory
     found = existing_run_files(run_dir)
     if not found:
-        return
+        return  # nothing saved yet (e.g. a job killed before its first checkpoint): take the directory over
     if not overwrite:
         listed = ", ".join(str(p.relative_to(run_dir)) for p in found[:4]) + (" ..." if len(found) > 4 else "")
         raise RunError(f"run.dir={run_dir} already holds a run ({listed}): continue it with --resume last, "
                        "choose another run.dir, or pass --overwrite to replace it")
-    for path in found:
+    for path in [*found, run_paths(run_dir)["config"], run_dir / WANDB_ID_FILE]:
         path.unlink(missing_ok=True)  # nothing of the old run may be taken for the new one's
 
 
