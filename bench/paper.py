@@ -24,6 +24,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -39,7 +40,7 @@ RESULTS = REPO / "bench" / "results"
 DOC = REPO / "docs" / "results.md"
 
 # Full-bench sizes (scaled by --budget-scale).
-TRAIN_SCENES, VAL_SCENES, MAX_STEPS, BATCH = 400, 100, 400, 16
+TRAIN_SCENES, VAL_SCENES, MAX_STEPS, BATCH = 600, 100, 600, 16
 HEADLINE = ("gaussian_cfm", "prior_field")
 # name -> (experiment config, extra overrides, role)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -80,6 +81,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int, default=3, help="seeds of every ablation run (default 3)")
     p.add_argument("--pairing-seeds", type=int, default=3, help="seeds of the posterior/uniform pairing and anchors-only runs (default 3)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per process (default 1: shared machine)")
+    p.add_argument("--jobs", type=int, default=2, help="training runs at once, one process each (default 2: the 2 cores)")
     p.add_argument("--work", default=None, help="working directory (default: a temporary one, removed at the end)")
     p.add_argument("--keep", action="store_true", help="keep the working directory")
     p.add_argument("--only", default=None, help="comma-separated run names (default: all)")
@@ -462,6 +464,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wrote {args.doc} from {args.results}")
         return 0
     t_start = time.perf_counter()
+    code = git_state()  # the code every fit below runs (each fit is a fresh process on this tree)
     torch.set_num_threads(args.threads)
     sz = sizes(args.budget_scale)
     names = list(RUNS) if args.only is None else [n.strip() for n in args.only.split(",")]
@@ -478,18 +481,20 @@ def main(argv: list[str] | None = None) -> int:
         bins = tertile_bins(data_root / "val")
         per_run: dict[str, list[dict[str, Any]]] = {}
         ckpts: dict[str, Path] = {}
-        for name in names:
-            _, _, role = RUNS[name]
-            n_seeds = args.seeds if role == "ablation" else args.pairing_seeds
-            for seed in range(n_seeds):
-                ckpt, fit_s = train(name, seed, data_root, work, sz, env)
-                ckpts.setdefault(name, ckpt)
-                field = open_inputs(ckpt, data_root / "val").model.field_enabled
-                a = analyse(ckpt, data_root / "val", seed, field, bins)
-                per_run.setdefault(name, []).append({"seed": seed, "fit_seconds": fit_s, "analyses": a})
-                h = headline(a)
-                print(f"{name} seed {seed}: mAP {h['mAP']:.4f} minADE {h['minADE']:.3f} "
-                      f"(fit {fit_s:.0f} s, analyses {a['analysis_seconds']:.0f} s)", flush=True)
+        jobs = [(name, seed) for name in names
+                for seed in range(args.seeds if RUNS[name][2] == "ablation" else args.pairing_seeds)]
+        # Fits are independent processes of `threads` threads each: `--jobs` of them run at once.
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            fitted = dict(zip(jobs, pool.map(lambda j: train(j[0], j[1], data_root, work, sz, env), jobs), strict=True))
+        for name, seed in jobs:
+            ckpt, fit_s = fitted[(name, seed)]
+            ckpts.setdefault(name, ckpt)
+            field = open_inputs(ckpt, data_root / "val").model.field_enabled
+            a = analyse(ckpt, data_root / "val", seed, field, bins)
+            per_run.setdefault(name, []).append({"seed": seed, "fit_seconds": fit_s, "analyses": a})
+            h = headline(a)
+            print(f"{name} seed {seed}: mAP {h['mAP']:.4f} minADE {h['minADE']:.3f} "
+                  f"(fit {fit_s:.0f} s, analyses {a['analysis_seconds']:.0f} s)", flush=True)
         agg = {n: aggregate([headline(r["analyses"]) for r in runs]) for n, runs in per_run.items()}
         per_mean: dict[str, dict[str, Any]] = {}
         for n, runs in per_run.items():
@@ -512,10 +517,11 @@ def main(argv: list[str] | None = None) -> int:
             "bench": "paper",
             "shrunk": bool(args.budget_scale < 1.0 or args.seeds < 3),
             "settings": {"budget_scale": args.budget_scale, "seeds": args.seeds, "pairing_seeds": args.pairing_seeds,
-                         "seed_list": list(range(args.seeds)), "sizes": sz, "threads": args.threads,
+                         "seed_list": list(range(args.seeds)), "sizes": sz, "threads": args.threads, "jobs": args.jobs,
                          "model_overrides": SMALL_MODEL, "runs": {n: RUNS[n] for n in names},
                          "machine": f"{platform.machine()} {os.cpu_count()} cpus (shared, loaded)",
-                         "git": git_state(),
+                         "git": code, "tree_clean": not code.endswith("(dirty)") and code != "unknown",
+                         "git_at_end": git_state(),
                          "data": "synthetic scenes (flows synth seeds 1 train / 2 val), flows prep"},
             "claims": claims(agg),
             "references": references,

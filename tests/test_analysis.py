@@ -127,8 +127,8 @@ def test_transport_matches_direct_computation(split_dir, ckpt):
             B, N, Q = mu.shape[:3]
             z = torch.randn((B, N, Q, T, 2), generator=gen).double().numpy()
             t0 = torch.zeros(B, N, Q)
-            s = model.field(torch.as_tensor(mu, dtype=torch.float32), t0, t0 + 1,
-                            torch.arange(Q).expand(B, N, Q), ctx).double().numpy()
+            a0 = torch.as_tensor(mu, dtype=torch.float32)
+            s = model.field(a0, t0, t0 + 1, torch.arange(Q).expand(B, N, Q), ctx, a0).double().numpy()
             y, full = _norm_y(model, batch), _full(batch)
             for b in range(B):
                 for n in range(N):
@@ -181,7 +181,9 @@ def test_scale_matches_direct_computation(split_dir, ckpt):
                         x = torch.zeros(B, N, 1, T, 2)
                         x[b, n, 0] = torch.as_tensor((1 - t) * a + t * y[b, n], dtype=torch.float32)
                         mode = torch.full((B, N, 1), k)
-                        s = model.field(x, torch.full((B, N, 1), t), torch.full((B, N, 1), dd), mode, ctx)[b, n, 0]
+                        start = torch.zeros(B, N, 1, T, 2)
+                        start[b, n, 0] = torch.as_tensor(a, dtype=torch.float32)
+                        s = model.field(x, torch.full((B, N, 1), t), torch.full((B, N, 1), dd), mode, ctx, start)[b, n, 0]
                         delta, tgt = dd * s.double().numpy(), (1 - t) * (y[b, n] - a)  # t + d = 1
                         per[(t, dd)]["displacement"].append(np.linalg.norm(delta))
                         per[(t, dd)]["target"].append(np.linalg.norm(tgt))

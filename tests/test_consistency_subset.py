@@ -26,7 +26,7 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
     g = torch.Generator().manual_seed(3)
     steps = sample_steps(pa.shape[:3], 0.4, 3, pa.device, g)
     x_t = interpolant(pa, torch.randn(pa.shape, generator=g), steps.t)
-    s = model.field(x_t, steps.t, steps.d_student, pmode, ctx)
+    s = model.field(x_t, steps.t, steps.d_student, pmode, ctx, pa)
     cons = steps.is_consistency & batch["target_mask"][..., None]
     cons[1] = False  # a scene without any consistency pair: the teacher's encoder skips it
     cons[2, 0, 0] = cons[3, 0, 0] = True  # later scenes present: their rows shift in the sub-batch
@@ -42,7 +42,7 @@ def test_subset_target_equals_full_teacher_pass(teacher_context, consistency_bas
         d_token = steps.d_half
         if consistency_base == "velocity":
             d_token = torch.where(steps.d_half <= 0.5**obj.consistency_levels, torch.zeros_like(d_token), d_token)
-        ref = consistency_target(lambda x, t, d: teacher.field(x, t, d, pmode, tctx), x_t, steps.t, steps.d_half, d_token)
+        ref = consistency_target(lambda x, t, d: teacher.field(x, t, d, pmode, tctx, pa), x_t, steps.t, steps.d_half, d_token)
     torch.testing.assert_close(got[cons], ref[cons], atol=1e-5, rtol=1e-5)
     assert torch.equal(got[~cons], s.detach()[~cons])  # outside the subset: zero error by construction
 
@@ -56,7 +56,7 @@ def test_no_consistency_pair_leaves_the_teacher_idle():
     base = model.base(ctx, 0.0)
     pa, pmode = base.anchors[:, :, :1], base.slot[:, :, :1]
     steps = sample_steps(pa.shape[:3], 0.5, 3, pa.device, torch.Generator().manual_seed(0))
-    s = model.field(pa, steps.t, steps.d_student, pmode, ctx)
+    s = model.field(pa, steps.t, steps.d_student, pmode, ctx, pa)
     none = torch.zeros(pa.shape[:3], dtype=torch.bool)
     got = FlowsObjective().consistency_target(teacher, batch, ctx, pa, steps, pmode, pa, none, s)
     assert calls == [] and torch.equal(got, s.detach())

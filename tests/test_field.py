@@ -24,7 +24,7 @@ def test_one_step_is_one_explicit_euler_step_with_d_one():
         base = model.base(ctx, tau=0.0)
         a = base.anchors
         ones = torch.ones(a.shape[:3])
-        explicit = a + model.field(a, torch.zeros_like(ones), ones, base.slot, ctx)
+        explicit = a + model.field(a, torch.zeros_like(ones), ones, base.slot, ctx, a)
         assert torch.allclose(model.refine(a, base.slot, ctx, steps=1), explicit, atol=1e-6)
         pred = model.predict(batch, steps=1)
         expected = model.normalizer.denormalize(explicit, batch["target_type"])
@@ -35,7 +35,7 @@ def test_one_step_is_one_explicit_euler_step_with_d_one():
         # n steps: X <- X + (1/n) s(X, i/n, 1/n)
         x = a
         for i in range(4):
-            x = x + 0.25 * model.field(x, ones * (i / 4), ones * 0.25, base.slot, ctx)
+            x = x + 0.25 * model.field(x, ones * (i / 4), ones * 0.25, base.slot, ctx, a)
         assert torch.allclose(model.refine(a, base.slot, ctx, steps=4), x, atol=1e-6)
         assert not torch.allclose(model.refine(a, base.slot, ctx, steps=4), explicit, atol=1e-4)
 
@@ -47,14 +47,14 @@ def test_field_treats_candidates_independently_and_uses_t_and_d():
         base = model.base(ctx, tau=0.0)
         a, mode = base.anchors, base.slot
         t, d = torch.zeros(a.shape[:3]), torch.ones(a.shape[:3])
-        ref = model.field(a, t, d, mode, ctx)
+        ref = model.field(a, t, d, mode, ctx, a)
         a2 = a.clone()
         a2[:, :, 0] += 5.0  # change only candidate 0
-        out = model.field(a2, t, d, mode, ctx)
+        out = model.field(a2, t, d, mode, ctx, a2)
         assert torch.allclose(out[:, :, 1:], ref[:, :, 1:], atol=1e-6)
         assert not torch.allclose(out[:, :, 0], ref[:, :, 0], atol=1e-4)
-        assert not torch.allclose(model.field(a, t, torch.zeros_like(d), mode, ctx), ref, atol=1e-4)  # d = 0 regime differs
-        assert not torch.allclose(model.field(a, t + 0.5, d, mode, ctx), ref, atol=1e-4)
+        assert not torch.allclose(model.field(a, t, torch.zeros_like(d), mode, ctx, a), ref, atol=1e-4)  # d = 0 regime differs
+        assert not torch.allclose(model.field(a, t + 0.5, d, mode, ctx, a), ref, atol=1e-4)
 
 
 def test_prior_only_mode_predicts_the_anchor_means():

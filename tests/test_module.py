@@ -108,7 +108,7 @@ def test_tiny_model_overfits_a_handful_of_scenes():
     mean = (fut * vf[..., None]).sum((0, 1)) / vf[..., None].sum((0, 1)).clamp(min=1)
     std = (((fut - mean) ** 2 * vf[..., None]).sum((0, 1)) / vf[..., None].sum((0, 1)).clamp(min=1)).sqrt().clamp(min=0.1)
     norm = {"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": [mean.tolist()] * 3, "std": [std.tolist()] * 3, "count": [1] * 3}
-    cfg = tiny_config(prior={"future_steps": T, "num_waypoints": 5})
+    cfg = tiny_config(prior={"future_steps": T, "num_waypoints": 5}, field={"path_waypoints": [4, 9, 14, 19]})
     cfg["optim"].update(ema_decay=0.9)
     mod = FlowsModule(cfg["model"], cfg["loss"], cfg["optim"], cfg["inference"], norm)
 

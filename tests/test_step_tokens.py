@@ -102,5 +102,5 @@ def test_velocity_field_takes_euler_steps_of_the_velocity() -> None:
         x = base.anchors
         for i in range(4):
             t = torch.full(x.shape[:3], i / 4)
-            x = x + 0.25 * model.field(x, t, torch.zeros_like(t), base.slot, ctx)
+            x = x + 0.25 * model.field(x, t, torch.zeros_like(t), base.slot, ctx, base.anchors)
         torch.testing.assert_close(model.refine(base.anchors, base.slot, ctx, steps=4), x)

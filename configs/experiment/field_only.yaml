@@ -11,4 +11,7 @@ model:
     enabled: false
   field:
     enabled: true
+    # A white-noise N(0, I) start is only cancelled by a per-step output: the smooth spline head
+    # cannot remove it (one-step outputs would stay as rough as the noise), so these fields keep the raw T x 2 output.
+    output_control_points: 0
     consistency: true

@@ -18,7 +18,7 @@ model:
     dropout: 0.1
     num_neighbors: 16
     memory_size: 32
-    pool_size: 0           # tokens nearest a point pool_ahead m ahead of each target, searched by the field's path memory
+    pool_size: 64          # tokens nearest a point pool_ahead m ahead of each target, searched by the field's path memory
     pool_ahead: 20.0
   prior:
     enabled: true          # false: base N(0, I) in normalised space (Gaussian CFM baseline)
@@ -33,6 +33,7 @@ model:
     init_log_sigma: -0.5   # log sigma at the first step at initialisation
     log_sigma_rise: 0.5    # ... rising linearly by this much to the last step
     sigma_min: 0.0
+    waypoint_basis: linear # linear | bspline: the waypoints as control points of a cubic B-spline (smooth means)
   field:
     enabled: true          # false: "prior only" (anchors are the predictions)
     consistency: true      # false: no L_cons
@@ -43,15 +44,17 @@ model:
     num_heads: 8
     num_layers: 2
     dropout: 0.0
-    path_neighbors: 0      # > 0: each candidate also attends to the k pool tokens nearest each of its path_waypoints
+    path_neighbors: 4      # > 0: each candidate also attends to the k pool tokens nearest each of its path_waypoints
     path_waypoints: [9, 29, 49, 79]   # future step indices (1, 3, 5, 8 s)
     output_control_points: 16         # cubic B-spline control points of the displacement (0: raw T x 2 output)
-    start_conditioning: false         # the path's start (anchor) as an input of the field
+    start_conditioning: true          # the path's start (anchor) as an input of the field
   scoring:
     hidden_dim: 128
     num_heads: 4
     num_layers: 1
     dropout: 0.0
+  normalizer:
+    smooth_control_points: 12  # > 0: the per-step normalisation statistics projected onto that many cubic B-splines over time
   nms:
     num_out: 6
     thr_min: 2.5
@@ -65,6 +68,7 @@ loss:
   lambda_div: 0.1
   lambda_flow: 1.0
   lambda_cons: 1.0
+  lambda_jump: 0.0         # weight of the jumps' direct regression on the conditional displacement Y - A (L_jump)
   lambda_rank: 0.1
   lambda_conf: 1.0
   tau_mix: 1.0
@@ -74,6 +78,7 @@ loss:
   consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 14 literally
   rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
   teacher_context: ema     # ema: EMA encoder + field as teacher; student: EMA field on the student's context (cheaper)
+  field_context_grad: true # false: L_flow / L_cons do not train the shared encoder (the field reads a detached context)
 optim:
   name: adamw              # adamw | adam
   lr: 1.0e-4

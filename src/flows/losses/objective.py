@@ -25,7 +25,7 @@ from flows.model.context import SceneContext
 from flows.model.flows_model import FlowsModel
 from flows.model.scene_geometry import SceneGeometry
 
-LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "rank", "conf")
+LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "jump", "rank", "conf")
 
 
 def _detached(ctx: SceneContext) -> SceneContext:
@@ -43,6 +43,7 @@ class FlowsObjective:
         lambda_div: float = 0.1,
         lambda_flow: float = 1.0,
         lambda_cons: float = 1.0,
+        lambda_jump: float = 0.0,
         lambda_rank: float = 0.1,
         lambda_conf: float = 1.0,
         tau_mix: float = 1.0,
@@ -52,6 +53,7 @@ class FlowsObjective:
         rank_top_m: int | None = None,
         teacher_context: str = "ema",
         consistency_base: str = "velocity",
+        field_context_grad: bool = True,
     ) -> None:
         if consistency_base not in ("velocity", "field"):
             raise ValueError(f"loss.consistency_base: expected 'velocity' or 'field', got {consistency_base!r}")
@@ -61,7 +63,7 @@ class FlowsObjective:
             raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
         self.weights = {
             "nll": lambda_nll, "mix": lambda_mix, "ent": lambda_ent, "div": lambda_div,
-            "flow": lambda_flow, "cons": lambda_cons, "rank": lambda_rank, "conf": lambda_conf,
+            "flow": lambda_flow, "cons": lambda_cons, "jump": lambda_jump, "rank": lambda_rank, "conf": lambda_conf,
         }
         self.tau_mix, self.div_margin = tau_mix, div_margin
         self.consistency_fraction, self.consistency_levels = consistency_fraction, consistency_levels
@@ -73,6 +75,8 @@ class FlowsObjective:
         # (two Euler steps of v), so the bootstrap rests on the flow-matched field; 'field': eq. 14
         # literally, s(., d) at every level (the smallest d is then never trained directly).
         self.consistency_base = consistency_base
+        # False: L_flow / L_cons train the field only, not the shared encoder through its context.
+        self.field_context_grad = field_context_grad
 
     def trained_step_tokens(self, consistency: bool) -> tuple[float, ...]:
         """Every step token the field is trained on: 0 (L_flow) and, with L_cons, the student's jumps 2d."""
@@ -207,7 +211,8 @@ class FlowsObjective:
             steps = sample_steps(pa.shape[:3], self.consistency_fraction if use_cons else 0.0,
                                  self.consistency_levels, y.device, generator)
             x_t = interpolant(pa, y_fill, steps.t)
-            s = model.field(x_t, steps.t, steps.d_student, pslot, ctx, pa)  # [B, N, P, T, 2]
+            fctx = ctx if self.field_context_grad else _detached(ctx)
+            s = model.field(x_t, steps.t, steps.d_student, pslot, fctx, pa)  # [B, N, P, T, 2]
             pair_sup = sup[..., None].expand(-1, -1, P)
             flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
@@ -218,6 +223,10 @@ class FlowsObjective:
                     target = self.consistency_target(teacher, batch, ctx, x_t, steps, pslot, pa, cons_pairs, s, shared)
                 cons_err = per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, cons_pairs)
+                # The conditional path is straight, so its exact displacement over any jump is Y - A:
+                # regressing the jumps on it too grounds every level at once, where the bootstrap
+                # alone reaches d = 1 only through m EMA-teacher levels (a lag of m EMA horizons).
+                losses["jump"] = masked_mean(flow_err, cons_pairs)
 
         conf, selection = model.score(cand, base.init_logit.detach(), ctx)
         losses["rank"] = masked_mean(plackett_luce_nll(selection, dist, self.rank_top_m), sup)

@@ -130,7 +130,7 @@ class FlowsModel(nn.Module):
         """Builds from the `model` config section (keys = constructor arguments, see configs/model/flows.yaml)."""
         from flows.model.encoder import SceneEncoder
 
-        cfg = {k: dict(model.get(k) or {}) for k in ("encoder", "prior", "field", "scoring", "nms")}
+        cfg = {k: dict(model.get(k) or {}) for k in ("encoder", "prior", "field", "scoring", "nms", "normalizer")}
         unknown = set(model) - set(cfg)
         if unknown:
             raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted(cfg)})")
@@ -155,7 +155,7 @@ class FlowsModel(nn.Module):
         )
         scoring = ScoringHead(context_dim=d, future_steps=future_steps, **cfg["scoring"])
         return cls(
-            encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps),
+            encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps, **cfg["normalizer"]),
             num_modes=num_modes, future_steps=future_steps, samples=samples,
             consistency=consistency, pairing=pairing, tau_pair=tau_pair, nms_args=cfg["nms"],
         )

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from flows.model.trajectory_basis import bspline_basis
+
 # WOMD type code -> row of the normalisation table (VEHICLE, PEDESTRIAN, CYCLIST).
 # UNSET (0) and OTHER (4) use the VEHICLE row: WOMD targets are never of those types,
 # and padded targets are masked out of every loss anyway.
@@ -12,10 +14,27 @@ _TYPE_TO_ROW = (0, 0, 1, 2, 0)
 TYPE_NAMES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 
 
+def smoothed(mean: torch.Tensor, std: torch.Tensor, num_control: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step statistics [3, T, 2] projected (least squares) onto cubic B-splines over time (std kept >= 1/4 of its raw value).
+
+    Any smooth invertible per-step affine map is a valid normalisation; the empirical per-step
+    statistics wobble from step to step (the set of valid targets changes), and that wobble would
+    reappear in every de-normalised prediction as jaggedness however smooth the model's output is.
+    """
+    T = mean.shape[1]
+    basis = bspline_basis(min(num_control, T), T).double()  # [C, T]
+    proj = basis.T @ torch.linalg.pinv(basis.T)  # [T, T] projection onto the spline space
+
+    def fit(x: torch.Tensor) -> torch.Tensor:  # [3, T, 2] -> same, along T
+        return torch.einsum("st,rtj->rsj", proj, x.double()).float()
+
+    return fit(mean), torch.maximum(fit(std), 0.25 * std)
+
+
 class TrajectoryNormalizer(nn.Module):
     """Maps target-frame futures in metres to per-type, per-step standardised units and back."""
 
-    def __init__(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+    def __init__(self, mean: torch.Tensor, std: torch.Tensor, smooth_control_points: int = 0) -> None:
         super().__init__()
         mean = torch.as_tensor(mean, dtype=torch.float32)
         std = torch.as_tensor(std, dtype=torch.float32)
@@ -26,13 +45,17 @@ class TrajectoryNormalizer(nn.Module):
             )
         if not bool((std > 0).all()):
             raise ValueError("normalization: every std entry must be > 0")
+        if smooth_control_points > 0:
+            mean, std = smoothed(mean, std, smooth_control_points)
         self.register_buffer("mean", mean)  # [3, T, 2]
         self.register_buffer("std", std)  # [3, T, 2]
         self.register_buffer("type_to_row", torch.tensor(_TYPE_TO_ROW, dtype=torch.long), persistent=False)
 
     @classmethod
-    def from_manifest(cls, normalization: dict | None, future_steps: int = 80) -> TrajectoryNormalizer:
-        """Builds from a manifest `normalization` entry; None gives the identity (mean 0, std 1)."""
+    def from_manifest(cls, normalization: dict | None, future_steps: int = 80,
+                      smooth_control_points: int = 0) -> TrajectoryNormalizer:
+        """Builds from a manifest `normalization` entry (smoothed over time with that many spline control
+        points when > 0); None gives the identity (mean 0, std 1)."""
         if normalization is None:
             return cls(torch.zeros(3, future_steps, 2), torch.ones(3, future_steps, 2))
         for key in ("types", "mean", "std"):
@@ -45,7 +68,7 @@ class TrajectoryNormalizer(nn.Module):
         std = torch.tensor(normalization["std"], dtype=torch.float32)
         if mean.shape[1] != future_steps:
             raise ValueError(f"normalization.mean: expected {future_steps} steps, got shape {tuple(mean.shape)}")
-        return cls(mean, std)
+        return cls(mean, std, smooth_control_points)
 
     def _stats(self, target_type: torch.Tensor, extra_dims: int) -> tuple[torch.Tensor, torch.Tensor]:
         rows = self.type_to_row[target_type.clamp(0, len(_TYPE_TO_ROW) - 1)]  # [B, N]

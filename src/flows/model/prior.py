@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flows.model.embeddings import ResidualMLP
+from flows.model.trajectory_basis import bspline_basis
 
 
 @dataclass
@@ -61,12 +62,19 @@ class LearnedPrior(nn.Module):
         init_log_sigma: float = -0.5,
         log_sigma_rise: float = 0.5,
         sigma_min: float = 0.0,
+        waypoint_basis: str = "linear",
     ) -> None:
         super().__init__()
         if num_waypoints < 2 or num_waypoints > future_steps:
             raise ValueError(f"prior.num_waypoints must be in [2, future_steps], got {num_waypoints}")
         self.num_modes, self.future_steps, self.num_waypoints = num_modes, future_steps, num_waypoints
         self.sigma_min = float(sigma_min)
+        if waypoint_basis not in ("linear", "bspline"):
+            raise ValueError(f"prior.waypoint_basis: expected 'linear' or 'bspline', got {waypoint_basis!r}")
+        # 'bspline': the waypoints are control points of a cubic B-spline (C^2-smooth means);
+        # 'linear': piecewise-linear interpolation between them.
+        self.register_buffer("waypoint_basis", bspline_basis(num_waypoints, future_steps) if waypoint_basis == "bspline"
+                             else torch.zeros(0), persistent=False)
         self.input = nn.Linear(context_dim, hidden_dim)
         self.h = ResidualMLP(hidden_dim, num_layers, hidden_dim, dropout)
         self.h_norm = nn.LayerNorm(hidden_dim)
@@ -74,7 +82,7 @@ class LearnedPrior(nn.Module):
         self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
         self.film = nn.Linear(hidden_dim, 2 * hidden_dim)
         self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
-        self.refiner = TemporalRefiner(hidden_dim, decoder_channels)
+        self.refiner = TemporalRefiner(hidden_dim, decoder_channels) if decoder_channels > 0 else None
         self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
         self.logit_head = nn.Linear(hidden_dim, 1)
         # sigma starts at exp(init_log_sigma) at the first step rising linearly by log_sigma_rise.
@@ -93,8 +101,13 @@ class LearnedPrior(nn.Module):
         hg = h.reshape(gamma.shape[0], -1, N, 1, h.shape[-1])  # [G, B / G, N, 1, H]
         z = ((1.0 + gamma)[:, None, None] * hg + beta[:, None, None]).reshape(B, N, K, -1)  # [B, N, K, H]
         waypoints = self.waypoint_head(z).reshape(B * N * K, W, 2)
-        coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
-        mu = self.refiner(coarse, z.reshape(B * N * K, -1)).reshape(B, N, K, T, 2)
+        if self.waypoint_basis.numel():
+            coarse = torch.einsum("rwj,wt->rtj", waypoints, self.waypoint_basis.to(waypoints.dtype))
+        else:
+            coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
+        if self.refiner is not None:
+            coarse = self.refiner(coarse, z.reshape(B * N * K, -1))
+        mu = coarse.reshape(B, N, K, T, 2)
         raw = self.sigma_head(z).reshape(B, N, K, T, 2) + self.log_sigma_base
         if self.sigma_min > 0:
             log_sigma = torch.logaddexp(raw, torch.full_like(raw, math.log(self.sigma_min)))
