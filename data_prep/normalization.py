@@ -12,9 +12,10 @@ from typing import Any
 
 import numpy as np
 
-TYPES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
-TYPE_CODES = (1, 2, 3)
-FUTURE_STEPS = 80
+from data_prep.womd import FUTURE_STEPS, OBJECT_TYPE_CODES, OBJECT_TYPE_NAMES
+
+TYPES = OBJECT_TYPE_NAMES
+TYPE_CODES = OBJECT_TYPE_CODES
 STD_FLOOR = 1e-3
 
 

@@ -30,22 +30,23 @@ import numpy as np
 
 from data_prep import shards, wire
 from data_prep.proto import scenario_pb2
+from data_prep.womd import (  # noqa: F401  (NUM_STEPS, HISTORY_STEPS, NUM_MAP_TYPES: read here by callers)
+    CROSSWALK,
+    CURRENT_INDEX,
+    DRIVEWAY,
+    FUTURE_STEPS,
+    HISTORY_STEPS,
+    NUM_MAP_TYPES,
+    NUM_STEPS,
+    ROAD_EDGE_BASE,
+    ROAD_LINE_BASE,
+    SPEED_BUMP,
+    STOP_SIGN,
+)
 
-NUM_STEPS = 91
-CURRENT_INDEX = 10
-HISTORY_STEPS = 11
-FUTURE_STEPS = 80
 BOX_STEPS = np.arange(15, 91, 5)  # 2 Hz steps 15, 20, ..., 90 (overlap metric)
 POINTS_PER_SEGMENT = 20
 
-# map type codes, contracts section 1
-ROAD_LINE_BASE = 5
-ROAD_EDGE_BASE = 14
-STOP_SIGN = 17
-CROSSWALK = 18
-SPEED_BUMP = 19
-DRIVEWAY = 20
-NUM_MAP_TYPES = 21
 
 _POLYLINE_TAG = {"lane": 0x42, "road_line": 0x12, "road_edge": 0x12}  # LaneCenter.polyline = 8, others = 2
 _POLYGON_TAG = 0x0A  # Crosswalk / SpeedBump / Driveway polygon = 1

@@ -13,6 +13,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
+from flows.data.limits import MAX_AGENTS, MAX_MAP
+
 SCHEMA_VERSION = 1
 MODEL_SECTIONS = ("model", "loss", "optim", "inference")
 
@@ -33,8 +35,8 @@ class DataConfig:
     batch_size: int = 30
     eval_batch_size: int = 30
     num_workers: int = 4
-    max_agents: int = 128
-    max_map: int = 768
+    max_agents: int = MAX_AGENTS
+    max_map: int = MAX_MAP
     train_split: str = "train"
     val_split: str = "val"
     test_split: str = "test"

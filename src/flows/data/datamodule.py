@@ -33,6 +33,7 @@ from torch.utils.data import DataLoader
 from data_prep.shards import read_manifest
 from flows.data.collate import collate_scenes
 from flows.data.dataset import SceneDataset
+from flows.data.limits import MAX_AGENTS, MAX_MAP
 from flows.data.sampler import EvalSampler, TrainSampler
 
 
@@ -45,8 +46,8 @@ class FlowsDataModule(pl.LightningDataModule):
         batch_size: int,
         eval_batch_size: int | None = None,
         num_workers: int = 0,
-        max_agents: int = 128,
-        max_map: int = 768,
+        max_agents: int = MAX_AGENTS,
+        max_map: int = MAX_MAP,
         seed: int = 0,
         train_split: str = "train",
         val_split: str = "val",

@@ -6,12 +6,13 @@ from typing import Any
 
 import numpy as np
 
+from data_prep.womd import CURRENT_INDEX, HISTORY_STEPS
+
 # Layouts are documented in docs/contracts.md section 9; the model reads these dims.
 AGENT_FEATURE_DIM = 21
 MAP_FEATURE_DIM = 11
 
-NUM_HISTORY = 11
-CURRENT_INDEX = 10
+NUM_HISTORY = HISTORY_STEPS
 DT = 0.1
 # Columns of the scene record's `history` rows (contracts section 2).
 _X, _Y, _Z, _LEN, _WID, _HGT, _HEAD, _VX, _VY = range(9)

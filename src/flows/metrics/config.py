@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import math
 
-TRACK_STEPS_PER_SECOND = 10
+# WOMD Track.ObjectType codes of the reported breakdowns, in the official output order.
+from data_prep.womd import CURRENT_INDEX, FUTURE_STEPS, OBJECT_TYPE_CODES, OBJECT_TYPE_NAMES, STEPS_PER_SECOND  # noqa: F401
+
+TRACK_STEPS_PER_SECOND = STEPS_PER_SECOND
 PREDICTION_STEPS_PER_SECOND = 2
-CURRENT_STEP = 10  # track_history_samples
-NUM_FUTURE_STEPS = 80
+CURRENT_STEP = CURRENT_INDEX  # track_history_samples
+NUM_FUTURE_STEPS = FUTURE_STEPS
 NUM_PREDICTION_POINTS = 16
 # Track steps between two 2 Hz prediction points (10 Hz / 2 Hz).
 STEPS_PER_POINT = TRACK_STEPS_PER_SECOND // PREDICTION_STEPS_PER_SECOND
@@ -24,9 +27,6 @@ HORIZON_NAMES = ("3s", "5s", "8s")
 LATERAL_MISS_THRESHOLDS = (1.0, 1.8, 3.0)
 LONGITUDINAL_MISS_THRESHOLDS = (2.0, 3.6, 6.0)
 
-# WOMD Track.ObjectType codes of the reported breakdowns, in the official output order.
-OBJECT_TYPE_CODES = (1, 2, 3)
-OBJECT_TYPE_NAMES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
 
 # Trajectory types of ClassifyTrack (metrics/motion_metrics_utils.h).
 TRAJECTORY_TYPE_NAMES = (

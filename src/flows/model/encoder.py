@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from data_prep.womd import NUM_MAP_TYPES
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
 from flows.model.context import SceneContext
 from flows.model.local_attention import LocalAttentionLayer, gather_tokens
@@ -44,7 +45,7 @@ class SceneEncoder(nn.Module):
         memory_size: int = 32,
         agent_feature_dim: int = AGENT_FEATURE_DIM,
         map_feature_dim: int = MAP_FEATURE_DIM,
-        num_map_types: int = 21,
+        num_map_types: int = NUM_MAP_TYPES,
         agent_polyline_layers: int = 3,
         map_polyline_layers: int = 3,
         agent_polyline_dim: int | None = None,

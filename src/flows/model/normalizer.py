@@ -5,11 +5,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from data_prep.womd import FUTURE_STEPS, OBJECT_TYPE_NAMES
+
 # WOMD type code -> row of the normalisation table (VEHICLE, PEDESTRIAN, CYCLIST).
 # UNSET (0) and OTHER (4) use the VEHICLE row: WOMD targets are never of those types,
 # and padded targets are masked out of every loss anyway.
 _TYPE_TO_ROW = (0, 0, 1, 2, 0)
-TYPE_NAMES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+TYPE_NAMES = OBJECT_TYPE_NAMES
 
 
 class TrajectoryNormalizer(nn.Module):
@@ -31,7 +33,7 @@ class TrajectoryNormalizer(nn.Module):
         self.register_buffer("type_to_row", torch.tensor(_TYPE_TO_ROW, dtype=torch.long), persistent=False)
 
     @classmethod
-    def from_manifest(cls, normalization: dict | None, future_steps: int = 80) -> TrajectoryNormalizer:
+    def from_manifest(cls, normalization: dict | None, future_steps: int = FUTURE_STEPS) -> TrajectoryNormalizer:
         """Builds from a manifest `normalization` entry; None gives the identity (mean 0, std 1)."""
         if normalization is None:
             return cls(torch.zeros(3, future_steps, 2), torch.ones(3, future_steps, 2))
