@@ -11,7 +11,15 @@ from __future__ import annotations
 import argparse
 
 from flows.cli._common import comma_list, guarded
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
+from flows.ensemble.options import (
+    AGGREGATIONS,
+    DEFAULT_AGGREGATION,
+    DEFAULT_MERGE_TOL,
+    DEFAULT_RANKING,
+    DEFAULT_STACKING,
+    RANKINGS,
+    STACKING,
+)
 
 _weights = comma_list(float, "numbers")
 
@@ -31,11 +39,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="what orders the pooled candidates: each member's softmax of its selection logits, of its "
                         "confidence logits, or mix (the member's selection order valued by its sorted confidence "
                         f"masses); default {DEFAULT_RANKING}; probabilities are the confidence masses in every case")
-    p.add_argument("--merge-tol", type=float, default=1e-3,
-                   help="metres (RMS over the trajectory): candidates of different members closer than this are one")
-    p.add_argument("--stacking", choices=("auto", "always", "never"), default="auto",
-                   help="members of one architecture as one stacked (vmap) pass: auto = on CUDA only (default; "
-                        "slower than the sequence on CPU), always, never; saved in the file, same results")
+    p.add_argument("--merge-tol", type=float, default=DEFAULT_MERGE_TOL,
+                   help="metres (RMS over the trajectory): candidates of different members closer than this are one "
+                        f"(default {DEFAULT_MERGE_TOL:g})")
+    p.add_argument("--stacking", choices=STACKING, default=DEFAULT_STACKING,
+                   help="how members of one architecture run: always = one pass over their stacked leaf layers and "
+                        "the member-folded batch, never = member by member, auto = stacked on CUDA, on CPU in chunks "
+                        f"of at most 8 folded scenes (default {DEFAULT_STACKING}); saved in the file, same results")
     p.add_argument("--steps", type=int, default=None, help="inference steps (default: the first member's)")
     p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the first member's)")
     p.set_defaults(func=guarded("ensemble", _run))

@@ -6,7 +6,13 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
+from flows.ensemble.options import (
+    AGGREGATIONS,
+    DEFAULT_AGGREGATION,
+    DEFAULT_MERGE_TOL,
+    DEFAULT_RANKING,
+    RANKINGS,
+)
 from flows.model.nms import adaptive_threshold, nms, pairwise_sq_dist
 
 # Pooled order score of a candidate merged into another one: below every real (>= 0) score,
@@ -79,7 +85,7 @@ def pool(members: list[MemberCandidates], weights: torch.Tensor, ranking: str = 
                             torch.cat(selection, -1))
 
 
-def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3, target_mask: torch.Tensor | None = None) -> PooledCandidates:
+def merge_duplicates(pooled: PooledCandidates, tol: float = DEFAULT_MERGE_TOL, target_mask: torch.Tensor | None = None) -> PooledCandidates:
     """Candidates of different members within `tol` metres (RMS over the trajectory) become one.
 
     The later one gives its scores to the earlier one and takes its exact trajectory with the
@@ -204,7 +210,7 @@ def aggregate(
     weights: torch.Tensor,
     method: str = DEFAULT_AGGREGATION,
     nms_args: dict | None = None,
-    merge_tol: float = 1e-3,
+    merge_tol: float = DEFAULT_MERGE_TOL,
     ranking: str = DEFAULT_RANKING,
     target_mask: torch.Tensor | None = None,
 ) -> dict:

@@ -6,12 +6,17 @@ import torch
 from torch import nn
 
 from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weights
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
+from flows.ensemble.options import (
+    AGGREGATIONS,
+    DEFAULT_AGGREGATION,
+    DEFAULT_MERGE_TOL,
+    DEFAULT_RANKING,
+    RANKINGS,
+    STACKING,
+)
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
-
-STACKING = ("auto", "always", "never")
 
 
 class EnsembleModel(nn.Module):
@@ -31,7 +36,7 @@ class EnsembleModel(nn.Module):
         weights: list[float] | None = None,
         aggregation: str = DEFAULT_AGGREGATION,
         nms_args: dict | None = None,
-        merge_tol: float = 1e-3,
+        merge_tol: float = DEFAULT_MERGE_TOL,
         groups: list[list[int]] | None = None,
         stacking: str = "always",
         ranking: str = DEFAULT_RANKING,

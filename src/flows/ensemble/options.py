@@ -11,3 +11,8 @@ RANKINGS = ("selection", "confidence", "mix")
 # What `flows ensemble` writes without flags (measured: docs/decisions.md, "Ensemble aggregation").
 DEFAULT_AGGREGATION = "cluster"
 DEFAULT_RANKING = "confidence"
+# How members of one architecture run (same results): auto = stacked on CUDA, in chunks on CPU.
+STACKING = ("auto", "always", "never")
+DEFAULT_STACKING = "auto"
+# Endpoint / trajectory distance (m) under which two members' candidates are one (merged before aggregation).
+DEFAULT_MERGE_TOL = 1e-3
