@@ -52,14 +52,11 @@ def _sync(device: torch.device) -> None:
 
 
 def prepare_data(out: Path, num_scenes: int, seed: int) -> Path:
-    """out/data/train prepared from `flows synth` scenes."""
-    from flows.cli import main
+    """out/data/train prepared from synthetic scenes."""
+    from data_prep.synthetic_split import write_synthetic_split
 
-    raw, data = out / "raw", out / "data"
-    if main(["synth", "--out", str(raw), "--num-scenes", str(num_scenes), "--seed", str(seed)]) != 0:
-        raise SystemExit("bench/train.py: flows synth failed")
-    if main(["prep", "--input", str(raw / "*"), "--output", str(data / "train"), "--split", "train", "--no-progress"]) != 0:
-        raise SystemExit("bench/train.py: flows prep failed")
+    data = out / "data"
+    write_synthetic_split(out / "raw", data / "train", num_scenes, seed, "train")
     return data
 
 
@@ -71,7 +68,7 @@ def _loop_forever(loader):
 def run_config(name: str, data_root: str, steps: int, warmup: int, batch_size: int | None) -> dict:
     """Measure one config in this process (the child's entry point)."""
     from flows.config.compose import load_config
-    from flows.inference import to_device
+    from flows.evaluation import to_device
     from flows.model.ema import ema_update, warmup_decay
     from flows.train import build_datamodule, build_module
 

@@ -13,13 +13,8 @@ from tiny_model import tiny_config
 from data_prep.shards import open_split
 from flows.analysis import classes, density, horizon, scale, steps, transport
 from flows.analysis.common import open_inputs
-from flows.inference import (
-    eval_loader,
-    evaluate_loader,
-    export_inference_checkpoint,
-    load_predictor,
-    to_device,
-)
+from flows.checkpoint.export import export_inference_checkpoint
+from flows.evaluation import eval_loader, evaluate_loader, load_predictor, to_device
 from flows.metrics.ground_truth import from_batch
 from flows.metrics.motion_metrics import MotionMetrics
 from flows.module import FlowsModule
@@ -264,7 +259,7 @@ def test_density_bins_and_means(split_dir, ckpt):
             single = {key: (v[b : b + 1] if torch.is_tensor(v) else v) for key, v in batch.items() if key != "gt"}
             single["gt"] = {key: v[b : b + 1] for key, v in batch["gt"].items()}
             single["scenario_id"] = batch["scenario_id"][b : b + 1]
-            from flows.callbacks.validation_metrics import predictions_in_scene_frame
+            from flows.model.frames import predictions_in_scene_frame
 
             o1 = {key: out[key][b : b + 1] for key in ("trajectory", "score")}
             tr, sc = predictions_in_scene_frame(o1, single)

@@ -10,12 +10,13 @@ import torch
 from batch_factory import random_batch
 from tiny_model import tiny_config
 
+from flows.checkpoint.export import export_inference_checkpoint
 from flows.cli import main as flows_main
 from flows.ensemble.io import build_from_files, load_ensemble, model_from_payload, save_ensemble
 from flows.ensemble.members import EnsembleError
 from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
 from flows.ensemble.stacked import StackedMembers
-from flows.inference import export_inference_checkpoint, load_predictor
+from flows.evaluation import load_predictor
 from flows.module import FlowsModule
 
 T = 80

@@ -3,7 +3,7 @@
 The pairs: the demo model shrunk to D = 32 (32 map segments, 16 agents), trained 150 steps each with
 a cosine schedule that ends at the last step, seeds (1, 2) and (3, 4). Validation: 48 synthetic
 scenes (266 targets), the same scenes for members and ensembles, official metric code
-(flows.inference.evaluate_loader). The ensemble is what `flows ensemble` writes without flags.
+(flows.evaluation.evaluate_loader). The ensemble is what `flows ensemble` writes without flags.
 
 History, so the choice can be judged: the budget (150 steps) and this test's first aggregation
 (clustering, selection-ranked) were chosen after seeing seeds (1, 2) only, and seeds (3, 4) then
@@ -37,7 +37,7 @@ from data_prep.synth.generate import generate_scenarios
 from flows.config import load_config
 from flows.ensemble.io import build_from_files, save_ensemble
 from flows.ensemble.options import DEFAULT_AGGREGATION, DEFAULT_RANKING
-from flows.inference import eval_loader, evaluate_loader, load_predictor
+from flows.evaluation import eval_loader, evaluate_loader, load_predictor
 from flows.train import fit
 
 STEPS = 150

@@ -9,8 +9,11 @@ import pytest
 import torch
 from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
 
+from flows.checkpoint.errors import CheckpointError
+from flows.checkpoint.kinds import register_kind
+from flows.checkpoint.reading import read_checkpoint
 from flows.cli import main
-from flows.inference import CheckpointError, load_predictor, predict_split, read_checkpoint, register_kind
+from flows.evaluation import load_predictor, predict_split
 
 
 @pytest.fixture(scope="module")

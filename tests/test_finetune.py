@@ -7,7 +7,7 @@ import torch
 from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
 
 from flows.cli import main
-from flows.inference import load_predictor
+from flows.evaluation import load_predictor
 
 
 @pytest.fixture(scope="module")

@@ -8,8 +8,10 @@ import pytest
 import torch
 from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
 
+from flows.checkpoint.export import save_atomic
+from flows.checkpoint.reading import read_checkpoint
 from flows.cli import main
-from flows.inference import eval_loader, load_predictor, read_checkpoint, save_atomic
+from flows.evaluation import eval_loader, load_predictor
 from flows.profiling import METRIC_KEYS, latency_batches, parse_int_list
 
 STEPS = (1, 2, 4)

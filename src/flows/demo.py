@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> int:
           f"trainer.max_epochs={args.max_epochs}", f"trainer.max_steps={args.max_steps}",
           f"trainer.max_time={max_time}", *extra])
 
-    from flows.inference import eval_loader, evaluate_loader, load_predictor
+    from flows.evaluation import eval_loader, evaluate_loader, load_predictor
     from flows.metrics.report import format_table
 
     export = run_dir / "export" / "flows.ckpt"

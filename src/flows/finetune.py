@@ -10,9 +10,14 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+import flows.module  # noqa: F401  (registers the training and inference kinds finetuning starts from)
+from flows.checkpoint.errors import CheckpointError
+from flows.checkpoint.export import evaluation_weights
+from flows.checkpoint.kinds import Predictor, load_predictor
+from flows.checkpoint.reading import INFERENCE_KIND, TRAINING_KIND, checkpoint_kind, read_checkpoint
+from flows.checkpoint.strict import load_state_dict_strict
 from flows.config import ConfigError, config_from_dict, load_config
 from flows.config.compose import explain_error, resolve
-from flows.inference import CheckpointError, evaluation_weights, load_predictor, load_state_dict_strict
 
 
 def finetune_config(source_config: dict[str, Any], config_path: str | None, overrides: list[str]) -> DictConfig:
@@ -52,13 +57,19 @@ def freeze_parts(module: Any, parts: list[str]) -> list[str]:
     return list(parts)
 
 
+def source_predictor(source: str | os.PathLike) -> Predictor:
+    """The checkpoint a finetune starts from: a training or inference kind (one model), else a CheckpointError."""
+    kind = checkpoint_kind(read_checkpoint(source), source)
+    if kind not in (TRAINING_KIND, INFERENCE_KIND):
+        raise CheckpointError(f"{source}: a {kind} checkpoint cannot be finetuned (no single model)")
+    return load_predictor(source)
+
+
 def build_finetune_module(source: str | os.PathLike, cfg: DictConfig):
     """A FlowsModule built from `cfg` holding the source checkpoint's evaluation weights (strict), parts frozen."""
     from flows.train import build_module
 
-    src = load_predictor(source)
-    if not hasattr(src.module, "model"):
-        raise CheckpointError(f"{source}: a {src.kind} checkpoint cannot be finetuned (no single model)")
+    src = source_predictor(source)
     module = build_module(cfg, src.normalization)
     weights = evaluation_weights(src.module)
     load_state_dict_strict(module.model, weights, source, what="model of the finetune config")
@@ -71,7 +82,7 @@ def finetune(source: str | os.PathLike, config_path: str | None, overrides: list
     """Run a finetune (new optimizer and schedule) and return the RunResult."""
     from flows.train import check_config_for_fit, fit
 
-    src_cfg = load_predictor(source).config
+    src_cfg = source_predictor(source).config
     cfg = finetune_config(src_cfg, config_path, overrides)
     cfg.finetune.source = str(source)
     check_config_for_fit(cfg)

@@ -7,6 +7,7 @@ import math
 import lightning as L
 import torch
 
+from flows.checkpoint.model_kinds import register_model_kinds
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
 from flows.model.ema import ema_update, make_ema, warmup_decay
 from flows.model.flows_model import FlowsModel
@@ -46,6 +47,12 @@ class FlowsModule(L.LightningModule):
         self.ema_model = make_ema(self.model)
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
         self.objective = FlowsObjective(**dict(loss or {}))
+
+    @classmethod
+    def from_hyper_parameters(cls, hparams: dict) -> FlowsModule:
+        """The module a checkpoint's `hyper_parameters` describe (model, loss, optim, inference, normalization)."""
+        return cls(model=dict(hparams["model"]), loss=dict(hparams["loss"]), optim=dict(hparams["optim"]),
+                   inference=dict(hparams["inference"]), normalization=hparams.get("normalization"))
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -96,22 +103,25 @@ class FlowsModule(L.LightningModule):
         """EMA weights when inference.use_ema, else the raw weights."""
         return self.ema_model if self.inference_cfg["use_ema"] else self.model
 
-    def _predict(self, batch: dict) -> dict:
+    def predict(self, batch: dict, steps: int | None = None, tau: float | None = None) -> dict:
+        """eval_model().predict with `steps` refinement steps and anchor temperature `tau` (None: inference.steps / tau)."""
         model = self.eval_model()
         model.eval()
-        return model.predict(batch, steps=int(self.inference_cfg["steps"]), tau=float(self.inference_cfg["tau"]))
+        steps = int(self.inference_cfg["steps"] if steps is None else steps)
+        tau = float(self.inference_cfg["tau"] if tau is None else tau)
+        return model.predict(batch, steps=steps, tau=tau)
 
-    def validation_step(self, batch: dict, batch_idx: int) -> dict:
+    def validation_step(self, batch: dict, batch_idx: int = 0) -> dict:
         """model.predict output (target frame, metres) for the metrics callback's on_validation_batch_end."""
-        return self._predict(batch)
+        return self.predict(batch)
 
-    def test_step(self, batch: dict, batch_idx: int) -> dict:
+    def test_step(self, batch: dict, batch_idx: int = 0) -> dict:
         """As validation_step."""
-        return self._predict(batch)
+        return self.predict(batch)
 
     def predict_step(self, batch: dict, batch_idx: int = 0, dataloader_idx: int = 0) -> dict:
         """Global-frame predictions of the valid targets: scenario_id, object_id [R], trajectory [R, 6, T, 2] f64, score [R, 6]."""
-        return global_prediction_rows(batch, self._predict(batch))
+        return global_prediction_rows(batch, self.predict(batch))
 
 
 def make_lr_lambda(
@@ -131,3 +141,6 @@ def make_lr_lambda(
         return warm * (min_lr_ratio + (1.0 - min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
     return lr_lambda
+
+
+register_model_kinds(FlowsModule.from_hyper_parameters)  # the `training` and `inference` checkpoint kinds

@@ -2,7 +2,7 @@
 
 The paper's quality-latency figure: mAP (left axis) and ms/scene (right axis) against the number of
 inference steps, one latency curve per batch size. Latency comes from `measure_latency` (warm-up
-excluded, device-synchronised) over the eval forward pass (`validation_step`: encoder, prior,
+excluded, device-synchronised) over the eval forward pass (`module.predict(batch, steps)`: encoder, prior,
 displacement field, scoring and NMS); mAP from `evaluate_loader` (the official metrics, the same
 code as `flows validate`) over the whole split at the checkpoint's eval batch size.
 
@@ -23,9 +23,10 @@ from typing import Any
 
 import torch
 
-from flows.callbacks.latency import measure_latency
-from flows.inference import Predictor, eval_loader, evaluate_loader, to_device
+from data_prep.synthetic_split import write_synthetic_split
+from flows.evaluation import Predictor, eval_loader, evaluate_loader, to_device
 from flows.io.atomic import atomic_write
+from flows.metrics.latency import measure_latency
 
 DEFAULT_STEPS = (1, 2, 4, 8, 16)
 DEFAULT_BATCH_SIZES = (1, 4, 16)
@@ -60,18 +61,6 @@ def parse_int_list(text: str, name: str) -> list[int]:
     return sorted(set(values))
 
 
-@contextlib.contextmanager
-def inference_steps(predictor: Predictor, steps: int) -> Iterator[None]:
-    """Temporarily run the predictor's eval forward with `steps` refinement steps."""
-    cfg = predictor.module.inference_cfg  # FlowsModule and EnsembleModule both read it per call
-    before = cfg["steps"]
-    cfg["steps"] = int(steps)
-    try:
-        yield
-    finally:
-        cfg["steps"] = before
-
-
 def latency_batches(dataset: Any, collate_fn: Any, batch_size: int, num_scenes: int, device: torch.device) -> list[dict]:
     """Batches of exactly `batch_size` scenes covering `num_scenes` scenes (scenes reused cyclically when the split is smaller)."""
     if len(dataset) == 0:
@@ -101,15 +90,14 @@ def profile(
     rows: list[dict[str, Any]] = []
     metrics: dict[int, dict[str, float]] = {}
     for s in steps:
-        with inference_steps(predictor, s):
-            if with_metrics:
-                report = evaluate_loader(predictor, base)
-                metrics[int(s)] = {k: float(report["average"][k]) for k in METRIC_KEYS}
-            for b in batch_sizes:
-                lat = measure_latency(lambda batch: predictor.module.validation_step(batch, 0), pools[b], warmup, repeats)
-                row = {"steps": int(s), "batch_size": int(b), **lat}
-                row["mAP"] = metrics[int(s)]["mAP"] if with_metrics else None
-                rows.append(row)
+        if with_metrics:
+            report = evaluate_loader(predictor, base, steps=int(s))
+            metrics[int(s)] = {k: float(report["average"][k]) for k in METRIC_KEYS}
+        for b in batch_sizes:
+            lat = measure_latency(lambda batch, s=int(s): predictor.module.predict(batch, steps=s), pools[b], warmup, repeats)
+            row = {"steps": int(s), "batch_size": int(b), **lat}
+            row["mAP"] = metrics[int(s)]["mAP"] if with_metrics else None
+            rows.append(row)
     meta = {
         "checkpoint": str(predictor.path),
         "kind": predictor.kind,
@@ -179,13 +167,6 @@ def plot_profile(result: ProfileResult, path: str | os.PathLike) -> Path:
 
 @contextlib.contextmanager
 def synthetic_split(num_scenes: int, seed: int = 0) -> Iterator[Path]:
-    """A temporary prepared split of `num_scenes` scenes made by `flows synth` + `flows prep` (removed afterwards)."""
-    from flows.cli import main
-
+    """A temporary prepared split of `num_scenes` synthetic scenes (synth + prep; removed afterwards)."""
     with tempfile.TemporaryDirectory(prefix="flows-profile-") as tmp:
-        raw, split = Path(tmp) / "raw", Path(tmp) / "data" / "val"
-        if main(["synth", "--out", str(raw), "--num-scenes", str(num_scenes), "--seed", str(seed)]) != 0:
-            raise RuntimeError("flows synth failed while making the synthetic latency split")
-        if main(["prep", "--input", str(raw / "*"), "--output", str(split), "--split", "val", "--no-progress"]) != 0:
-            raise RuntimeError("flows prep failed while making the synthetic latency split")
-        yield split
+        yield write_synthetic_split(Path(tmp) / "raw", Path(tmp) / "data" / "val", num_scenes, seed, "val")

@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from flows.inference import Predictor, eval_loader, load_predictor, to_device
+from flows.evaluation import Predictor, eval_loader, load_predictor, to_device
+from flows.model.flows_model import FlowsModel
 
 
 @dataclass
@@ -43,9 +44,7 @@ class AnalysisInputs:
     @property
     def model(self):
         """The FlowsModel evaluation uses (EMA weights when inference.use_ema), in eval mode."""
-        module = self.predictor.module
-        model = module.eval_model() if hasattr(module, "eval_model") else module.model
-        return model.eval()
+        return self.predictor.module.eval_model().eval()
 
     @property
     def inference(self) -> dict[str, Any]:
@@ -68,7 +67,7 @@ def open_inputs(ckpt: str | os.PathLike, data: str | os.PathLike, device: str | 
                 batch_size: int | None = None, max_scenes: int | None = None, seed: int = 0) -> AnalysisInputs:
     """Load any checkpoint kind and an in-order loader over the prepared split `data`."""
     predictor = load_predictor(ckpt, device=device)
-    if not hasattr(predictor.module, "eval_model"):
+    if not isinstance(predictor.module.eval_model(), FlowsModel):
         raise ValueError(f"{ckpt}: the analyses need a FlowsModule checkpoint (kind {predictor.kind!r} has no single model)")
     loader = eval_loader(predictor, data, batch_size=batch_size, num_workers=0, max_scenes=max_scenes)
     return AnalysisInputs(predictor, loader, str(ckpt), str(data), seed)

@@ -18,9 +18,9 @@ import torch
 from flows.analysis.common import AnalysisInputs, AnalysisResult, cat, describe_inputs
 from flows.analysis.predictions import gt_present, predicted_batches
 from flows.analysis.report import markdown_table
-from flows.callbacks.validation_metrics import predictions_in_scene_frame
 from flows.metrics.ground_truth import from_batch
 from flows.metrics.motion_metrics import MotionMetrics
+from flows.model.frames import predictions_in_scene_frame
 
 DEFAULT_BINS = ((1, 3), (4, 5), (6, None))
 PAPER = [  # label, minADE prior+DF, minADE Gauss, minFDE prior+DF, minFDE Gauss, N

@@ -9,9 +9,9 @@ from typing import Any
 import torch
 
 from flows.analysis.common import AnalysisInputs
-from flows.callbacks.validation_metrics import predictions_in_scene_frame
 from flows.metrics.ground_truth import from_batch
 from flows.metrics.motion_metrics import MotionMetrics
+from flows.model.frames import predictions_in_scene_frame
 
 
 def _sync(device: torch.device) -> None:

@@ -11,7 +11,7 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback
 
-from flows.inference import export_inference_checkpoint
+from flows.checkpoint.export import export_inference_checkpoint
 
 
 def _data_schema_version(trainer: pl.Trainer) -> Any:

@@ -7,9 +7,8 @@ from typing import Any
 import lightning.pytorch as pl
 from lightning.pytorch.callbacks import Callback
 
+from flows.checkpoint.reading import TRAINING_KIND
 from flows.config.schema import SCHEMA_VERSION
-
-TRAINING_KIND = "training"
 
 
 class RunRecord(Callback):
@@ -19,6 +18,6 @@ class RunRecord(Callback):
         self.config = config
 
     def on_save_checkpoint(self, trainer: pl.Trainer, pl_module: pl.LightningModule, checkpoint: dict[str, Any]) -> None:
-        """Add the record (the loaders of flows.inference dispatch on `kind`)."""
+        """Add the record (flows.checkpoint.kinds.load_predictor dispatches on `kind`)."""
         checkpoint["kind"] = TRAINING_KIND
         checkpoint["flows"] = {"config": self.config, "config_schema_version": SCHEMA_VERSION}

@@ -5,26 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 import lightning.pytorch as pl
-import torch
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.utilities import rank_zero_info, rank_zero_warn
 
 from flows.metrics.ground_truth import from_batch
 from flows.metrics.motion_metrics import MotionMetrics
 from flows.metrics.report import flat_metrics, format_table
-from flows.model.frames import gather_target_pose, target_to_scene
-
-
-def predictions_in_scene_frame(outputs: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
-    """The valid targets' modes in the scene frame, in the (scene, target) order of `from_batch`.
-
-    outputs: `trajectory` [B, N, K, T, 2] target frame, `score` [B, N, K].
-    Returns trajectory [R, K, T, 2] float64 scene frame and score [R, K].
-    """
-    pose = gather_target_pose(batch["agent_pose"], batch["target_index"])  # [B, N, 3]
-    scene = target_to_scene(outputs["trajectory"], pose)  # [B, N, K, T, 2]
-    mask = batch["target_mask"].bool()
-    return scene[mask], outputs["score"][mask]
+from flows.model.frames import predictions_in_scene_frame
 
 
 class ValidationMetrics(Callback):

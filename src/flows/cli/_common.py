@@ -17,8 +17,8 @@ def add_config_args(parser: argparse.ArgumentParser, required: bool = True) -> N
 
 def guarded(command: str, fn: Callable[[argparse.Namespace], int]) -> Callable[[argparse.Namespace], int]:
     """Run `fn`; the expected failures (bad config, missing file, bad checkpoint) print one line and return 2."""
+    from flows.checkpoint.errors import CheckpointError
     from flows.config import ConfigError
-    from flows.inference import CheckpointError
 
     def wrapper(args: argparse.Namespace) -> int:
         try:

@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from flows.inference import predict_split
+    from flows.evaluation import predict_split
     from flows.io.predictions import write_predictions
 
     pred = predict_split(args.ckpt, args.data, device=pick_device(args.device), batch_size=args.batch_size,

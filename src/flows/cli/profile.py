@@ -55,7 +55,7 @@ def _data_dir(args: argparse.Namespace, config: dict) -> Path | None:
 
 def run(args: argparse.Namespace) -> int:
     """Load, profile, print the table, write table/PNG/JSON."""
-    from flows.inference import load_predictor
+    from flows.evaluation import load_predictor
     from flows.profiling import format_profile_table, parse_int_list, plot_profile, profile, synthetic_split
 
     try:

@@ -67,9 +67,9 @@ def run(args: argparse.Namespace) -> int:
             required = required_from_scenarios(iter_scenario_protos(args.scenarios))
         elif args.ckpt and args.data and not (args.predictions or args.scenarios):
             try:
-                from flows.inference import predict_split
+                from flows.evaluation import predict_split
             except ImportError as err:
-                print(f"flows submit: error: --ckpt needs flows.inference.predict_split ({err})", file=sys.stderr)
+                print(f"flows submit: error: --ckpt needs flows.evaluation.predict_split ({err})", file=sys.stderr)
                 return 1
             source = f"predictions of {args.ckpt}"
             pred = validate_predictions(predict_split(args.ckpt, args.data), source)

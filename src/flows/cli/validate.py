@@ -44,7 +44,7 @@ def write_json(obj: dict, path: str | os.PathLike) -> None:
 
 def run_eval(args: argparse.Namespace, split_key: str) -> int:
     """Load, evaluate, print the table, write the JSON."""
-    from flows.inference import eval_loader, evaluate_loader, load_predictor
+    from flows.evaluation import eval_loader, evaluate_loader, load_predictor
     from flows.metrics.report import format_table
 
     predictor = load_predictor(args.ckpt, device=pick_device(args.device))

@@ -1,71 +1,40 @@
-"""The ensemble file (`kind: ensemble`): build from member checkpoints, save atomically, load as a predictor."""
+"""The ensemble file on disk: members read from checkpoint files, saved atomically, loaded as a predictor.
+
+Registers the `ensemble` checkpoint kind (flows.checkpoint.kinds)."""
 
 from __future__ import annotations
 
+import copy
 import os
 from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
-import torch
-
-import flows
-from flows.ensemble.aggregate import normalize_weights
-from flows.ensemble.ensemble_model import STACKING, EnsembleModel
-from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible, read_members
+import flows.module  # noqa: F401  (registers the training and inference kinds members are read from)
+from flows.checkpoint.export import evaluation_weights, save_atomic, uses_ema
+from flows.checkpoint.kinds import Predictor, load_predictor, register_kind
+from flows.checkpoint.reading import checkpoint_kind, read_checkpoint
+from flows.ensemble.ensemble_model import EnsembleModel
+from flows.ensemble.members import ENSEMBLE_KIND, EnsembleError, Member, check_compatible
 from flows.ensemble.module import EnsembleModule
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
-from flows.io.atomic import atomic_write
-
-FORMAT_VERSION = 1
-_KEYS = ("format_version", "members", "weights", "aggregation", "inference")
-# Files written before `aggregation.ranking` existed ranked the pool by the selection logits.
-_LEGACY_RANKING = "selection"
+from flows.ensemble.options import DEFAULT_MERGE_TOL
+from flows.ensemble.payload import LEGACY_RANKING, build_payload, members_of
 
 
-def build_payload(
-    members: list[Member],
-    weights: list[float] | None = None,
-    aggregation: str = DEFAULT_AGGREGATION,
-    nms_args: dict | None = None,
-    merge_tol: float = 1e-3,
-    steps: int | None = None,
-    tau: float | None = None,
-    stacking: str = "auto",
-    ranking: str = DEFAULT_RANKING,
-) -> dict[str, Any]:
-    """The ensemble file's dict; refuses incompatible members (EnsembleError naming member and difference)."""
-    if aggregation not in AGGREGATIONS:
-        raise EnsembleError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
-    if ranking not in RANKINGS:
-        raise EnsembleError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
-    if stacking not in STACKING:
-        raise EnsembleError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
-    try:
-        w = normalize_weights(weights, len(members)).tolist()
-    except ValueError as e:
-        raise EnsembleError(str(e)) from e
-    schema = check_compatible(members, [m.build() for m in members])
-    first = members[0]
-    inf = dict(first.hyper_parameters.get("inference") or {})
-    if nms_args is None:
-        nms_args = dict(first.hyper_parameters["model"].get("nms") or {})
-    return {
-        "kind": ENSEMBLE_KIND,
-        "format_version": FORMAT_VERSION,
-        "members": [m.to_record() for m in members],
-        "weights": w,
-        "aggregation": {"method": aggregation, "ranking": ranking, "nms": dict(nms_args), "merge_tol": float(merge_tol)},
-        # How members of one architecture run (same results): auto = stacked on CUDA, in sequence on CPU.
-        "stacking": stacking,
-        "inference": {"steps": int(inf.get("steps", 1) if steps is None else steps),
-                      "tau": float(inf.get("tau", 0.0) if tau is None else tau)},
-        "data_schema": schema,
-        "normalization": first.normalization,
-        # The first member's resolved run config sizes the evaluation data loaders (data.*).
-        "config": first.config,
-        "created_by": f"flows {getattr(flows, '__version__', '?')}",
-    }
+def read_members(path: str | os.PathLike) -> list[tuple[Member, float]]:
+    """Members of one checkpoint file (training, inference or ensemble kind) with their weights (1 for a model)."""
+    path = Path(path)
+    ckpt = read_checkpoint(path)
+    if checkpoint_kind(ckpt, path) == ENSEMBLE_KIND:
+        # An ensemble given as a member contributes its members, each with its share of the weight.
+        return members_of(ckpt, path)
+    predictor = load_predictor(path)
+    module = predictor.module
+    hparams = {k: copy.deepcopy(v) for k, v in dict(module.hparams).items()}
+    meta = {"kind": predictor.kind, "weights": "ema" if uses_ema(module) else "raw",
+            "data_schema_version": predictor.meta.get("data_schema_version"),
+            "global_step": predictor.meta.get("global_step")}
+    return [(Member(str(path), hparams, evaluation_weights(module), dict(predictor.config or {}), meta), 1.0)]
 
 
 def build_from_files(paths: list[str | os.PathLike], weights: list[float] | None = None, **kwargs: Any) -> dict[str, Any]:
@@ -87,36 +56,7 @@ def build_from_files(paths: list[str | os.PathLike], weights: list[float] | None
 
 def save_ensemble(payload: dict[str, Any], path: str | os.PathLike) -> Path:
     """torch.save to a temp file in the same directory, then rename (never half-written)."""
-    path = Path(path)
-    with atomic_write(path) as handle:
-        torch.save(payload, handle)
-    return path
-
-
-def _check_payload(ckpt: dict[str, Any], path: Path | str) -> None:
-    if ckpt.get("kind") != ENSEMBLE_KIND:
-        raise EnsembleError(f"{path}: kind {ckpt.get('kind')!r}, expected {ENSEMBLE_KIND!r}")
-    missing = [k for k in _KEYS if k not in ckpt]
-    if missing:
-        raise EnsembleError(f"{path}: ensemble file lacks {missing}")
-    if ckpt["format_version"] != FORMAT_VERSION:
-        raise EnsembleError(f"{path}: ensemble format_version {ckpt['format_version']!r}, this code reads {FORMAT_VERSION}")
-    if ckpt.get("stacking", "auto") not in STACKING:
-        raise EnsembleError(f"{path}: ensemble stacking {ckpt['stacking']!r}, expected one of {STACKING}")
-    agg = ckpt["aggregation"] if isinstance(ckpt["aggregation"], dict) else {}
-    if agg.get("method", "nms") not in AGGREGATIONS:
-        raise EnsembleError(f"{path}: ensemble aggregation.method {agg.get('method')!r}, expected one of {AGGREGATIONS}")
-    if agg.get("ranking", _LEGACY_RANKING) not in RANKINGS:
-        raise EnsembleError(f"{path}: ensemble aggregation.ranking {agg.get('ranking')!r}, expected one of {RANKINGS}")
-    if len(ckpt["weights"]) != len(ckpt["members"]) or not ckpt["members"]:
-        raise EnsembleError(f"{path}: {len(ckpt['members'])} members but {len(ckpt['weights'])} weights")
-
-
-def members_of(ckpt: dict[str, Any], path: Path | str) -> list[tuple[Member, float]]:
-    """(member, normalised weight) pairs of an ensemble dict."""
-    _check_payload(ckpt, path)
-    return [(Member.from_record(r, f"{path} member {i}"), float(w))
-            for i, (r, w) in enumerate(zip(ckpt["members"], ckpt["weights"], strict=True))]
+    return save_atomic(payload, path)
 
 
 def architecture_groups(members: list[Member]) -> list[list[int]]:
@@ -139,23 +79,22 @@ def model_from_payload(ckpt: dict[str, Any], path: Path | str = "<ensemble>", st
     stacking = ckpt.get("stacking", "auto") if stack is None else ("always" if stack else "never")
     groups = architecture_groups(members) if stacking != "never" else None
     return EnsembleModel(models, [w for _, w in pairs], aggregation or agg.get("method", "nms"), agg.get("nms"),
-                         float(agg.get("merge_tol", 1e-3)), groups, stacking,
-                         ranking or agg.get("ranking", _LEGACY_RANKING))
+                         float(agg.get("merge_tol", DEFAULT_MERGE_TOL)), groups, stacking,
+                         ranking or agg.get("ranking", LEGACY_RANKING))
 
 
 def load_ensemble(path: str | os.PathLike, stack: bool | None = None) -> EnsembleModule:
     """Ensemble file -> EnsembleModule in eval mode."""
-    from flows.inference import read_checkpoint
-
     ckpt = read_checkpoint(path)
     return EnsembleModule(model_from_payload(ckpt, path, stack), ckpt["inference"]).eval()
 
 
-def predictor_from_ensemble(ckpt: dict[str, Any], path: Path):
-    """The `ensemble` kind's loader for flows.inference.load_predictor."""
-    from flows.inference import Predictor
-
+def predictor_from_ensemble(ckpt: dict[str, Any], path: Path) -> Predictor:
+    """The `ensemble` kind's loader (flows.checkpoint.kinds.load_predictor)."""
     module = EnsembleModule(model_from_payload(ckpt, path), ckpt["inference"])
     meta = {"members": [r["source"] for r in ckpt["members"]], "weights": list(ckpt["weights"]),
             "aggregation": dict(ckpt["aggregation"]), "data_schema_version": (ckpt.get("data_schema") or {}).get("data_schema_version")}
     return Predictor(module, dict(ckpt.get("config") or {}), ENSEMBLE_KIND, Path(path), ckpt.get("normalization"), meta)
+
+
+register_kind(ENSEMBLE_KIND, predictor_from_ensemble)

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import copy
 import json
-import os
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import torch
 
-from flows.inference import CheckpointError, evaluation_weights, load_state_dict_strict
+from flows.checkpoint.errors import CheckpointError
+from flows.checkpoint.strict import load_state_dict_strict
 from flows.model.flows_model import FlowsModel
 from flows.model.normalizer import TYPE_NAMES
 
@@ -76,27 +75,6 @@ def _strip(cfg: Any) -> Any:
     if isinstance(cfg, dict):
         return {k: _strip(v) for k, v in cfg.items() if k not in _TRAIN_ONLY_KEYS}
     return cfg
-
-
-def read_members(path: str | os.PathLike) -> list[tuple[Member, float]]:
-    """Members of one checkpoint file (training, inference or ensemble kind) with their weights (1 for a model)."""
-    from flows.inference import checkpoint_kind, load_predictor, read_checkpoint
-
-    path = Path(path)
-    ckpt = read_checkpoint(path)
-    if checkpoint_kind(ckpt, path) == ENSEMBLE_KIND:
-        # An ensemble given as a member contributes its members, each with its share of the weight.
-        from flows.ensemble.io import members_of
-
-        return members_of(ckpt, path)
-    predictor = load_predictor(path)
-    module = predictor.module
-    hparams = {k: copy.deepcopy(v) for k, v in dict(module.hparams).items()}
-    use_ema = bool(getattr(module, "inference_cfg", {}).get("use_ema", True))
-    meta = {"kind": predictor.kind, "weights": "ema" if use_ema else "raw",
-            "data_schema_version": predictor.meta.get("data_schema_version"),
-            "global_step": predictor.meta.get("global_step")}
-    return [(Member(str(path), hparams, evaluation_weights(module), dict(predictor.config or {}), meta), 1.0)]
 
 
 def data_schema(member: Member, model: FlowsModel) -> dict[str, Any]:

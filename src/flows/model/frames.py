@@ -42,3 +42,15 @@ def global_prediction_rows(batch: dict, out: dict) -> dict:
         "trajectory": traj[mask],
         "score": out["score"][mask],
     }
+
+
+def predictions_in_scene_frame(outputs: dict, batch: dict) -> tuple[torch.Tensor, torch.Tensor]:
+    """The valid targets' modes in the scene frame, in the (scene, target) order of `from_batch`.
+
+    outputs: `trajectory` [B, N, K, T, 2] target frame, `score` [B, N, K].
+    Returns trajectory [R, K, T, 2] float64 scene frame and score [R, K].
+    """
+    pose = gather_target_pose(batch["agent_pose"], batch["target_index"])  # [B, N, 3]
+    scene = target_to_scene(outputs["trajectory"], pose)  # [B, N, K, T, 2]
+    mask = batch["target_mask"].bool()
+    return scene[mask], outputs["score"][mask]
