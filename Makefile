@@ -29,7 +29,8 @@ setup: $(VENV)/.installed ## create .venv and install flows with its dev tools
 demo: setup ## synthesise scenes, prep, train the demo config, validate against a baseline
 	$(PY) -m flows.demo --out $(DEMO_DIR)
 
-test: setup ## run the test suite (CPU)
+test: setup ## check the import layers (import-linter, pyproject.toml), then run the test suite (CPU)
+	$(VENV)/bin/lint-imports
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
 
 bench: setup ## run the benchmarks under bench/ except paper.py (figures in bench/results/)
@@ -41,8 +42,9 @@ paper: setup ## the synthetic reproduction of the paper's ablations (about an ho
 paper-shrunk: setup ## a shrunk pass of bench/paper.py (minutes; far too small to decide the claims)
 	$(PY) bench/paper.py --budget-scale 0.2 --seeds 1
 
-lint: setup ## ruff check
+lint: setup ## ruff check and the import layers
 	$(VENV)/bin/ruff check src data_prep tests bench
+	$(VENV)/bin/lint-imports
 
 proto: setup ## regenerate data_prep/proto/*_pb2.py from the .proto files
 	$(PY) -m grpc_tools.protoc -I . --python_out=. --pyi_out=. data_prep/proto/map.proto data_prep/proto/scenario.proto data_prep/proto/motion_submission.proto
