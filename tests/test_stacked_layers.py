@@ -13,7 +13,7 @@ from flows.ensemble.stacked_layers import (
     StackedLayerNorm,
     StackedLinear,
 )
-from flows.model.weight_groups import grouped_linear, weight_groups
+from flows.ensemble.weight_groups import grouped_linear, weight_groups
 
 G = 3
 

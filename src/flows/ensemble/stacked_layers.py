@@ -1,8 +1,9 @@
 """Leaf layers holding the weights of G models of one architecture, applied to G blocks of a member-folded batch.
 
 Input and output keep the plain layer's shapes with a leading axis G times longer (block g for
-member g, see flows.model.weight_groups); parameter names stay those of the plain layer, with a
-leading member axis.
+member g, see flows.ensemble.weight_groups); parameter names stay those of the plain layer, with a
+leading member axis. `STACKED_LAYERS` maps each plain leaf type to its stacked form: the model code
+knows nothing of G; `flows.ensemble.stacked.StackedMembers` swaps its leaves from outside.
 """
 
 from __future__ import annotations
@@ -11,7 +12,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model.weight_groups import grouped_product
+from flows.ensemble.weight_groups import grouped_linear, grouped_product
+from flows.model.film import ModeFiLM
+from flows.model.local_attention import PoseProjection
+from flows.model.polyline_encoder import PooledConcatLinear
 
 
 def _stacked(tensors: list[torch.Tensor]) -> nn.Parameter:
@@ -31,6 +35,50 @@ class StackedLinear(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [G * R, ..., in] -> [G * R, ..., out]."""
         return grouped_product(x, self.weight_t, self.bias)
+
+
+class StackedPooledConcatLinear(StackedLinear):
+    """G PooledConcatLinear layers: Linear(cat[x, pooled]) per block without the concat."""
+
+    def forward_pooled(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        """x [G * R, ..., P, H], pooled [G * R, ..., H] -> [G * R, ..., P, out]."""
+        hidden = x.shape[-1]
+        w = self.weight  # [G, out, 2H]
+        return grouped_linear(x, w[..., :hidden]) + grouped_linear(pooled, w[..., hidden:], self.bias)[..., None, :]
+
+
+class StackedPoseProjection(StackedLinear):
+    """G PoseProjection layers: the factored attention's W_k^T q and W_v mix per block."""
+
+    def query_pose(self, q: torch.Tensor) -> torch.Tensor:
+        """q [G * n', H, dh] -> [G * n', H, P]."""
+        G = self.weight.shape[0]
+        n, H, dh = q.shape
+        w_key = self.weight[:, : H * dh].reshape(G, H, dh, -1)
+        return torch.einsum("gnhd,ghdp->gnhp", q.reshape(G, -1, H, dh), w_key).reshape(n, H, -1)
+
+    def pose_value(self, mix: torch.Tensor, weight_sum: torch.Tensor | None = None) -> torch.Tensor:
+        """mix [G * n', H, P], weight_sum [G * n', H, 1] or None -> [G * n', H, dh]."""
+        G = self.weight.shape[0]
+        n, H, P = mix.shape
+        D = self.weight.shape[1] // 2
+        w_value = self.weight[:, D:].reshape(G, H, D // H, P)
+        b_value = self.bias[:, D:].reshape(G, 1, H, D // H)
+        value = torch.einsum("gnhp,ghdp->gnhd", mix.reshape(G, -1, H, P), w_value)
+        value = value + (b_value if weight_sum is None else weight_sum.reshape(G, -1, H, 1) * b_value)
+        return value.reshape(n, H, -1)
+
+
+class StackedModeFiLM(StackedLinear):
+    """G ModeFiLM layers: block g of h modulated by member g's (gamma_k, beta_k)."""
+
+    def modulate(self, h: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
+        """h [G * B', N, H], stacked mode queries [G, K, H] -> z [G * B', N, K, H]."""
+        G, K = queries.shape[:2]
+        B, N, H = h.shape
+        gamma, beta = self(queries).reshape(G, K, 2 * H).chunk(2, dim=-1)  # [G, K, H] each
+        hg = h.reshape(G, -1, N, 1, H)  # [G, B', N, 1, H]
+        return ((1.0 + gamma)[:, None, None] * hg + beta[:, None, None]).reshape(B, N, K, H)
 
 
 class StackedLayerNorm(nn.Module):
@@ -119,6 +167,9 @@ class PerMember(nn.Module):
 
 STACKED_LAYERS: dict[type, type] = {
     nn.Linear: StackedLinear,
+    PooledConcatLinear: StackedPooledConcatLinear,
+    PoseProjection: StackedPoseProjection,
+    ModeFiLM: StackedModeFiLM,
     nn.LayerNorm: StackedLayerNorm,
     nn.Embedding: StackedEmbedding,
     nn.Conv1d: StackedConv1d,

@@ -8,8 +8,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model.weight_groups import weight_groups
-
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
@@ -111,6 +109,26 @@ def neighbour_attention(
     return out * any_valid.to(out.dtype)
 
 
+class PoseProjection(nn.Linear):
+    """The relative-pose projection [W_k; W_v] p + [b_k; b_v] added to the keys and values (pose_dim -> 2D),
+    with the two products the factored attention takes from it instead of calling it."""
+
+    def query_pose(self, q: torch.Tensor) -> torch.Tensor:
+        """W_k^T q per head: q [n, H, dh] -> [n, H, P]."""
+        _, H, dh = q.shape
+        w_key = self.weight[: H * dh].reshape(H, dh, -1)
+        return torch.einsum("nhd,hdp->nhp", q, w_key)
+
+    def pose_value(self, mix: torch.Tensor, weight_sum: torch.Tensor | None = None) -> torch.Tensor:
+        """W_v (sum_j w_j p_j) + (sum_j w_j) b_v per head: mix [n, H, P], weight_sum [n, H, 1] (None: 1) -> [n, H, dh]."""
+        _, H, P = mix.shape
+        D = self.out_features // 2
+        w_value = self.weight[D:].reshape(H, D // H, P)
+        b_value = self.bias[D:].reshape(1, H, D // H)
+        value = torch.einsum("nhp,hdp->nhd", mix, w_value)
+        return value + (b_value if weight_sum is None else weight_sum * b_value)
+
+
 class LocalAttentionLayer(nn.Module):
     """Pre-norm transformer layer where each token attends to its k nearest valid tokens.
 
@@ -138,7 +156,7 @@ class LocalAttentionLayer(nn.Module):
         self.norm_attn = nn.LayerNorm(d_model)
         self.q_proj = nn.Linear(d_model, d_model)
         self.kv_proj = nn.Linear(d_model, 2 * d_model)
-        self.pose_proj = nn.Sequential(nn.ReLU(), nn.Linear(pose_dim, 2 * d_model))
+        self.pose_proj = nn.Sequential(nn.ReLU(), PoseProjection(pose_dim, 2 * d_model))
         self.out_proj = nn.Linear(d_model, d_model)
         self.norm_ffn = nn.LayerNorm(d_model)
         self.ffn = nn.Sequential(
@@ -207,15 +225,10 @@ class LocalAttentionLayer(nn.Module):
         k = nbr_index.shape[-1]
         n = B * L
         P = pose_act.shape[-1]
-        # G = 1, or G stacked models over G blocks of the batch (flows.model.weight_groups).
-        weight = weight_groups(self.pose_proj[1].weight, 2)  # [G, 2D, P]
-        G = weight.shape[0]
-        w_key = weight[:, :D].reshape(G, H, dh, P)
-        w_value = weight[:, D:].reshape(G, H, dh, P)
-        b_value = weight_groups(self.pose_proj[1].bias, 1)[:, D:].reshape(G, 1, H, dh)
+        projection = self.pose_proj[1]
         pose = pose_act.reshape(n, k, P)  # [n, k, P]
         q = (self.q_proj(h) * (1.0 / math.sqrt(dh))).reshape(n, H, dh)
-        q_pose = torch.einsum("gnhd,ghdp->gnhp", q.reshape(G, -1, H, dh), w_key).reshape(n, H, P)  # W_k^T q per head
+        q_pose = projection.query_pose(q)  # [n, H, P]: W_k^T q per head
         kv = self.kv_proj(h).reshape(n * 2 * H, dh)  # row (token, key/value, head)
         flat = flat_token_index(nbr_index, L).reshape(n, k)  # [n, k] into the n tokens
         valid = nbr_valid.reshape(n, k)
@@ -247,11 +260,6 @@ class LocalAttentionLayer(nn.Module):
             mixes.append(mix)
         out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)  # [n, H, dh]
         mix = mixes[0] if len(mixes) == 1 else torch.cat(mixes, dim=0)
-        mix = mix.reshape(G, -1, H, mix.shape[-1])
-        pose_value = torch.einsum("gnhp,ghdp->gnhd", mix[..., :P], w_value)  # [G, n / G, H, dh]
-        if dropout_p > 0.0:
-            pose_value = pose_value + mix[..., P:] * b_value
-        else:
-            pose_value = pose_value + b_value
-        out = (out + pose_value.reshape(n, H, dh)).reshape(B, L, D)
+        pose_value = projection.pose_value(mix[..., :P], mix[..., P:] if dropout_p > 0.0 else None)  # [n, H, dh]
+        out = (out + pose_value).reshape(B, L, D)
         return out * any_valid.reshape(B, L, 1).to(out.dtype)

@@ -3,9 +3,8 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
-
-from flows.model.weight_groups import grouped_linear, weight_groups
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -16,10 +15,23 @@ def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(any_valid, pooled, torch.zeros_like(pooled))
 
 
-def _point_layer(in_dim: int, out_dim: int) -> nn.Module:
+class PooledConcatLinear(nn.Linear):
+    """nn.Linear over cat[x, pooled] (in_dim = 2 H) that never builds the concat.
+
+    Linear(cat[x, pooled]) = W_x x + (W_p pooled + b): the pooled half is projected once per
+    polyline instead of once per element, and the [B, S, P, 2H] concat is never built.
+    """
+
+    def forward_pooled(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
+        """x [..., P, H], pooled [..., H] -> [..., P, out]."""
+        hidden = x.shape[-1]
+        return F.linear(x, self.weight[:, :hidden]) + F.linear(pooled, self.weight[:, hidden:], self.bias)[..., None, :]
+
+
+def _point_layer(in_dim: int, out_dim: int, linear: type[nn.Linear] = nn.Linear) -> nn.Module:
     # LayerNorm (not BatchNorm as in MTR): per-element statistics keep padding from
     # influencing valid polylines.
-    return nn.Sequential(nn.Linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
+    return nn.Sequential(linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
 
 
 class PolylineEncoder(nn.Module):
@@ -38,7 +50,8 @@ class PolylineEncoder(nn.Module):
         num_post = num_layers - num_pre
         pre = [_point_layer(in_dim, hidden_dim)] + [_point_layer(hidden_dim, hidden_dim) for _ in range(num_pre - 1)]
         self.pre = nn.Sequential(*pre)
-        post = [_point_layer(2 * hidden_dim if i == 0 else hidden_dim, hidden_dim) for i in range(num_post)]
+        post = [_point_layer(2 * hidden_dim, hidden_dim, PooledConcatLinear) if i == 0 else _point_layer(hidden_dim, hidden_dim)
+                for i in range(num_post)]
         self.post = nn.Sequential(*post)
         self.out = nn.Sequential(nn.Linear(hidden_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim))
         self.in_dim = in_dim
@@ -56,13 +69,8 @@ class PolylineEncoder(nn.Module):
         x = self.pre(x)  # [B, S, P, H]
         if len(self.post) > 0:
             pooled = masked_max(x, valid)  # [B, S, H]
-            # Linear(cat[x, pooled]) = W_x x + (W_p pooled + b): the pooled half is projected once
-            # per polyline instead of once per element, and the [B, S, P, 2H] concat is never built.
             first = self.post[0]
-            w = weight_groups(first[0].weight, 2)  # [G, H, 2H] (G stacked models: flows.model.weight_groups)
-            b = weight_groups(first[0].bias, 1)  # [G, H]
-            hidden = x.shape[-1]
-            x = grouped_linear(x, w[..., :hidden]) + grouped_linear(pooled, w[..., hidden:], b)[..., None, :]
+            x = first[0].forward_pooled(x, pooled)  # Linear(cat[x, pooled]) [B, S, P, H]
             x = self.post[1:](first[1:](x))
         token = self.out(masked_max(x, valid))  # [B, S, out_dim]
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flows.model.embeddings import ResidualMLP
+from flows.model.film import ModeFiLM
 
 
 @dataclass
@@ -72,7 +73,7 @@ class LearnedPrior(nn.Module):
         self.h_norm = nn.LayerNorm(hidden_dim)
         # Mode queries q_k; FiLM parameters gamma_k, beta_k are produced from them.
         self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
-        self.film = nn.Linear(hidden_dim, 2 * hidden_dim)
+        self.film = ModeFiLM(hidden_dim, 2 * hidden_dim)
         self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
         self.refiner = TemporalRefiner(hidden_dim, decoder_channels)
         self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
@@ -88,10 +89,7 @@ class LearnedPrior(nn.Module):
         B, N, _ = c.shape
         K, T, W = self.num_modes, self.future_steps, self.num_waypoints
         h = self.h_norm(self.h(self.input(c)))  # [B, N, H]
-        # [G, K, H] each: G = 1, or G stacked models over G blocks of the batch (flows.model.weight_groups).
-        gamma, beta = self.film(self.mode_queries).reshape(-1, K, 2 * h.shape[-1]).chunk(2, dim=-1)
-        hg = h.reshape(gamma.shape[0], -1, N, 1, h.shape[-1])  # [G, B / G, N, 1, H]
-        z = ((1.0 + gamma)[:, None, None] * hg + beta[:, None, None]).reshape(B, N, K, -1)  # [B, N, K, H]
+        z = self.film.modulate(h, self.mode_queries)  # [B, N, K, H]
         waypoints = self.waypoint_head(z).reshape(B * N * K, W, 2)
         coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
         mu = self.refiner(coarse, z.reshape(B * N * K, -1)).reshape(B, N, K, T, 2)

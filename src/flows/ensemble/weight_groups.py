@@ -1,9 +1,8 @@
-"""Weights that may carry a leading group axis G: G models of one architecture applied to G blocks of a batch.
+"""Weights with a leading group axis G: G models of one architecture applied to G blocks of a batch.
 
-A plain model has G = 1. A batch whose leading axis is G equal blocks (block g for model g, the
-"member-folded" batch of an ensemble) runs through G stacked models in one pass: every
-weighted op applies weight g to block g. Code that reads a weight directly (rather than calling
-its module) goes through these helpers so that it serves both.
+A batch whose leading axis is G equal blocks (block g for model g, the "member-folded" batch of
+an ensemble) runs through G stacked models in one pass: every weighted op applies weight g to
+block g. The stacked leaf layers (flows.ensemble.stacked_layers) are built on these products.
 """
 
 from __future__ import annotations
