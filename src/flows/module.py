@@ -17,7 +17,7 @@ OPTIMIZERS = ("adamw", "adam")
 SCHEDULES = ("cosine", "multistep", "constant")
 _OPTIM_DEFAULTS = {
     "name": "adamw", "lr": 1e-4, "weight_decay": 0.01, "betas": (0.9, 0.999), "schedule": "cosine",
-    "warmup_steps": 0, "milestones": (22, 24, 26, 28), "gamma": 0.5, "min_lr_ratio": 0.01,
+    "warmup_steps": 1000, "milestones": (22, 24, 26, 28), "gamma": 0.5, "min_lr_ratio": 0.01,
     "total_steps": None, "ema_decay": 0.999, "ema_warmup": True,
 }
 _INFERENCE_DEFAULTS = {"steps": 1, "tau": 0.0, "use_ema": True}

@@ -13,7 +13,16 @@ from flows.ensemble.options import (
     DEFAULT_RANKING,
     RANKINGS,
 )
-from flows.model.nms import adaptive_threshold, nms, pairwise_sq_dist
+from flows.model.nms import (
+    LENGTH_MAX,
+    LENGTH_MIN,
+    NUM_OUT,
+    THR_MAX,
+    THR_MIN,
+    adaptive_threshold,
+    nms,
+    pairwise_sq_dist,
+)
 
 # Pooled order score of a candidate merged into another one: below every real (>= 0) score,
 # above nms()'s "taken" sentinel, so it is only ever used as padding.
@@ -154,11 +163,11 @@ def select_nms(pooled: PooledCandidates, nms_args: dict | None = None) -> dict:
 
 def select_cluster(
     pooled: PooledCandidates,
-    num_out: int = 6,
-    thr_min: float = 2.5,
-    thr_max: float = 3.5,
-    length_min: float = 10.0,
-    length_max: float = 50.0,
+    num_out: int = NUM_OUT,
+    thr_min: float = THR_MIN,
+    thr_max: float = THR_MAX,
+    length_min: float = LENGTH_MIN,
+    length_max: float = LENGTH_MAX,
 ) -> dict:
     """Score-weighted clustering of endpoints to num_out trajectories.
 

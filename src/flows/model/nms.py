@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import torch
 
+# Defaults of `model.nms` (configs/model/flows.yaml): 6 kept, the paper's threshold range
+# [2.5, 3.5] m, rising linearly with the top trajectory's path length from 10 m to 50 m.
+NUM_OUT = 6
+THR_MIN, THR_MAX = 2.5, 3.5
+LENGTH_MIN, LENGTH_MAX = 10.0, 50.0
+
 
 def pairwise_sq_dist(points: torch.Tensor) -> torch.Tensor:
     """points [..., P, 2] -> squared distances [..., P, P], exact in float32.
@@ -31,11 +37,11 @@ def adaptive_threshold(
 def nms(
     traj: torch.Tensor,
     score: torch.Tensor,
-    num_out: int = 6,
-    thr_min: float = 2.5,
-    thr_max: float = 3.5,
-    length_min: float = 10.0,
-    length_max: float = 50.0,
+    num_out: int = NUM_OUT,
+    thr_min: float = THR_MIN,
+    thr_max: float = THR_MAX,
+    length_min: float = LENGTH_MIN,
+    length_max: float = LENGTH_MAX,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """traj [B, N, Q, T, 2] metres, score [B, N, Q] logits -> (traj [B, N, 6, T, 2], prob [B, N, 6], index [B, N, 6]).
 
