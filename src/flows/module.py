@@ -11,7 +11,7 @@ from flows.checkpoint.model_kinds import register_model_kinds
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
 from flows.model.ema import ema_update, make_ema, warmup_decay
 from flows.model.flows_model import FlowsModel
-from flows.model.frames import global_prediction_rows
+from flows.model.predictor import PredictionSteps
 
 OPTIMIZERS = ("adamw", "adam")
 SCHEDULES = ("cosine", "multistep", "constant")
@@ -31,7 +31,7 @@ def _with_defaults(section: str, given: dict | None, defaults: dict) -> dict:
     return {**defaults, **given}
 
 
-class FlowsModule(L.LightningModule):
+class FlowsModule(PredictionSteps, L.LightningModule):
     """Trains FlowsModel with the full objective; EMA weights teach consistency and evaluate."""
 
     def __init__(self, model: dict, loss: dict, optim: dict, inference: dict, normalization: dict | None = None) -> None:
@@ -102,26 +102,6 @@ class FlowsModule(L.LightningModule):
     def eval_model(self) -> FlowsModel:
         """EMA weights when inference.use_ema, else the raw weights."""
         return self.ema_model if self.inference_cfg["use_ema"] else self.model
-
-    def predict(self, batch: dict, steps: int | None = None, tau: float | None = None) -> dict:
-        """eval_model().predict with `steps` refinement steps and anchor temperature `tau` (None: inference.steps / tau)."""
-        model = self.eval_model()
-        model.eval()
-        steps = int(self.inference_cfg["steps"] if steps is None else steps)
-        tau = float(self.inference_cfg["tau"] if tau is None else tau)
-        return model.predict(batch, steps=steps, tau=tau)
-
-    def validation_step(self, batch: dict, batch_idx: int = 0) -> dict:
-        """model.predict output (target frame, metres) for the metrics callback's on_validation_batch_end."""
-        return self.predict(batch)
-
-    def test_step(self, batch: dict, batch_idx: int = 0) -> dict:
-        """As validation_step."""
-        return self.predict(batch)
-
-    def predict_step(self, batch: dict, batch_idx: int = 0, dataloader_idx: int = 0) -> dict:
-        """Global-frame predictions of the valid targets: scenario_id, object_id [R], trajectory [R, 6, T, 2] f64, score [R, 6]."""
-        return global_prediction_rows(batch, self.predict(batch))
 
 
 def make_lr_lambda(

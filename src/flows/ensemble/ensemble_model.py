@@ -6,14 +6,7 @@ import torch
 from torch import nn
 
 from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weights
-from flows.ensemble.options import (
-    AGGREGATIONS,
-    DEFAULT_AGGREGATION,
-    DEFAULT_MERGE_TOL,
-    DEFAULT_RANKING,
-    RANKINGS,
-    STACKING,
-)
+from flows.ensemble.options import DEFAULT_AGGREGATION, DEFAULT_MERGE_TOL, DEFAULT_RANKING, options_problem
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
@@ -45,12 +38,9 @@ class EnsembleModel(nn.Module):
         super().__init__()
         if not models:
             raise ValueError("EnsembleModel: needs at least one member")
-        if stacking not in STACKING:
-            raise ValueError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
-        if aggregation not in AGGREGATIONS:
-            raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
-        if ranking not in RANKINGS:
-            raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
+        problem = options_problem(aggregation, ranking, stacking)
+        if problem:
+            raise ValueError(problem)
         M = len(models)
         groups = [[i] for i in range(M)] if groups is None else [list(g) for g in groups]
         if sorted(i for g in groups for i in g) != list(range(M)):

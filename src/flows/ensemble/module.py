@@ -7,11 +7,11 @@ from typing import Any
 import lightning as L
 
 from flows.ensemble.ensemble_model import EnsembleModel
-from flows.model.frames import global_prediction_rows
+from flows.model.predictor import PredictionSteps
 
 
-class EnsembleModule(L.LightningModule):
-    """validation_step / test_step / predict_step as FlowsModule's, with the ensemble as evaluation model.
+class EnsembleModule(PredictionSteps, L.LightningModule):
+    """FlowsModule's evaluation steps (PredictionSteps) with the ensemble as evaluation model.
 
     `inference_cfg` holds the file's `inference` section (steps, tau): the defaults of `predict`."""
 
@@ -24,22 +24,3 @@ class EnsembleModule(L.LightningModule):
     def eval_model(self) -> EnsembleModel:
         """The ensemble (members already hold their evaluation weights)."""
         return self.model
-
-    def predict(self, batch: dict, steps: int | None = None, tau: float | None = None) -> dict:
-        """EnsembleModel.predict with `steps` and `tau` (None: the file's inference.steps / tau)."""
-        self.model.eval()
-        steps = int(self.inference_cfg["steps"] if steps is None else steps)
-        tau = float(self.inference_cfg["tau"] if tau is None else tau)
-        return self.model.predict(batch, steps=steps, tau=tau)
-
-    def validation_step(self, batch: dict, batch_idx: int = 0) -> dict:
-        """EnsembleModel.predict output (target frame, metres) for the metrics callback."""
-        return self.predict(batch)
-
-    def test_step(self, batch: dict, batch_idx: int = 0) -> dict:
-        """As validation_step."""
-        return self.predict(batch)
-
-    def predict_step(self, batch: dict, batch_idx: int = 0, dataloader_idx: int = 0) -> dict:
-        """Global-frame predictions of the valid targets: scenario_id, object_id [R], trajectory [R, 6, T, 2] f64, score [R, 6]."""
-        return global_prediction_rows(batch, self.predict(batch))

@@ -16,3 +16,12 @@ STACKING = ("auto", "always", "never")
 DEFAULT_STACKING = "auto"
 # Endpoint / trajectory distance (m) under which two members' candidates are one (merged before aggregation).
 DEFAULT_MERGE_TOL = 1e-3
+
+
+def options_problem(aggregation: str, ranking: str, stacking: str) -> str:
+    """'' when the three choices are known; else the first unknown one, named with the expected values."""
+    for what, value, choices in (("aggregation", aggregation, AGGREGATIONS), ("ranking", ranking, RANKINGS),
+                                 ("stacking", stacking, STACKING)):
+        if value not in choices:
+            return f"ensemble {what}: expected one of {choices}, got {value!r}"
+    return ""

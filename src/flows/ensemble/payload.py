@@ -16,6 +16,7 @@ from flows.ensemble.options import (
     DEFAULT_STACKING,
     RANKINGS,
     STACKING,
+    options_problem,
 )
 
 FORMAT_VERSION = 1
@@ -36,12 +37,9 @@ def build_payload(
     ranking: str = DEFAULT_RANKING,
 ) -> dict[str, Any]:
     """The ensemble file's dict; refuses incompatible members (EnsembleError naming member and difference)."""
-    if aggregation not in AGGREGATIONS:
-        raise EnsembleError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
-    if ranking not in RANKINGS:
-        raise EnsembleError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
-    if stacking not in STACKING:
-        raise EnsembleError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
+    problem = options_problem(aggregation, ranking, stacking)
+    if problem:
+        raise EnsembleError(problem)
     try:
         w = normalize_weights(weights, len(members)).tolist()
     except ValueError as e:
