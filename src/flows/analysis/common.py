@@ -74,7 +74,7 @@ def open_inputs(ckpt: str | os.PathLike, data: str | os.PathLike, device: str | 
 
 
 def traj_l2(x: torch.Tensor) -> torch.Tensor:
-    """l2 norm over the whole trajectory (paper eq. 9): [..., T, 2] -> [...]."""
+    """l2 norm over the whole trajectory (paper eq. 5): [..., T, 2] -> [...]."""
     return torch.linalg.vector_norm(x.flatten(-2), dim=-1)
 
 

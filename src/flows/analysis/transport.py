@@ -1,11 +1,11 @@
-"""Transport distance of prior anchors vs N(0, I) starts and one-step displacement magnitudes (paper eq. 9, Fig. 4).
+"""Transport distance of prior anchors vs N(0, I) starts and one-step displacement magnitudes (paper eq. 5, Fig. 4).
 
 Everything is in the normalised space the field works in (per-type, per-step standardised
-futures, DESIGN §9.5), over targets whose 80 future steps are all valid, with the l2 norm over
-the whole trajectory in R^{T x 2} (eq. 9). `rms` columns divide that norm by sqrt(2T).
+futures, docs/decisions.md "Trajectory normalisation"), over targets whose 80 future steps are all valid, with the l2 norm over
+the whole trajectory in R^{T x 2} (eq. 5). `rms` columns divide that norm by sqrt(2T).
 
 - `prior`: min_k ||Y - A_k|| over the checkpoint's Q = K*S anchors (drawn at `tau`).
-- `gaussian`: ||Y - Z|| for one Z ~ N(0, I) per target (eq. 9's right-hand side).
+- `gaussian`: ||Y - Z|| for one Z ~ N(0, I) per target (eq. 5's right-hand side).
 - `gaussian_min_q`: min over Q draws of Z (the same number of candidates as the prior).
 - `displacement`: ||s_psi(X_0, 0, 1, c)|| over every candidate of the start this checkpoint was
   trained from (anchors when the prior is enabled, N(0, I) when it is not; the field never saw
