@@ -1,7 +1,8 @@
 """PNG grid of fixed validation scenes each validation epoch: map, histories, ground truth, 6 modes.
 
 The scenes are the first ones of the (in-order) validation loader, so every epoch shows the same
-scenes. Drawn in the scene frame from the batch itself (tokens' poses + local-frame features).
+scenes. Drawn in the scene frame from the batch itself (tokens' poses + local-frame features) by
+`flows.plotting.scene.draw_scene`, the drawer `flows plot` uses.
 Saved as `plots/val_epoch{E:03d}.png` (and `plots/val_latest.png`) and logged to wandb when present.
 """
 
@@ -14,66 +15,24 @@ from typing import Any
 
 import lightning.pytorch as pl
 import numpy as np
-import torch
 from lightning.pytorch.callbacks import Callback
 
 from flows.io.atomic import atomic_write
-from flows.model.frames import gather_target_pose
+from flows.plotting.scene import batch_arrays, draw_scene
 
 
-def _to_scene(local_xy: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """local_xy [..., P, 2] in the frame of pose [..., 3] -> scene frame."""
-    c, s = torch.cos(pose[..., 2])[..., None], torch.sin(pose[..., 2])[..., None]
-    x, y = local_xy[..., 0], local_xy[..., 1]
-    return torch.stack([pose[..., None, 0] + c * x - s * y, pose[..., None, 1] + s * x + c * y], -1)
-
-
-def draw_scene(ax: Any, batch: dict, out: dict, b: int) -> None:
-    """Draw scene `b` of `batch` with predictions `out` (model.predict output) on matplotlib axes `ax`."""
-    mp = batch["map_pose"][b].float().cpu()  # [M, 3]
-    mf = batch["map_features"][b, ..., :2].float().cpu()  # [M, P, 2] segment frame
-    mv = batch["map_point_valid"][b].cpu()
-    mm = batch["map_mask"][b].cpu()
-    seg = _to_scene(mf, mp)
-    for m in torch.nonzero(mm).flatten().tolist():
-        pts = seg[m][mv[m]].numpy()
-        if len(pts) > 1:
-            ax.plot(pts[:, 0], pts[:, 1], color="0.75", lw=0.6, zorder=1)
-    ap = batch["agent_pose"][b].float().cpu()
-    af = batch["agent_features"][b, ..., :2].float().cpu()  # [A, 11, 2] agent frame
-    av = batch["agent_valid"][b].cpu()
-    hist = _to_scene(af, ap)
-    for a in torch.nonzero(batch["agent_mask"][b].cpu()).flatten().tolist():
-        pts = hist[a][av[a]].numpy()
-        if len(pts):
-            ax.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=1.0, zorder=2)
-            ax.scatter(pts[-1:, 0], pts[-1:, 1], s=4, color="tab:blue", zorder=3)
-    tpose = gather_target_pose(batch["agent_pose"][b : b + 1], batch["target_index"][b : b + 1])[0].float().cpu()  # [N, 3]
-    gt = _to_scene(batch["target_future"][b].float().cpu(), tpose)  # [N, T, 2]
-    gv = batch["target_future_valid"][b].cpu()
-    traj = out["trajectory"][b].float().cpu()  # [N, 6, T, 2]
-    prob = out["score"][b].float().cpu()  # [N, 6]
-    pred = _to_scene(traj.flatten(1, 2), tpose).reshape(traj.shape)
-    xs, ys = [], []
-    for n in torch.nonzero(batch["target_mask"][b].cpu()).flatten().tolist():
-        for k in range(pred.shape[1]):
-            p = float(prob[n, k])
-            ax.plot(pred[n, k, :, 0], pred[n, k, :, 1], color="tab:orange", alpha=0.25 + 0.75 * p, lw=1.0, zorder=4)
-            ax.text(float(pred[n, k, -1, 0]), float(pred[n, k, -1, 1]), f"{p:.2f}", fontsize=4, color="tab:orange")
-        g = gt[n][gv[n]].numpy()
-        if len(g):
-            ax.plot(g[:, 0], g[:, 1], color="tab:green", lw=1.2, zorder=5)
-            xs.extend(g[:, 0].tolist())
-            ys.extend(g[:, 1].tolist())
-        xs.extend(pred[n, :, :, 0].flatten().tolist())
-        ys.extend(pred[n, :, :, 1].flatten().tolist())
-    if xs:
-        cx, cy = (min(xs) + max(xs)) / 2, (min(ys) + max(ys)) / 2
-        half = max(max(xs) - min(xs), max(ys) - min(ys)) / 2 + 10
-        ax.set_xlim(cx - half, cx + half)
-        ax.set_ylim(cy - half, cy + half)
-    ax.set_aspect("equal")
-    ax.set_title(str(batch["scenario_id"][b])[:24], fontsize=6)
+def draw_batch_scene(ax: Any, batch: dict, out: dict, b: int) -> None:
+    """Draw scene `b` of `batch` with predictions `out` (model.predict output): flows.plotting.scene.draw_scene."""
+    arrays = batch_arrays(batch, out, b)
+    draw_scene(ax, **arrays, title=str(batch["scenario_id"][b])[:24], colorbar=False)
+    points = [arrays["gt_future"][arrays["gt_valid"]], arrays["modes"].reshape(-1, 2)]
+    xy = np.concatenate(points) if sum(len(p) for p in points) else np.zeros((0, 2))
+    if len(xy):
+        (x0, y0), (x1, y1) = xy.min(0), xy.max(0)
+        half = max(x1 - x0, y1 - y0) / 2 + 10
+        ax.set_xlim((x0 + x1) / 2 - half, (x0 + x1) / 2 + half)
+        ax.set_ylim((y0 + y1) / 2 - half, (y0 + y1) / 2 + half)
+    ax.title.set_fontsize(6)
     ax.tick_params(labelsize=4)
 
 
@@ -90,7 +49,7 @@ def save_grid(batch: dict, out: dict, path: str | os.PathLike, num_scenes: int, 
     fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 3 * rows), squeeze=False, dpi=150)
     for i, ax in enumerate(np.asarray(axes).flatten()):
         if i < n:
-            draw_scene(ax, batch, out, i)
+            draw_batch_scene(ax, batch, out, i)
         else:
             ax.axis("off")
     if title:

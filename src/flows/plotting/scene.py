@@ -6,6 +6,10 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import torch
+
+from data_prep.womd import CROSSWALK, ROAD_EDGE_BASE, ROAD_LINE_BASE, STOP_SIGN
+from flows.model.frames import gather_target_pose, target_to_scene
 
 # Line styles per map kind: lane centres light, road edges dark, crosswalks filled.
 MAP_STYLE = {
@@ -27,6 +31,7 @@ def draw_scene(
     modes: np.ndarray | None = None,  # [N, K, T', 2]
     probability: np.ndarray | None = None,  # [N, K]
     title: str | None = None,
+    colorbar: bool = True,
 ) -> None:
     """Draw a scene on matplotlib axes; every array is in one frame (scene or global)."""
     import matplotlib
@@ -59,7 +64,7 @@ def draw_scene(
             ax.plot(modes[n, k, :, 0], modes[n, k, :, 1], color=cmap(norm(float(prob[k]))), lw=1.4,
                     alpha=0.9, zorder=6)
             ax.scatter(modes[n, k, -1:, 0], modes[n, k, -1:, 1], s=10, color=cmap(norm(float(prob[k]))), zorder=7)
-    if modes is not None:
+    if modes is not None and colorbar:
         ax.figure.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, fraction=0.04, label="mode probability")
     ax.set_aspect("equal")
     if title:
@@ -91,3 +96,38 @@ def scenario_arrays(scenario, object_ids: Sequence[int]) -> dict:
     future_valid = np.array([[s.valid for s in by_id[o].states[current + 1 :]] for o in object_ids], dtype=bool)
     return {"map_polylines": polylines, "map_kinds": kinds, "history": history, "history_valid": history_valid,
             "gt_future": future.reshape(len(object_ids), -1, 2), "gt_valid": future_valid.reshape(len(object_ids), -1)}
+
+
+def map_kind(code: int) -> str:
+    """A map type code (docs/contracts.md section 1) -> its MAP_STYLE kind."""
+    if ROAD_LINE_BASE <= code < ROAD_EDGE_BASE:
+        return "road_line"
+    if ROAD_EDGE_BASE <= code < STOP_SIGN:
+        return "road_edge"
+    return "crosswalk" if code == CROSSWALK else "lane"
+
+
+def _local_to_scene(local_xy: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """local_xy [R, P, 2] in the frames of pose [R, 3] -> scene frame, float64."""
+    return target_to_scene(local_xy[None], pose[None])[0]
+
+
+def batch_arrays(batch: dict, out: dict, b: int) -> dict:
+    """Arrays for `draw_scene` (scene frame) of scene `b` of a batch (contracts §4) and its `predict` output."""
+    cpu = {k: v[b].detach().float().cpu() if torch.is_tensor(v) and v.is_floating_point() else v[b]
+           for k, v in batch.items() if k != "gt" and torch.is_tensor(v)}
+    maps = cpu["map_mask"].cpu().bool()
+    segments = _local_to_scene(cpu["map_features"][..., :2], cpu["map_pose"])  # [M, P, 2]
+    valid_points = cpu["map_point_valid"].cpu().bool()
+    polylines = [segments[m][valid_points[m]].numpy() for m in torch.nonzero(maps).flatten().tolist()]
+    kinds = [map_kind(int(cpu["map_type"][m])) for m in torch.nonzero(maps).flatten().tolist()]
+    agents = cpu["agent_mask"].cpu().bool()
+    history = _local_to_scene(cpu["agent_features"][..., :2], cpu["agent_pose"])[agents]  # [A', 11, 2]
+    targets = cpu["target_mask"].cpu().bool()
+    pose = gather_target_pose(batch["agent_pose"][b : b + 1], batch["target_index"][b : b + 1])[0].float().cpu()
+    gt = target_to_scene(cpu["target_future"][None], pose[None])[0]  # [N, T, 2]
+    modes = target_to_scene(out["trajectory"][b : b + 1].detach().float().cpu(), pose[None])[0]  # [N, 6, T, 2]
+    return {"map_polylines": polylines, "map_kinds": kinds, "history": history.numpy(),
+            "history_valid": cpu["agent_valid"].cpu().bool()[agents].numpy(),
+            "gt_future": gt[targets].numpy(), "gt_valid": cpu["target_future_valid"].cpu().bool()[targets].numpy(),
+            "modes": modes[targets].numpy(), "probability": out["score"][b].detach().float().cpu()[targets].numpy()}
