@@ -11,15 +11,7 @@ from __future__ import annotations
 import argparse
 
 from flows.cli._common import comma_list, guarded
-from flows.ensemble.options import (
-    AGGREGATIONS,
-    DEFAULT_AGGREGATION,
-    DEFAULT_MERGE_TOL,
-    DEFAULT_RANKING,
-    DEFAULT_STACKING,
-    RANKINGS,
-    STACKING,
-)
+from flows.ensemble import options
 
 _weights = comma_list(float, "numbers")
 
@@ -32,20 +24,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="ensemble checkpoint to write (atomically)")
     p.add_argument("--weights", type=_weights, default=None, metavar="w1,w2,...",
                    help="one non-negative weight per member file (default: equal)")
-    p.add_argument("--aggregation", choices=AGGREGATIONS, default=DEFAULT_AGGREGATION,
+    p.add_argument("--aggregation", choices=options.AGGREGATIONS, default=options.DEFAULT_AGGREGATION,
                    help="pooled candidates -> 6 by adaptive NMS or score-weighted endpoint clustering "
-                        f"(default {DEFAULT_AGGREGATION})")
-    p.add_argument("--ranking", choices=RANKINGS, default=DEFAULT_RANKING,
+                        f"(default {options.DEFAULT_AGGREGATION})")
+    p.add_argument("--ranking", choices=options.RANKINGS, default=options.DEFAULT_RANKING,
                    help="what orders the pooled candidates: each member's softmax of its selection logits, of its "
                         "confidence logits, or mix (the member's selection order valued by its sorted confidence "
-                        f"masses); default {DEFAULT_RANKING}; probabilities are the confidence masses in every case")
-    p.add_argument("--merge-tol", type=float, default=DEFAULT_MERGE_TOL,
+                        f"masses); default {options.DEFAULT_RANKING}; probabilities are the confidence masses in every case")
+    p.add_argument("--merge-tol", type=float, default=options.DEFAULT_MERGE_TOL,
                    help="metres (RMS over the trajectory): candidates of different members closer than this are one "
-                        f"(default {DEFAULT_MERGE_TOL:g})")
-    p.add_argument("--stacking", choices=STACKING, default=DEFAULT_STACKING,
+                        f"(default {options.DEFAULT_MERGE_TOL:g})")
+    p.add_argument("--stacking", choices=options.STACKING, default=options.DEFAULT_STACKING,
                    help="how members of one architecture run: always = one pass over their stacked leaf layers and "
                         "the member-folded batch, never = member by member, auto = stacked on CUDA, on CPU in chunks "
-                        f"of at most 8 folded scenes (default {DEFAULT_STACKING}); saved in the file, same results")
+                        f"of at most 8 folded scenes (default {options.DEFAULT_STACKING}); saved in the file, same results")
     p.add_argument("--steps", type=int, default=None, help="inference steps (default: the first member's)")
     p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the first member's)")
     p.set_defaults(func=guarded("ensemble", _run))
