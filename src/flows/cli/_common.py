@@ -22,8 +22,8 @@ def expected_errors() -> tuple[type[BaseException], ...]:
     from data_prep.shards import ShardError
     from data_prep.tfrecord import TFRecordError
     from flows.callbacks.finite_loss import NonFiniteLossError
+    from flows.checkpoint.errors import CheckpointError
     from flows.config import ConfigError
-    from flows.inference import CheckpointError
     from flows.io.predictions import PredictionsError
     from flows.metrics.checks import MetricsError
     from flows.train import RunError

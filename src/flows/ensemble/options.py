@@ -11,3 +11,17 @@ RANKINGS = ("selection", "confidence", "mix")
 # What `flows ensemble` writes without flags (measured: docs/decisions.md, "Ensemble aggregation").
 DEFAULT_AGGREGATION = "cluster"
 DEFAULT_RANKING = "confidence"
+# How members of one architecture run (same results): auto = stacked on CUDA, in chunks on CPU.
+STACKING = ("auto", "always", "never")
+DEFAULT_STACKING = "auto"
+# Endpoint / trajectory distance (m) under which two members' candidates are one (merged before aggregation).
+DEFAULT_MERGE_TOL = 1e-3
+
+
+def options_problem(aggregation: str, ranking: str, stacking: str) -> str:
+    """'' when the three choices are known; else the first unknown one, named with the expected values."""
+    for what, value, choices in (("aggregation", aggregation, AGGREGATIONS), ("ranking", ranking, RANKINGS),
+                                 ("stacking", stacking, STACKING)):
+        if value not in choices:
+            return f"ensemble {what}: expected one of {choices}, got {value!r}"
+    return ""
