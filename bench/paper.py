@@ -3,7 +3,7 @@
 Trains, with one budget and the same seeds, the four ablation configs of Table 3
 (configs/experiment/{gaussian_cfm, field_only, prior_only, flows_womd}.yaml, through `flows fit`),
 the three anchor pairings (model.field.pairing = wta, posterior, uniform) of prior + field, and the
-anchors-only diagnostic (DESIGN §9.1); runs every `flows analyze` analysis on the validation
+anchors-only diagnostic (docs/decisions.md, pairing); runs every `flows analyze` analysis on the validation
 scenes; writes bench/results/paper.json, figures under bench/results/paper_figures/ and
 docs/results.md (our numbers beside the paper's WOMD numbers, which are a different data set),
 and checks the claims of issue 7 item 3.
@@ -357,7 +357,7 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
     for c in result["claims"]:
         nums = ", ".join(f"{k} = {fmt(v)}" for k, v in c["numbers"].items())
         lines.append(f"- **{'holds' if c['holds'] else 'does not hold'}**: {c['claim']}. {nums}.")
-    lines += ["", "If a claim fails, the first suspects are the decisions the paper leaves open (DESIGN.md §9): "
+    lines += ["", "If a claim fails, the first suspects are the decisions the paper leaves open (docs/decisions.md): "
               "the anchor-to-ground-truth pairing (`model.field.pairing`, see the pairing table), deterministic "
               "anchors (tau = 0, S = 1, so NMS only re-orders the 6 candidates), the per-step normalisation that "
               "defines N(0, I), and, for a shrunk run, the training budget itself.", ""]
@@ -410,7 +410,7 @@ def write_doc(path: Path, result: dict[str, Any], figures: dict[str, Path]) -> N
                          pm(a.get("transport_reduction"), 3), pm(a.get("displacement_rms"), 3)])
     lines += [markdown_table(["config", "min_k |Y - A_k|", "|Y - Z|", "reduction", "|s_psi(X0,0,1)|"], rows), "",
               "Paper (WOMD): prior 0.78 vs Gaussian 1.23 (36 % reduction); one-step displacement 1.10 (prior + field) "
-              "vs 1.72 (field only from N(0, I)). The paper does not state its norm's scale; ours is the eq. 9 l2 "
+              "vs 1.72 (field only from N(0, I)). The paper does not state its norm's scale; ours is the eq. 5 l2 "
               "divided by sqrt(2T) (the ratio does not depend on it).", ""]
     lines += image("transport")
 

@@ -1,4 +1,4 @@
-# Diagnostic (DESIGN.md 9.1): the prior's anchors are the predictions (no displacement field).
+# Diagnostic (docs/decisions.md, pairing): the prior's anchors are the predictions (no displacement field).
 defaults:
   - experiment: flows_womd
   - _self_

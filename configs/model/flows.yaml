@@ -36,7 +36,7 @@ model:
   field:
     enabled: true          # false: "prior only" (anchors are the predictions)
     consistency: true      # false: no L_cons
-    pairing: posterior     # wta | posterior | uniform (DESIGN §9.1; chosen by bench/paper.py, docs/decisions.md)
+    pairing: posterior     # wta | posterior | uniform (docs/decisions.md; chosen by bench/paper.py, docs/decisions.md)
     tau_pair: 1.0          # metres; posterior pairing draws an anchor with prob softmax(-ADE / tau_pair)
     hidden_dim: 256
     time_embed_dim: 64
@@ -71,7 +71,7 @@ loss:
   div_margin: 3.0          # metres (paper: m in [3, 6])
   consistency_fraction: 0.25
   consistency_levels: 5    # teacher half-steps d in {1/2, ..., 1/32}: the student learns jumps 1, 1/2, ..., 1/16 (inference.steps 1-16)
-  consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 14 literally
+  consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 17 literally
   rank_top_m: null         # Plackett-Luce over the whole order; an int truncates to the first m
   teacher_context: ema     # ema: EMA encoder + field as teacher; student: EMA field on the student's context (cheaper)
 optim:

@@ -2,7 +2,7 @@
 
 For a target with ground truth Y and its paired start A, the straight path is
 X_t = (1 - t) A + t Y. A step of size d from X_t predicts the displacement
-Delta = d * s_psi(X_t, t, d, c), so that X_{t+d} = X_t + Delta (eq. 12). Along the straight path the
+Delta = d * s_psi(X_t, t, d, c), so that X_{t+d} = X_t + Delta (eq. 13). Along the straight path the
 exact displacement over the same step is d (Y - A); Table 5 queries (t, d) with t + d = 1, where
 that equals the remaining displacement to the ground truth, Y - X_t = (1 - t)(Y - A) (its target
 column falls as 1 - t: 0.730, 0.548, 0.365, 0.183). We report, per (t, d), the means over targets of

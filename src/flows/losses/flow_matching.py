@@ -14,20 +14,20 @@ Field = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def interpolant(a: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """X_t = (1 - t) A + t Y (eq. 10). a, y [..., T, 2], t [...] -> [..., T, 2]."""
+    """X_t = (1 - t) A + t Y (eq. 8). a, y [..., T, 2], t [...] -> [..., T, 2]."""
     t = t[..., None, None]
     return (1.0 - t) * a + t * y
 
 
 def velocity_target(a: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """u_t = Y - A, constant along the path (eq. 10)."""
+    """u_t = Y - A, constant along the path (eq. 8)."""
     return y - a
 
 
 def consistency_target(
     field: Field, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, d_token: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Eq. 14: s_target = 1/2 s(X_t, t, d) + 1/2 s(X_t + d s(X_t, t, d), t + d, d). Call under no_grad with the EMA field.
+    """Eq. 17: s_target = 1/2 s(X_t, t, d) + 1/2 s(X_t + d s(X_t, t, d), t + d, d). Call under no_grad with the EMA field.
 
     d_token, when given, is the step token the field is queried with (the update still moves by d):
     0 at the smallest level grounds the recursion on the trained velocity v = s(., 0).

@@ -1,4 +1,4 @@
-"""The full FlowS objective L = L_prior + L_step + lambda_rank L_PL + lambda_conf L_conf (DESIGN §5)."""
+"""The full FlowS objective L = L_prior + L_step + lambda_rank L_PL + lambda_conf L_conf (paper eqs. 12 and 18)."""
 
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ class FlowsObjective:
         # field on the student's (detached) context, which saves one encoder pass per step.
         self.teacher_context = teacher_context
         # 'velocity': at the smallest level d = 1/2^m the teacher is queried with the d = 0 token
-        # (two Euler steps of v), so the bootstrap rests on the flow-matched field; 'field': eq. 14
+        # (two Euler steps of v), so the bootstrap rests on the flow-matched field; 'field': eq. 17
         # literally, s(., d) at every level (the smallest d is then never trained directly).
         self.consistency_base = consistency_base
 
@@ -115,7 +115,7 @@ class FlowsObjective:
         s: torch.Tensor,
         geometry: SceneGeometry | None = None,
     ) -> torch.Tensor:
-        """Eq. 14 target by the teacher, computed only where L_cons reads it -> [B, N, P, T, 2].
+        """Eq. 17 target by the teacher, computed only where L_cons reads it -> [B, N, P, T, 2].
 
         Only the pairs in cons_pairs [B, N, P] go through the teacher's field, and (teacher_context
         'ema') only the scenes holding one go through its encoder: scenes are encoded independently

@@ -1,4 +1,4 @@
-"""Prior objective (paper eqs. 8-11): min_k NLL_k, KL(pi_hat || pi), negative entropy, hinge diversity."""
+"""Prior objective (paper eqs. 10-12): min_k NLL_k, KL(pi_hat || pi), negative entropy, hinge diversity."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ _HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
 
 
 def mode_nll(mu: torch.Tensor, log_sigma: torch.Tensor, y: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """Per-mode Gaussian NLL of eq. 8, averaged over valid (step, coordinate) elements.
+    """Per-mode Gaussian NLL of eq. 10, averaged over valid (step, coordinate) elements.
 
     mu, log_sigma [B, N, K, T, 2], y [B, N, T, 2], valid [B, N, T] -> [B, N, K].
-    Eq. 8 sums; dividing by the element count keeps the scale independent of how many
+    Eq. 10 sums; dividing by the element count keeps the scale independent of how many
     steps are valid (the argmin over k is unchanged; tau_mix applies to this scale).
     """
     z = (y[:, :, None] - mu) * torch.exp(-log_sigma)

@@ -1,4 +1,4 @@
-"""Step-consistent displacement field s_psi(X_t, t, d, c) (paper 3.4, eqs. 12-17); d = 0 is v_phi."""
+"""Step-consistent displacement field s_psi(X_t, t, d, c) (paper 3.4, eqs. 13-19); d = 0 is v_phi."""
 
 from __future__ import annotations
 
@@ -47,7 +47,7 @@ class CrossAttentionBlock(nn.Module):
 
 
 class DisplacementField(nn.Module):
-    """s_psi(X_t, t, d, c) per candidate (eq. 12); candidates never see each other.
+    """s_psi(X_t, t, d, c) per candidate (eq. 13); candidates never see each other.
 
     Inputs of each candidate: its trajectory X_t (normalised, flattened), its query identity (one
     learned embedding per candidate slot, the decoder's N_q query tokens of eq. 20, so candidates

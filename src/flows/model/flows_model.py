@@ -191,7 +191,7 @@ class FlowsModel(nn.Module):
         return BaseSample(a, mode, slot, init, out)
 
     def refine(self, x: torch.Tensor, slot: torch.Tensor, ctx: SceneContext, steps: int = 1) -> torch.Tensor:
-        """n equal steps X <- X + (1/n) s(X, i/n, token) [B, N, Q, T, 2] (eq. 18 for n = 1: Y = A + s(A, 0, 1)).
+        """n equal steps X <- X + (1/n) s(X, i/n, token) [B, N, Q, T, 2] (eq. 19 for n = 1: Y = A + s(A, 0, 1)).
 
         token = 1/n for a step-consistent field, 0 (Euler steps of the velocity v, eqs. 2-4) for a
         field trained by flow matching only; a jump never trained is an error (`step_token`).

@@ -1,4 +1,4 @@
-"""Learned scene-conditioned prior (paper 3.3, eqs. 6-9): K FiLM-modulated modes with mu, sigma, pi."""
+"""Learned scene-conditioned prior (paper 3.3, eqs. 6-7): K FiLM-modulated modes with mu, sigma, pi."""
 
 from __future__ import annotations
 
@@ -105,7 +105,7 @@ class LearnedPrior(nn.Module):
 def anchors(
     prior_out: PriorOutput, tau: float, samples: int, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A_k = mu_k + tau sigma_k eps (eq. 9), S samples per mode, mode-major -> ([B, N, K*S, T, 2], mode [B, N, K*S])."""
+    """A_k = mu_k + tau sigma_k eps (eq. 7), S samples per mode, mode-major -> ([B, N, K*S, T, 2], mode [B, N, K*S])."""
     mu, log_sigma = prior_out.mu, prior_out.log_sigma
     B, N, K, T, _ = mu.shape
     mu_s = mu[:, :, :, None].expand(B, N, K, samples, T, 2)

@@ -30,7 +30,7 @@ class SelfAttentionBlock(nn.Module):
 
 
 class ScoringHead(nn.Module):
-    """Confidence head S_i and rank head r_i over the refined candidates (paper eq. 17)."""
+    """Confidence head S_i and rank head r_i over the refined candidates (paper eq. 20)."""
 
     def __init__(
         self,
