@@ -7,16 +7,17 @@ import math
 import lightning as L
 import torch
 
+from flows.checkpoint.model_kinds import register_model_kinds
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
 from flows.model.ema import ema_update, make_ema, warmup_decay
 from flows.model.flows_model import FlowsModel
-from flows.model.frames import global_prediction_rows
+from flows.model.predictor import PredictionSteps
 
 OPTIMIZERS = ("adamw", "adam")
 SCHEDULES = ("cosine", "multistep", "constant")
 _OPTIM_DEFAULTS = {
     "name": "adamw", "lr": 1e-4, "weight_decay": 0.01, "betas": (0.9, 0.999), "schedule": "cosine",
-    "warmup_steps": 0, "milestones": (22, 24, 26, 28), "gamma": 0.5, "min_lr_ratio": 0.01,
+    "warmup_steps": 1000, "milestones": (22, 24, 26, 28), "gamma": 0.5, "min_lr_ratio": 0.01,
     "total_steps": None, "ema_decay": 0.999, "ema_warmup": True,
 }
 _INFERENCE_DEFAULTS = {"steps": 1, "tau": 0.0, "use_ema": True}
@@ -30,7 +31,7 @@ def _with_defaults(section: str, given: dict | None, defaults: dict) -> dict:
     return {**defaults, **given}
 
 
-class FlowsModule(L.LightningModule):
+class FlowsModule(PredictionSteps, L.LightningModule):
     """Trains FlowsModel with the full objective; EMA weights teach consistency and evaluate."""
 
     def __init__(self, model: dict, loss: dict, optim: dict, inference: dict, normalization: dict | None = None) -> None:
@@ -48,6 +49,12 @@ class FlowsModule(L.LightningModule):
         self.model.set_step_tokens(self.objective.trained_step_tokens(self.model.consistency))
         self.ema_model = make_ema(self.model)
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
+
+    @classmethod
+    def from_hyper_parameters(cls, hparams: dict) -> FlowsModule:
+        """The module a checkpoint's `hyper_parameters` describe (model, loss, optim, inference, normalization)."""
+        return cls(model=dict(hparams["model"]), loss=dict(hparams["loss"]), optim=dict(hparams["optim"]),
+                   inference=dict(hparams["inference"]), normalization=hparams.get("normalization"))
 
     # ---------------------------------------------------------------- training
     def training_step(self, batch: dict, batch_idx: int) -> torch.Tensor:
@@ -98,23 +105,6 @@ class FlowsModule(L.LightningModule):
         """EMA weights when inference.use_ema, else the raw weights."""
         return self.ema_model if self.inference_cfg["use_ema"] else self.model
 
-    def _predict(self, batch: dict) -> dict:
-        model = self.eval_model()
-        model.eval()
-        return model.predict(batch, steps=int(self.inference_cfg["steps"]), tau=float(self.inference_cfg["tau"]))
-
-    def validation_step(self, batch: dict, batch_idx: int) -> dict:
-        """model.predict output (target frame, metres) for the metrics callback's on_validation_batch_end."""
-        return self._predict(batch)
-
-    def test_step(self, batch: dict, batch_idx: int) -> dict:
-        """As validation_step."""
-        return self._predict(batch)
-
-    def predict_step(self, batch: dict, batch_idx: int = 0, dataloader_idx: int = 0) -> dict:
-        """Global-frame predictions of the valid targets: scenario_id, object_id [R], trajectory [R, 6, T, 2] f64, score [R, 6]."""
-        return global_prediction_rows(batch, self._predict(batch))
-
 
 def make_lr_lambda(
     schedule: str, warmup_steps: int, total_steps: int, steps_per_epoch: int,
@@ -133,3 +123,6 @@ def make_lr_lambda(
         return warm * (min_lr_ratio + (1.0 - min_lr_ratio) * 0.5 * (1.0 + math.cos(math.pi * progress)))
 
     return lr_lambda
+
+
+register_model_kinds(FlowsModule.from_hyper_parameters)  # the `training` and `inference` checkpoint kinds

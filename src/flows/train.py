@@ -34,6 +34,7 @@ from lightning.pytorch.loggers import CSVLogger, Logger
 from lightning.pytorch.utilities.rank_zero import rank_zero_info, rank_zero_only
 from omegaconf import DictConfig
 
+from flows.checkpoint.strict import mismatch_summary
 from flows.config import ConfigError, save_config, to_dict
 
 CHECKPOINTS = "checkpoints"
@@ -358,23 +359,6 @@ def check_resume_checkpoint(path: str, module: pl.LightningModule) -> None:
     if summary:
         raise RunError(f"--resume {path}: its weights do not fit the model of this config ({summary}); "
                        "resume with the config it was trained with")
-
-
-def mismatch_summary(own: dict[str, torch.Tensor], state: dict[str, torch.Tensor]) -> str:
-    """'' when `state` fits `own` (names and shapes); else one line: counts and the first difference of each kind."""
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = [k for k in sorted(set(own) & set(state)) if tuple(own[k].shape) != tuple(state[k].shape)]
-    parts = []
-    if shapes:
-        k = shapes[0]
-        parts.append(f"{len(shapes)} shape differences, e.g. {k}: checkpoint {tuple(state[k].shape)} "
-                     f"vs model {tuple(own[k].shape)}")
-    if missing:
-        parts.append(f"{len(missing)} missing keys, e.g. {missing[0]}")
-    if unexpected:
-        parts.append(f"{len(unexpected)} unexpected keys, e.g. {unexpected[0]}")
-    return "; ".join(parts)
 
 
 @rank_zero_only

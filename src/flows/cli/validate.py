@@ -45,7 +45,7 @@ def write_json(obj: dict, path: str | os.PathLike) -> None:
 def run_eval(args: argparse.Namespace, split_key: str) -> int:
     """Load, evaluate, print the table, write the JSON."""
     from data_prep.shards import read_manifest
-    from flows.inference import eval_loader, evaluate_loader, load_predictor
+    from flows.evaluation import eval_loader, evaluate_loader, load_predictor
     from flows.metrics.checks import MetricsError, require_ground_truth
     from flows.metrics.report import format_table
 

@@ -6,8 +6,23 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
-from flows.model.nms import adaptive_threshold, nms, pairwise_sq_dist
+from flows.ensemble.options import (
+    AGGREGATIONS,
+    DEFAULT_AGGREGATION,
+    DEFAULT_MERGE_TOL,
+    DEFAULT_RANKING,
+    RANKINGS,
+)
+from flows.model.nms import (
+    LENGTH_MAX,
+    LENGTH_MIN,
+    NUM_OUT,
+    THR_MAX,
+    THR_MIN,
+    adaptive_threshold,
+    nms,
+    pairwise_sq_dist,
+)
 
 # Pooled order score of a candidate merged into another one: below every real (>= 0) score,
 # above nms()'s "taken" sentinel, so it is only ever used as padding.
@@ -79,7 +94,7 @@ def pool(members: list[MemberCandidates], weights: torch.Tensor, ranking: str = 
                             torch.cat(selection, -1))
 
 
-def merge_duplicates(pooled: PooledCandidates, tol: float = 1e-3, target_mask: torch.Tensor | None = None) -> PooledCandidates:
+def merge_duplicates(pooled: PooledCandidates, tol: float = DEFAULT_MERGE_TOL, target_mask: torch.Tensor | None = None) -> PooledCandidates:
     """Candidates of different members within `tol` metres (RMS over the trajectory) become one.
 
     The later one gives its scores to the earlier one and takes its exact trajectory with the
@@ -148,11 +163,11 @@ def select_nms(pooled: PooledCandidates, nms_args: dict | None = None) -> dict:
 
 def select_cluster(
     pooled: PooledCandidates,
-    num_out: int = 6,
-    thr_min: float = 2.5,
-    thr_max: float = 3.5,
-    length_min: float = 10.0,
-    length_max: float = 50.0,
+    num_out: int = NUM_OUT,
+    thr_min: float = THR_MIN,
+    thr_max: float = THR_MAX,
+    length_min: float = LENGTH_MIN,
+    length_max: float = LENGTH_MAX,
 ) -> dict:
     """Score-weighted clustering of endpoints to num_out trajectories.
 
@@ -204,7 +219,7 @@ def aggregate(
     weights: torch.Tensor,
     method: str = DEFAULT_AGGREGATION,
     nms_args: dict | None = None,
-    merge_tol: float = 1e-3,
+    merge_tol: float = DEFAULT_MERGE_TOL,
     ranking: str = DEFAULT_RANKING,
     target_mask: torch.Tensor | None = None,
 ) -> dict:

@@ -6,12 +6,10 @@ import torch
 from torch import nn
 
 from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weights
-from flows.ensemble.options import AGGREGATIONS, DEFAULT_AGGREGATION, DEFAULT_RANKING, RANKINGS
+from flows.ensemble.options import DEFAULT_AGGREGATION, DEFAULT_MERGE_TOL, DEFAULT_RANKING, options_problem
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
-
-STACKING = ("auto", "always", "never")
 
 
 class EnsembleModel(nn.Module):
@@ -31,7 +29,7 @@ class EnsembleModel(nn.Module):
         weights: list[float] | None = None,
         aggregation: str = DEFAULT_AGGREGATION,
         nms_args: dict | None = None,
-        merge_tol: float = 1e-3,
+        merge_tol: float = DEFAULT_MERGE_TOL,
         groups: list[list[int]] | None = None,
         stacking: str = "always",
         ranking: str = DEFAULT_RANKING,
@@ -40,12 +38,9 @@ class EnsembleModel(nn.Module):
         super().__init__()
         if not models:
             raise ValueError("EnsembleModel: needs at least one member")
-        if stacking not in STACKING:
-            raise ValueError(f"ensemble stacking: expected one of {STACKING}, got {stacking!r}")
-        if aggregation not in AGGREGATIONS:
-            raise ValueError(f"ensemble aggregation: expected one of {AGGREGATIONS}, got {aggregation!r}")
-        if ranking not in RANKINGS:
-            raise ValueError(f"ensemble ranking: expected one of {RANKINGS}, got {ranking!r}")
+        problem = options_problem(aggregation, ranking, stacking)
+        if problem:
+            raise ValueError(problem)
         M = len(models)
         groups = [[i] for i in range(M)] if groups is None else [list(g) for g in groups]
         if sorted(i for g in groups for i in g) != list(range(M)):

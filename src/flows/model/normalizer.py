@@ -5,13 +5,14 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from data_prep.womd import FUTURE_STEPS, OBJECT_TYPE_NAMES
 from flows.model.trajectory_basis import bspline_basis
 
 # WOMD type code -> row of the normalisation table (VEHICLE, PEDESTRIAN, CYCLIST).
 # UNSET (0) and OTHER (4) use the VEHICLE row: WOMD targets are never of those types,
 # and padded targets are masked out of every loss anyway.
 _TYPE_TO_ROW = (0, 0, 1, 2, 0)
-TYPE_NAMES = ("VEHICLE", "PEDESTRIAN", "CYCLIST")
+TYPE_NAMES = OBJECT_TYPE_NAMES
 
 
 def smoothed(mean: torch.Tensor, std: torch.Tensor, num_control: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -52,7 +53,7 @@ class TrajectoryNormalizer(nn.Module):
         self.register_buffer("type_to_row", torch.tensor(_TYPE_TO_ROW, dtype=torch.long), persistent=False)
 
     @classmethod
-    def from_manifest(cls, normalization: dict | None, future_steps: int = 80,
+    def from_manifest(cls, normalization: dict | None, future_steps: int = FUTURE_STEPS,
                       smooth_control_points: int = 0) -> TrajectoryNormalizer:
         """Builds from a manifest `normalization` entry (smoothed over time with that many spline control
         points when > 0); None gives the identity (mean 0, std 1)."""

@@ -1,4 +1,4 @@
-"""Learned scene-conditioned prior (paper 3.3, eqs. 6-9): K FiLM-modulated modes with mu, sigma, pi."""
+"""Learned scene-conditioned prior (paper 3.3, eqs. 6-7): K FiLM-modulated modes with mu, sigma, pi."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flows.model.embeddings import ResidualMLP
+from flows.model.film import ModeFiLM
 from flows.model.trajectory_basis import bspline_basis
 
 
@@ -80,7 +81,7 @@ class LearnedPrior(nn.Module):
         self.h_norm = nn.LayerNorm(hidden_dim)
         # Mode queries q_k; FiLM parameters gamma_k, beta_k are produced from them.
         self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
-        self.film = nn.Linear(hidden_dim, 2 * hidden_dim)
+        self.film = ModeFiLM(hidden_dim, 2 * hidden_dim)
         self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
         self.refiner = TemporalRefiner(hidden_dim, decoder_channels) if decoder_channels > 0 else None
         self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
@@ -96,10 +97,7 @@ class LearnedPrior(nn.Module):
         B, N, _ = c.shape
         K, T, W = self.num_modes, self.future_steps, self.num_waypoints
         h = self.h_norm(self.h(self.input(c)))  # [B, N, H]
-        # [G, K, H] each: G = 1, or G stacked models over G blocks of the batch (flows.model.weight_groups).
-        gamma, beta = self.film(self.mode_queries).reshape(-1, K, 2 * h.shape[-1]).chunk(2, dim=-1)
-        hg = h.reshape(gamma.shape[0], -1, N, 1, h.shape[-1])  # [G, B / G, N, 1, H]
-        z = ((1.0 + gamma)[:, None, None] * hg + beta[:, None, None]).reshape(B, N, K, -1)  # [B, N, K, H]
+        z = self.film.modulate(h, self.mode_queries)  # [B, N, K, H]
         waypoints = self.waypoint_head(z).reshape(B * N * K, W, 2)
         if self.waypoint_basis.numel():
             coarse = torch.einsum("rwj,wt->rtj", waypoints, self.waypoint_basis.to(waypoints.dtype))
@@ -120,7 +118,7 @@ class LearnedPrior(nn.Module):
 def anchors(
     prior_out: PriorOutput, tau: float, samples: int, generator: torch.Generator | None = None
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """A_k = mu_k + tau sigma_k eps (eq. 9), S samples per mode, mode-major -> ([B, N, K*S, T, 2], mode [B, N, K*S])."""
+    """A_k = mu_k + tau sigma_k eps (eq. 7), S samples per mode, mode-major -> ([B, N, K*S, T, 2], mode [B, N, K*S])."""
     mu, log_sigma = prior_out.mu, prior_out.log_sigma
     B, N, K, T, _ = mu.shape
     mu_s = mu[:, :, :, None].expand(B, N, K, samples, T, 2)
