@@ -101,21 +101,21 @@ class DisplacementField(nn.Module):
             nn.init.zeros_(self.out.bias)
 
     def _memory(self, x_t: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-candidate keys: the target memory, then the path memory -> ([B*N*Q, M, D], [B*N*Q, M])."""
+        """Keys of each query row: without path memory the target memory [B*N, Km, D], shared by its Q
+        candidates; with it, per candidate the target memory then its path memory [B*N*Q, Km + W*k, D]."""
         B, N, Q = x_t.shape[:3]
-        mem = ctx.memory[:, :, None].expand(-1, -1, Q, -1, -1)  # [B, N, Q, Km, D]
-        mask = ctx.memory_mask[:, :, None].expand(-1, -1, Q, -1)  # [B, N, Q, Km]
-        if self.path is not None:
-            if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:
-                raise ValueError("DisplacementField: path memory needs the encoder's pool (model.encoder.pool_size > 0) "
-                                 "and the trajectory normalisation in the context")
-            traj_m = x_t * ctx.traj_std[:, :, None] + ctx.traj_mean[:, :, None]  # [B, N, Q, T, 2] metres
-            path, path_mask = self.path(traj_m, ctx.pool, ctx.pool_pose, ctx.pool_mask)
-            mem = torch.cat([mem, path], dim=3)
-            mask = torch.cat([mask, path_mask], dim=3)
+        if self.path is None:
+            mask = memory_attention_mask(ctx.memory_mask).reshape(B * N, -1)
+            return ctx.memory.reshape(B * N, ctx.memory.shape[2], -1), mask
+        if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:
+            raise ValueError("DisplacementField: path memory needs the encoder's pool (model.encoder.pool_size > 0) "
+                             "and the trajectory normalisation in the context")
+        traj_m = x_t * ctx.traj_std[:, :, None] + ctx.traj_mean[:, :, None]  # [B, N, Q, T, 2] metres
+        path, path_mask = self.path(traj_m, ctx.pool, ctx.pool_pose, ctx.pool_mask)  # [B, N, Q, W*k, D]
+        mem = torch.cat([ctx.memory[:, :, None].expand(-1, -1, Q, -1, -1), path], dim=3)
+        mask = torch.cat([ctx.memory_mask[:, :, None].expand(-1, -1, Q, -1), path_mask], dim=3)
         M = mem.shape[3]
-        mask = memory_attention_mask(mask.reshape(B * N * Q, M))
-        return mem.reshape(B * N * Q, M, -1), mask
+        return mem.reshape(B * N * Q, M, -1), memory_attention_mask(mask.reshape(B * N * Q, M))
 
     def forward(
         self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, slot: torch.Tensor, ctx: SceneContext,
