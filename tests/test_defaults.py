@@ -74,6 +74,12 @@ def test_nms_defaults(model_yaml):
     assert _common(model_yaml["model"]["nms"], _defaults(nms)) == []
 
 
+def test_normalizer_defaults(model_yaml):
+    from flows.model.normalizer import TrajectoryNormalizer
+
+    assert _common(model_yaml["model"]["normalizer"], _defaults(TrajectoryNormalizer.from_manifest)) == []
+
+
 def test_loss_defaults(model_yaml):
     assert _common(model_yaml["loss"], _defaults(FlowsObjective.__init__)) == []
 

@@ -68,10 +68,10 @@ class DisplacementField(nn.Module):
         num_heads: int = 8,
         num_layers: int = 2,
         dropout: float = 0.0,
-        path_neighbors: int = 0,
+        path_neighbors: int = 4,
         path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
         output_control_points: int = 16,
-        start_conditioning: bool = False,
+        start_conditioning: bool = True,
     ) -> None:
         super().__init__()
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim

@@ -56,7 +56,7 @@ class SceneEncoder(nn.Module):
         num_agent_types: int = NUM_AGENT_TYPES,
         attention_backend: str = "factored",
         check_inputs: bool = True,
-        pool_size: int = 0,
+        pool_size: int = 64,
         pool_ahead: float = 20.0,
     ) -> None:
         super().__init__()

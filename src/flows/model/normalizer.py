@@ -54,7 +54,7 @@ class TrajectoryNormalizer(nn.Module):
 
     @classmethod
     def from_manifest(cls, normalization: dict | None, future_steps: int = FUTURE_STEPS,
-                      smooth_control_points: int = 0) -> TrajectoryNormalizer:
+                      smooth_control_points: int = 12) -> TrajectoryNormalizer:
         """Builds from a manifest `normalization` entry (smoothed over time with that many spline control
         points when > 0); None gives the identity (mean 0, std 1)."""
         if normalization is None:
