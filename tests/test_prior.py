@@ -65,7 +65,8 @@ def test_disabled_prior_gives_standard_normal_base():
 def test_normalizer_round_trip_and_errors():
     g = torch.Generator().manual_seed(0)
     mean, std = torch.randn(3, 80, 2, generator=g), torch.rand(3, 80, 2, generator=g) + 0.5
-    norm = TrajectoryNormalizer.from_manifest({"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": mean.tolist(), "std": std.tolist(), "count": [1, 1, 1]})
+    manifest = {"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": mean.tolist(), "std": std.tolist(), "count": [1, 1, 1]}
+    norm = TrajectoryNormalizer.from_manifest(manifest, smooth_control_points=0)  # the raw statistics
     traj = torch.randn(2, 3, 6, 80, 2, generator=g)
     types = torch.tensor([[1, 2, 3], [3, 0, 1]])
     z = norm.normalize(traj, types)
@@ -74,3 +75,27 @@ def test_normalizer_round_trip_and_errors():
     assert torch.allclose(norm.denormalize(z, types), traj, atol=1e-5)
     with pytest.raises(ValueError, match="std"):
         TrajectoryNormalizer.from_manifest({"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "mean": mean.tolist()})
+
+
+def test_smoothed_normalizer_is_a_spline_projection():
+    from flows.analysis.smoothness import second_difference
+    from flows.model.trajectory_basis import bspline_basis
+
+    g = torch.Generator().manual_seed(1)
+    basis = bspline_basis(12, 80)  # [12, 80]
+    smooth_mean = torch.einsum("rcj,ct->rtj", torch.randn(3, 12, 2, generator=g), basis)
+    smooth_std = torch.einsum("rcj,ct->rtj", torch.rand(3, 12, 2, generator=g) + 1.0, basis)
+    wobble = 0.05 * torch.randn(3, 80, 2, generator=g)
+    manifest = {"types": ["VEHICLE", "PEDESTRIAN", "CYCLIST"], "count": [1, 1, 1]}
+    # statistics already in the spline space are kept exactly (a projection leaves its range alone)
+    norm = TrajectoryNormalizer.from_manifest({**manifest, "mean": smooth_mean.tolist(), "std": smooth_std.tolist()},
+                                              smooth_control_points=12)
+    assert torch.allclose(norm.mean, smooth_mean, atol=1e-4) and torch.allclose(norm.std, smooth_std, atol=1e-4)
+    # a step-to-step wobble on top is removed: the result is smoother than the input, and positive
+    noisy = TrajectoryNormalizer.from_manifest({**manifest, "mean": (smooth_mean + wobble).tolist(),
+                                                "std": (smooth_std + wobble.abs()).tolist()}, smooth_control_points=12)
+    assert float(second_difference(noisy.mean)[0].max()) < 0.5 * float(second_difference(smooth_mean + wobble)[0].min())
+    assert bool((noisy.std > 0).all())
+    traj = torch.randn(1, 3, 80, 2, generator=g)
+    types = torch.tensor([[1, 2, 3]])
+    assert torch.allclose(noisy.denormalize(noisy.normalize(traj, types), types), traj, atol=1e-5)

@@ -44,7 +44,7 @@ def test_geometry_of_other_sizes_or_another_batch_is_refused(batch):
         model.encode(batch, scene_geometry(batch, k + 1, km))
     other = random_batch(batch_size=2, num_agents=10, num_map=14, num_targets=3, seed=22)
     with pytest.raises(ValueError, match="geometry is of a batch"):
-        model.encode(batch, scene_geometry(other, k, km))
+        model.encode(batch, scene_geometry(other, *model.geometry_key))
 
 
 def test_ensemble_computes_the_geometry_once_per_neighbourhood_size(batch, monkeypatch):
