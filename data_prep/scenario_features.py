@@ -26,6 +26,8 @@ position are kept, in their original order.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from data_prep import shards, wire
@@ -132,6 +134,102 @@ _FIELD_OF_KIND = {"lane": 3, "road_line": 4, "road_edge": 5, "stop_sign": 7, "cr
                   "speed_bump": 9, "driveway": 10}
 
 
+def _feature_type(kind: str | None, sub: Any) -> tuple[int, Any]:
+    """Type code (-1: no geometry) and point list (None: a stop sign or no geometry) of one feature."""
+    if kind == "lane":
+        return sub.type, sub.polyline
+    if kind == "road_line":
+        return ROAD_LINE_BASE + sub.type, sub.polyline
+    if kind == "road_edge":
+        return ROAD_EDGE_BASE + sub.type, sub.polyline
+    if kind in _POLYGON_TYPES:
+        return _POLYGON_TYPES[kind], sub.polygon
+    if kind == "stop_sign":
+        return STOP_SIGN, None
+    return -1, None  # feature without geometry: dropped
+
+
+def _first_in_raw(raw: bytes, byte_range: tuple[int, int], kind: str) -> int:
+    """Offset in `raw` of a feature's first point record (-1: not where the bulk decoders look)."""
+    tag = _POLYLINE_TAG.get(kind, _POLYGON_TAG)
+    sub_fields = wire.field_ranges(raw, *byte_range)
+    if sub_fields and sub_fields[0][0] == _FIELD_OF_KIND[kind]:
+        return wire.skip_to_field(raw, tag, sub_fields[0][1], sub_fields[0][2])
+    return -1
+
+
+def _scan_features(map_features: Any, raw: bytes | None, ranges: Any) -> tuple[
+    list, list, np.ndarray, np.ndarray, np.ndarray, np.ndarray, bytes
+]:
+    """Per feature kind, sub-message, type code, id, first point record's offset (-1: none) and point count; the bytes offsets point into."""
+    kinds, subs, bufs, firsts, counts = [], [], [], [], []
+    sum_len = 0
+    types = np.zeros(len(map_features), dtype=np.int64)
+    ids = np.zeros(len(map_features), dtype=np.int64)
+    for i, feature in enumerate(map_features):
+        kind = feature.WhichOneof("feature_data")
+        ids[i] = feature.id
+        sub = getattr(feature, kind) if kind else None
+        types[i], pts = _feature_type(kind, sub)
+        kinds.append(kind)
+        subs.append(sub)
+        if pts is None or not len(pts):
+            firsts.append(-1)
+            counts.append(1 if kind == "stop_sign" else 0)
+            continue
+        counts.append(len(pts))
+        if raw is not None:
+            firsts.append(_first_in_raw(raw, ranges[i], kind))
+            continue
+        b = sub.SerializeToString()
+        bufs.append(b)
+        first = wire.skip_to_field(b, _POLYLINE_TAG.get(kind, _POLYGON_TAG))
+        firsts.append(first + sum_len if first >= 0 else -1)
+        sum_len += len(b)
+    joined = raw if raw is not None else b"".join(bufs)
+    return (kinds, subs, types, ids, np.array(firsts, dtype=np.int64), np.array(counts, dtype=np.int64), joined)
+
+
+def _decode_group(joined: bytes, u8: np.ndarray, first: np.ndarray, count: np.ndarray, tag: int) -> np.ndarray | None:
+    """Points [sum(count), 3] of point records with one tag: uniform fast decoder, else the general one (None: neither fits)."""
+    gv = wire.decode_uniform_points(joined, first, count, tag)
+    if gv is not None:
+        return gv
+    gb = wire.record_bounds(u8, first, count, tag)
+    return None if gb is None else wire.decode_records(u8, gb[0], gb[1], wire.POINT_FIELDS, wire._POINT_TABLES)
+
+
+def _decode_bulk(joined: bytes, firsts: np.ndarray, counts: np.ndarray, row0: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+    """Decode the point records at `firsts` into rows of `xyz`, one group per tag; which features were filled."""
+    done = np.zeros(len(firsts), dtype=bool)
+    sel = np.nonzero(firsts >= 0)[0]
+    if not len(sel):
+        return done
+    u8 = np.frombuffer(joined, dtype=np.uint8)
+    tags = u8[firsts[sel]]
+    # lanes and polygons use different tags; the decoders check one tag, so group by it
+    for tag in np.unique(tags):
+        feats = sel[np.nonzero(tags == tag)[0]]
+        gv = _decode_group(joined, u8, firsts[feats], counts[feats], int(tag))
+        if gv is None:
+            continue  # that group falls back to the attribute path
+        xyz[_ranges(row0[feats], counts[feats])] = gv
+        done[feats] = True
+    return done
+
+
+def _fill_slow(xyz: np.ndarray, row0: np.ndarray, counts: np.ndarray, kinds: list, subs: list, done: np.ndarray) -> None:
+    """Points of the features not bulk-decoded (stop signs, fall-backs), read from the messages' attributes."""
+    for i in np.nonzero(~done & (counts > 0))[0]:
+        kind, sub = kinds[i], subs[i]
+        if kind == "stop_sign":
+            p = sub.position
+            xyz[row0[i]] = (p.x, p.y, p.z)
+        else:
+            xyz[row0[i] : row0[i] + counts[i]] = _points_slow(
+                sub.polygon if kind in _POLYGON_TYPES else sub.polyline)
+
+
 def map_geometry(
     map_features, raw: bytes | None = None, ranges=None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -140,91 +238,15 @@ def map_geometry(
 
     With `raw` (the serialized Scenario) and `ranges` (each MapFeature's byte range in it), points
     are decoded from those bytes; otherwise each feature is re-serialized first."""
-    kinds, subs, bufs, firsts, counts = [], [], [], [], []
-    sum_len = 0
     if raw is not None and (ranges is None or len(ranges) != len(map_features)):
         raw = None
-    n_feat = len(map_features)
-    types = np.zeros(n_feat, dtype=np.int64)
-    ids = np.zeros(n_feat, dtype=np.int64)
-    for i, feature in enumerate(map_features):
-        kind = feature.WhichOneof("feature_data")
-        ids[i] = feature.id
-        sub = getattr(feature, kind) if kind else None
-        if kind == "lane":
-            types[i] = sub.type
-            pts = sub.polyline
-        elif kind == "road_line":
-            types[i] = ROAD_LINE_BASE + sub.type
-            pts = sub.polyline
-        elif kind == "road_edge":
-            types[i] = ROAD_EDGE_BASE + sub.type
-            pts = sub.polyline
-        elif kind in _POLYGON_TYPES:
-            types[i] = _POLYGON_TYPES[kind]
-            pts = sub.polygon
-        elif kind == "stop_sign":
-            types[i] = STOP_SIGN
-            pts = None
-        else:
-            types[i] = -1  # feature without geometry: dropped
-            pts = None
-        kinds.append(kind)
-        subs.append(sub)
-        if pts is not None and len(pts):
-            tag = _POLYLINE_TAG.get(kind, _POLYGON_TAG)
-            if raw is not None:
-                sub_fields = wire.field_ranges(raw, *ranges[i])
-                first = -1
-                if sub_fields and sub_fields[0][0] == _FIELD_OF_KIND[kind]:
-                    first = wire.skip_to_field(raw, tag, sub_fields[0][1], sub_fields[0][2])
-                firsts.append(first)
-            else:
-                b = sub.SerializeToString()
-                bufs.append(b)
-                first = wire.skip_to_field(b, tag)
-                firsts.append(first + sum_len if first >= 0 else -1)
-                sum_len += len(b)
-            counts.append(len(pts))
-        else:
-            firsts.append(-1)
-            counts.append(1 if kind == "stop_sign" else 0)
-    counts_a = np.array(counts, dtype=np.int64)
-    firsts_a = np.array(firsts, dtype=np.int64)
-    row0 = np.cumsum(counts_a) - counts_a
-    xyz = np.zeros((int(counts_a.sum()), 3))
-    done = np.zeros(n_feat, dtype=bool)
-    sel = np.nonzero(firsts_a >= 0)[0]
-    if len(sel):
-        joined = raw if raw is not None else b"".join(bufs)
-        u8 = np.frombuffer(joined, dtype=np.uint8)
-        tags = u8[firsts_a[sel]]
-        # lanes and polygons use different tags; the decoders check one tag, so group by it
-        for tag in np.unique(tags):
-            group = np.nonzero(tags == tag)[0]
-            feats = sel[group]
-            gfirst, gcount = firsts_a[feats], counts_a[feats]
-            gv = wire.decode_uniform_points(joined, gfirst, gcount, int(tag))
-            if gv is None:
-                gb = wire.record_bounds(u8, gfirst, gcount, int(tag))
-                gv = (
-                    None if gb is None
-                    else wire.decode_records(u8, gb[0], gb[1], wire.POINT_FIELDS, wire._POINT_TABLES)
-                )
-            if gv is None:
-                continue  # that group falls back to the attribute path
-            xyz[_ranges(row0[feats], gcount)] = gv
-            done[feats] = True
-    for i in np.nonzero(~done & (counts_a > 0))[0]:
-        kind, sub = kinds[i], subs[i]
-        if kind == "stop_sign":
-            p = sub.position
-            xyz[row0[i]] = (p.x, p.y, p.z)
-        else:
-            xyz[row0[i] : row0[i] + counts_a[i]] = _points_slow(
-                sub.polygon if kind in _POLYGON_TYPES else sub.polyline)
+    kinds, subs, types, ids, firsts, counts, joined = _scan_features(map_features, raw, ranges)
+    row0 = np.cumsum(counts) - counts
+    xyz = np.zeros((int(counts.sum()), 3))
+    done = _decode_bulk(joined, firsts, counts, row0, xyz)
+    _fill_slow(xyz, row0, counts, kinds, subs, done)
     is_polyline = np.array([k in _POLYLINE_TAG for k in kinds], dtype=bool)
-    return xyz, counts_a, types, ids, is_polyline
+    return xyz, counts, types, ids, is_polyline
 
 
 def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
@@ -323,19 +345,8 @@ def segment_map(
 # ---------------------------------------------------------------- scene
 
 
-def extract_scene(
-    scenario: scenario_pb2.Scenario,
-    split: str,
-    max_map_segments: int = 1024,
-    spacing_m: float = 1.0,
-    gap_m: float = 5.0,
-    raw: bytes | None = None,
-) -> dict:
-    """Scene record of one Scenario (contracts section 2, with the `*_xy_um` extra keys);
-    `split` 'test' has no future.
-
-    `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
-    directly (faster; the result is the same)."""
+def _check_scenario(scenario: scenario_pb2.Scenario, split: str) -> int:
+    """Steps per track; ValueError for an unknown split, SceneError for a scenario of the wrong shape."""
     sid = scenario.scenario_id
     if split not in ("train", "val", "test"):
         raise ValueError(f"split must be train, val or test, got {split!r}")
@@ -353,63 +364,100 @@ def extract_scene(
                 f"scenario {sid!r}: track {i} (id {t.id}) has {len(t.states)} states; every track needs "
                 f"the same number, at least {need} for the {split} split"
             )
+    return num_steps
+
+
+def _decode_states(
+    scenario: scenario_pb2.Scenario, num_steps: int, raw: bytes | None
+) -> tuple[np.ndarray, bytes | None, list | None]:
+    """Global track states [T, S, 10], and the raw bytes and map features' byte ranges (None: use the messages)."""
     sections = scenario_ranges(raw, scenario) if raw is not None else None
     if sections is None:
         raw = None
-    states = track_states(tracks, num_steps, raw, sections[0] if sections else None)  # [T, S, 10] global
-    valid_all = states[..., 9] > 0.5
-    sdc = scenario.sdc_track_index
-    if not 0 <= sdc < len(tracks) or not valid_all[sdc, cur]:
-        raise SceneError(f"scenario {sid!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
-    x0, y0, h0 = states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6])
-    c, s = np.cos(h0), np.sin(h0)
+    states = track_states(scenario.tracks, num_steps, raw, sections[0] if sections else None)
+    return states, raw, (sections[1] if sections else None)
 
-    def rotate(v: np.ndarray) -> np.ndarray:
+
+class _SceneFrame:
+    """The scene frame: origin (x0, y0), x along heading h0 (module docstring)."""
+
+    def __init__(self, x0: np.float64, y0: np.float64, h0: float) -> None:
+        """Frame at global position (x0, y0) and heading h0."""
+        self.x0, self.y0, self.h0 = x0, y0, h0
+        self.c, self.s = np.cos(h0), np.sin(h0)
+
+    def rotate(self, v: np.ndarray) -> np.ndarray:
         """R(-h0) v over the last axis (explicit: matmul on stacked 2-vectors is slow)."""
         out = np.empty(v.shape)
-        out[..., 0] = c * v[..., 0] + s * v[..., 1]
-        out[..., 1] = c * v[..., 1] - s * v[..., 0]
+        out[..., 0] = self.c * v[..., 0] + self.s * v[..., 1]
+        out[..., 1] = self.c * v[..., 1] - self.s * v[..., 0]
         return out
 
-    def to_scene_xy(xy: np.ndarray) -> np.ndarray:
-        return rotate(xy - np.array([x0, y0]))
+    def xy(self, xy: np.ndarray) -> np.ndarray:
+        """Global x, y -> scene-frame x, y (float64)."""
+        return self.rotate(xy - np.array([self.x0, self.y0]))
 
+    def states(self, st: np.ndarray) -> np.ndarray:
+        """[..., 10] global -> [..., 9] scene-frame x, y, z, l, w, h, heading, vx, vy (invalid: 0)."""
+        out = np.empty(st.shape[:-1] + (9,))
+        out[..., 0:2] = self.xy(st[..., 0:2])
+        out[..., 2:6] = st[..., 2:6]
+        out[..., 6] = _wrap(st[..., 6] - self.h0)
+        out[..., 7:9] = self.rotate(st[..., 7:9])
+        out[st[..., 9] <= 0.5] = 0.0
+        return out
+
+
+def _sdc_frame(scenario: scenario_pb2.Scenario, states: np.ndarray, valid_all: np.ndarray) -> _SceneFrame:
+    """The frame of the SDC's current state (SceneError when the SDC is not a track valid now)."""
+    sdc, cur = scenario.sdc_track_index, scenario.current_time_index
+    if not 0 <= sdc < len(scenario.tracks) or not valid_all[sdc, cur]:
+        raise SceneError(f"scenario {scenario.scenario_id!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
+    return _SceneFrame(states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6]))
+
+
+def _select_tracks(scenario: scenario_pb2.Scenario, valid_all: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Targets' track indices, the kept tracks (valid in the history, or a target), each track's kept row (-1: dropped)."""
+    sid, n_tracks = scenario.scenario_id, len(scenario.tracks)
     track_index = np.array([p.track_index for p in scenario.tracks_to_predict], dtype=np.int64)
-    if len(track_index) and (track_index.min() < 0 or track_index.max() >= len(tracks)):
+    if len(track_index) and (track_index.min() < 0 or track_index.max() >= n_tracks):
         raise SceneError(f"scenario {sid!r}: tracks_to_predict index out of range ({track_index.tolist()})")
     if len(np.unique(track_index)) != len(track_index):
         raise SceneError(f"scenario {sid!r}: tracks_to_predict repeats a track ({track_index.tolist()})")
     kept_mask = valid_all[:, :HISTORY_STEPS].any(axis=1)
     kept_mask[track_index] = True
     kept = np.nonzero(kept_mask)[0]
-    row_of = np.full(len(tracks), -1, dtype=np.int64)
+    row_of = np.full(n_tracks, -1, dtype=np.int64)
     row_of[kept] = np.arange(len(kept))
-    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
-    obj_types = np.array([t.object_type for t in tracks], dtype=np.int8)
+    return track_index, kept, row_of
 
-    def frame_states(st: np.ndarray) -> np.ndarray:
-        """[..., 10] global -> [..., 9] scene-frame x, y, z, l, w, h, heading, vx, vy (invalid: 0)."""
-        out = np.empty(st.shape[:-1] + (9,))
-        out[..., 0:2] = to_scene_xy(st[..., 0:2])
-        out[..., 2:6] = st[..., 2:6]
-        out[..., 6] = _wrap(st[..., 6] - h0)
-        out[..., 7:9] = rotate(st[..., 7:9])
-        out[st[..., 9] <= 0.5] = 0.0
-        return out
 
-    def fixed_xy(xy: np.ndarray, field: str) -> np.ndarray:
-        """float64 scene-frame x, y -> int32 micrometres (SceneError when out of range)."""
-        try:
-            return shards.quantize_xy(xy, f"scenario {sid!r} field {field!r}")
-        except shards.ShardError as exc:
-            raise SceneError(str(exc)) from exc
+def _fixed_xy(xy: np.ndarray, sid: str, field: str) -> np.ndarray:
+    """float64 scene-frame x, y -> int32 micrometres (SceneError when out of range)."""
+    try:
+        return shards.quantize_xy(xy, f"scenario {sid!r} field {field!r}")
+    except shards.ShardError as exc:
+        raise SceneError(str(exc)) from exc
 
-    hist = frame_states(states[kept, :HISTORY_STEPS])  # [A, 11, 9]
+
+def _history(
+    frame: _SceneFrame, states: np.ndarray, valid_all: np.ndarray, kept: np.ndarray, sid: str
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Kept tracks' history [A, 11]: float64 scene-frame states, float32 states, valid, x, y micrometres."""
+    hist = frame.states(states[kept, :HISTORY_STEPS])  # [A, 11, 9]
     hist_valid = valid_all[kept, :HISTORY_STEPS]
-    hist_um = fixed_xy(hist[..., :2], "history")  # [A, 11, 2]
+    hist_um = _fixed_xy(hist[..., :2], sid, "history")  # [A, 11, 2]
     history = hist.astype(np.float32)
     history[..., :2] = shards.xy_to_float32(hist_um)
-    n_t = len(track_index)
+    return hist, history, hist_valid, hist_um
+
+
+def _futures(
+    frame: _SceneFrame, states: np.ndarray, valid_all: np.ndarray, kept: np.ndarray, track_index: np.ndarray,
+    split: str, sid: str,
+) -> dict[str, np.ndarray]:
+    """Targets' future and kept tracks' 2 Hz boxes by scene-record key (zeros, invalid for the test split)."""
+    cur, n_t = CURRENT_INDEX, len(track_index)
     future = np.zeros((n_t, FUTURE_STEPS, 5), dtype=np.float32)
     future_um = np.zeros((n_t, FUTURE_STEPS, 2), dtype=np.int32)
     future_valid = np.zeros((n_t, FUTURE_STEPS), dtype=bool)
@@ -417,41 +465,62 @@ def extract_scene(
     box_um = np.zeros((len(kept), len(BOX_STEPS), 2), dtype=np.int32)
     box_valid = np.zeros((len(kept), len(BOX_STEPS)), dtype=bool)
     if split != "test":
-        fut = frame_states(states[track_index, cur + 1 : cur + 1 + FUTURE_STEPS])
-        future_um[:] = fixed_xy(fut[..., :2], "future")
+        fut = frame.states(states[track_index, cur + 1 : cur + 1 + FUTURE_STEPS])
+        future_um[:] = _fixed_xy(fut[..., :2], sid, "future")
         future[:] = fut[..., [0, 1, 6, 7, 8]]
         future[..., :2] = shards.xy_to_float32(future_um)
         future_valid[:] = valid_all[track_index, cur + 1 : cur + 1 + FUTURE_STEPS]
-        bx = frame_states(states[kept][:, BOX_STEPS])
-        box_um[:] = fixed_xy(bx[..., :2], "box_future")
+        bx = frame.states(states[kept][:, BOX_STEPS])
+        box_um[:] = _fixed_xy(bx[..., :2], sid, "box_future")
         box[:] = bx[..., [0, 1, 3, 4, 6]]
         box[..., :2] = shards.xy_to_float32(box_um)
         box_valid[:] = valid_all[kept][:, BOX_STEPS]
+    return {"future": future, "future_valid": future_valid, "box_future": box, "box_future_valid": box_valid,
+            "future_xy_um": future_um, "box_future_xy_um": box_um}
 
-    # map
-    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features, raw, sections[1] if sections else None)
+
+def _target_anchors(hist: np.ndarray, hist_valid: np.ndarray, target_rows: np.ndarray) -> np.ndarray:
+    """Targets' current scene-frame x, y (the last valid history step when invalid now); the SDC's without targets."""
+    n_t = len(target_rows)
+    if not n_t:
+        return np.zeros((1, 2))  # no targets: nearest to the SDC
+    th = hist[target_rows]
+    tv = hist_valid[target_rows]
+    last = HISTORY_STEPS - 1 - np.argmax(tv[:, ::-1], axis=1)
+    return th[np.arange(n_t), last, :2]
+
+
+def _nearest_segments(seg_xy: np.ndarray, seg_valid: np.ndarray, anchors: np.ndarray, limit: int) -> np.ndarray:
+    """Indices, in order, of the `limit` segments whose closest valid point is nearest to an anchor."""
+    d = np.linalg.norm(seg_xy[:, :, None, :] - anchors[None, None], axis=-1).min(axis=2)  # [M, P]
+    d = np.where(seg_valid, d, np.inf).min(axis=1)
+    return np.sort(np.argpartition(d, limit - 1)[:limit])
+
+
+def _map_segments(
+    scenario: scenario_pb2.Scenario, raw: bytes | None, map_ranges: list | None, frame: _SceneFrame,
+    spacing_m: float, gap_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All map segments: points [M, P, 3], valid, feature row, scene-frame x, y (invalid: 0); feature types, ids."""
+    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features, raw, map_ranges)
     seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
-    seg_xy = to_scene_xy(seg_pts[..., :2])
+    seg_xy = frame.xy(seg_pts[..., :2])
     seg_xy[~seg_valid] = 0.0
-    if len(seg_feat) > max_map_segments:
-        if n_t:
-            th = hist[row_of[track_index]]
-            tv = hist_valid[row_of[track_index]]
-            # current position, or the last valid history step when invalid now
-            last = HISTORY_STEPS - 1 - np.argmax(tv[:, ::-1], axis=1)
-            anchors = th[np.arange(n_t), last, :2]
-        else:
-            anchors = np.zeros((1, 2))  # no targets: nearest to the SDC
-        d = np.linalg.norm(seg_xy[:, :, None, :] - anchors[None, None], axis=-1).min(axis=2)  # [M, P]
-        d = np.where(seg_valid, d, np.inf).min(axis=1)
-        sel = np.sort(np.argpartition(d, max_map_segments - 1)[:max_map_segments])
-        seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
-    map_um = fixed_xy(seg_xy, "map_points")
+    return seg_pts, seg_valid, seg_feat, seg_xy, types, ids
+
+
+def _map_points(seg_pts: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
+    """Kept segments' float32 scene-frame points [M, P, 3] and their x, y micrometres."""
+    map_um = _fixed_xy(seg_xy, sid, "map_points")
     map_points = np.zeros(seg_pts.shape, dtype=np.float32)
     map_points[..., :2] = shards.xy_to_float32(map_um)
     map_points[..., 2] = np.where(seg_valid, seg_pts[..., 2], 0.0)
+    return map_points, map_um
 
-    # traffic lights at the current step, per lane id
+
+def _traffic_lights(scenario: scenario_pb2.Scenario, ids: np.ndarray, types: np.ndarray, seg_feat: np.ndarray) -> np.ndarray:
+    """Traffic-light state per segment at the current step, from its lane id (0: none or not a lane)."""
+    cur = scenario.current_time_index
     tl = np.zeros(len(seg_feat), dtype=np.int8)
     if len(scenario.dynamic_map_states) > cur:
         lane_state = {ls.lane: ls.state for ls in scenario.dynamic_map_states[cur].lane_states}
@@ -459,32 +528,62 @@ def extract_scene(
             feat_tl = np.array([lane_state.get(int(i), 0) for i in ids], dtype=np.int8)
             is_lane = types[seg_feat] <= 3
             tl = np.where(is_lane, feat_tl[seg_feat], 0).astype(np.int8)
+    return tl
 
+
+def extract_scene(
+    scenario: scenario_pb2.Scenario,
+    split: str,
+    max_map_segments: int = 1024,
+    spacing_m: float = 1.0,
+    gap_m: float = 5.0,
+    raw: bytes | None = None,
+) -> dict:
+    """Scene record of one Scenario (contracts section 2, with the `*_xy_um` extra keys);
+    `split` 'test' has no future.
+
+    `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
+    directly (faster; the result is the same)."""
+    num_steps = _check_scenario(scenario, split)
+    sid, tracks = scenario.scenario_id, scenario.tracks
+    states, raw, map_ranges = _decode_states(scenario, num_steps, raw)
+    valid_all = states[..., 9] > 0.5
+    frame = _sdc_frame(scenario, states, valid_all)
+    track_index, kept, row_of = _select_tracks(scenario, valid_all)
+    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
+    hist, history, hist_valid, hist_um = _history(frame, states, valid_all, kept, sid)
+    fut = _futures(frame, states, valid_all, kept, track_index, split, sid)
+    seg_pts, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(scenario, raw, map_ranges, frame, spacing_m, gap_m)
+    if len(seg_feat) > max_map_segments:
+        anchors = _target_anchors(hist, hist_valid, row_of[track_index])
+        sel = _nearest_segments(seg_xy, seg_valid, anchors, max_map_segments)
+        seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
+    map_points, map_um = _map_points(seg_pts, seg_valid, seg_xy, sid)
     interest = set(scenario.objects_of_interest)
     scene = {
         "scenario_id": sid,
-        "origin": np.array([x0, y0, h0], dtype=np.float64),
+        "origin": np.array([frame.x0, frame.y0, frame.h0], dtype=np.float64),
         "track_ids": track_ids[kept],
-        "object_types": obj_types[kept],
-        "is_sdc": kept == sdc,
+        "object_types": np.array([t.object_type for t in tracks], dtype=np.int8)[kept],
+        "is_sdc": kept == scenario.sdc_track_index,
         "is_interest": np.array([int(track_ids[k]) in interest for k in kept], dtype=bool),
         "history": history,
         "history_valid": hist_valid,
         "target_index": row_of[track_index],
         "target_difficulty": np.array([p.difficulty for p in scenario.tracks_to_predict], dtype=np.int8),
-        "future": future,
-        "future_valid": future_valid,
-        "box_future": box,
-        "box_future_valid": box_valid,
+        "future": fut["future"],
+        "future_valid": fut["future_valid"],
+        "box_future": fut["box_future"],
+        "box_future_valid": fut["box_future_valid"],
         "map_points": map_points,
         "map_point_valid": seg_valid,
         "map_types": types[seg_feat].astype(np.int8),
         "map_feature_ids": ids[seg_feat],
-        "map_tl_state": tl,
+        "map_tl_state": _traffic_lights(scenario, ids, types, seg_feat),
         # int32 micrometres of the x, y above (module docstring); stored by data_prep.shards
         "history_xy_um": hist_um,
-        "future_xy_um": future_um,
-        "box_future_xy_um": box_um,
+        "future_xy_um": fut["future_xy_um"],
+        "box_future_xy_um": fut["box_future_xy_um"],
         "map_points_xy_um": map_um,
     }
     check_finite(scene)
