@@ -39,6 +39,7 @@ entry says the rest of the file is unreadable. A gzip or text file given as inpu
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import fcntl
 import glob
 import hashlib
@@ -50,7 +51,7 @@ import re
 import struct
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -198,24 +199,51 @@ def _skip_entry(err: TFRecordError) -> dict[str, Any]:
     return {"file": err.path, "record": err.record_index, "offset": err.offset, "error": err.message}
 
 
+def _read_scene(path: str, item: Record | TFRecordError, split: str, max_map_segments: int,
+                timing: dict[str, float]) -> dict[str, Any]:
+    """Scene record of one read record, timed into `timing`; TFRecordError for a bad record or rejected scenario."""
+    if isinstance(item, TFRecordError):
+        raise item
+    t0 = time.perf_counter()
+    scenario = parse_scenario(path, item, split)
+    t1 = time.perf_counter()
+    try:
+        scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
+    except (SceneError, ValueError, IndexError) as exc:
+        # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
+        raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc
+    t2 = time.perf_counter()
+    timing["parse"] += t1 - t0
+    timing["extract"] += t2 - t1
+    return scene
+
+
+def _input_identity(path: str) -> dict[str, Any]:
+    """The input's size and mtime (`input_stat`); empty when it cannot be read."""
+    try:
+        return input_stat(path)
+    except OSError:
+        return {}
+
+
 def process_file(
     path: str, file_index: int, output: str, split: str, on_error: str,
-    scenes_per_shard: int | None, max_map_segments: int = 1024,
+    scenes_per_shard: int | None, max_map_segments: int = 1024, on_scene: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
-    """Prep one input file into its shards; returns its entry for the partial manifest."""
+    """Prep one input file into its shards; returns its entry for the partial manifest.
+
+    `on_scene` (the progress hook) is called once per scene written."""
     out = Path(output)
     entry: dict[str, Any] = {"file": path, "file_index": file_index, "shards": [], "skipped": [],
                              "num_targets": 0, "timing_s": {"parse": 0.0, "extract": 0.0, "write": 0.0}}
     norm = NormalizationAccumulator()
     timing = entry["timing_s"]
-    try:
-        identity: dict[str, Any] = input_stat(path)  # before reading: a change while it runs shows at resume
-    except OSError:
-        identity = {}
+    identity = _input_identity(path)  # before reading: a change while it runs shows at resume
     writer: shards_mod.ShardWriter | None = None
     chunk = 0
 
     def finish() -> None:
+        """Close the shard being written and list it in the entry."""
         nonlocal writer, chunk
         if writer is None:
             return
@@ -230,19 +258,7 @@ def process_file(
     try:
         for item in iter_records_tolerant(path):
             try:
-                if isinstance(item, TFRecordError):
-                    raise item
-                t0 = time.perf_counter()
-                scenario = parse_scenario(path, item, split)
-                t1 = time.perf_counter()
-                try:
-                    scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
-                except (SceneError, ValueError, IndexError) as exc:
-                    # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
-                    raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc
-                t2 = time.perf_counter()
-                timing["parse"] += t1 - t0
-                timing["extract"] += t2 - t1
+                scene = _read_scene(path, item, split, max_map_segments, timing)
             except TFRecordError as err:
                 if on_error == "fail":
                     raise
@@ -254,8 +270,8 @@ def process_file(
             writer.add(scene)
             timing["write"] += time.perf_counter() - t
             norm.add_scene(scene)
-            if _on_scene is not None:
-                _on_scene()
+            if on_scene is not None:
+                on_scene()
             entry["num_targets"] += int(len(scene["target_index"]))
             if scenes_per_shard and len(writer) >= scenes_per_shard:
                 finish()
@@ -271,21 +287,33 @@ def process_file(
     return entry
 
 
-_on_scene = None  # per-scene progress hook: set in this process (inline) or by _init_worker (pool)
+class _CountScenes:
+    """Per-scene hook of a pool worker: adds one to the scene counter it shares with the parent."""
+
+    def __init__(self, counter: Any) -> None:
+        """Hook adding to `counter` (a multiprocessing Value, handed over when the worker starts)."""
+        self.counter = counter
+
+    def __call__(self) -> None:
+        """Count one scene."""
+        with self.counter.get_lock():
+            self.counter.value += 1
 
 
-def _init_worker(counter) -> None:
-    global _on_scene
+# A pool worker's per-scene hook, given to it by _init_worker (a pool's tasks cannot carry the shared
+# counter, only its initialiser can); None in the parent process, which passes its hook to process_file.
+_worker_on_scene: Callable[[], None] | None = None
 
-    def tick() -> None:
-        with counter.get_lock():
-            counter.value += 1
 
-    _on_scene = tick
+def _init_worker(on_scene: Callable[[], None] | None) -> None:
+    """Pool worker initialiser: keep the progress hook the parent passed for this worker's files."""
+    global _worker_on_scene
+    _worker_on_scene = on_scene
 
 
 def _process_star(args: tuple) -> dict[str, Any]:
-    return process_file(*args)
+    """process_file of one argument tuple in a pool worker, with the hook given to _init_worker."""
+    return process_file(*args, on_scene=_worker_on_scene)
 
 
 def _job_path(output: Path, job: int, num: int) -> Path:
@@ -480,6 +508,66 @@ def _poll(results, bar, counter) -> Iterator[dict[str, Any]]:
                 bar.update(counter.value - bar.n)
 
 
+def _check_args(split: str, on_error: str, shard_index: int, num_shards: int, scenes_per_shard: int | None) -> None:
+    """PrepError for a bad split, on_error, job index or chunk size."""
+    if split not in SPLITS:
+        raise PrepError(f"--split must be one of {SPLITS}, got {split!r}")
+    if on_error not in ("skip", "fail"):
+        raise PrepError(f"--on-error must be skip or fail, got {on_error!r}")
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise PrepError(f"--shard-index {shard_index} must be in [0, --num-shards {num_shards})")
+    if scenes_per_shard is not None and scenes_per_shard < 1:
+        raise PrepError(f"scenes_per_shard must be >= 1, got {scenes_per_shard}")
+
+
+def _open_output(output: Path, overwrite: bool) -> None:
+    """Create the output directory; PrepError when it is a file or holds files prep did not write (unless overwrite)."""
+    if output.exists() and not output.is_dir():
+        raise PrepError(f"--output {output}: is a file, expected a directory")
+    foreign = foreign_files(output)
+    if foreign and not overwrite:
+        listed = ", ".join(foreign[:8]) + (f" and {len(foreign) - 8} more" if len(foreign) > 8 else "")
+        raise PrepError(
+            f"--output {output}: holds files prep did not write ({listed}); choose an empty directory, or pass "
+            "--overwrite to prep into it anyway (those files are left untouched)"
+        )
+    output.mkdir(parents=True, exist_ok=True)
+
+
+def _created_by(inputs: str | os.PathLike | list, files: list[str], num_shards: int, scenes_per_shard: int | None,
+                max_map_segments: int) -> dict[str, Any]:
+    """The `created_by` record of a job: tool, inputs as given, settings, Python version."""
+    return {
+        "tool": "flows prep",
+        "inputs": [os.fspath(p) for p in ([inputs] if isinstance(inputs, str | os.PathLike) else inputs)],
+        "num_input_files": len(files),
+        "num_shards": num_shards,
+        "scenes_per_shard": scenes_per_shard,
+        "max_map_segments": max_map_segments,
+        "python": sys.version.split()[0],
+    }
+
+
+@dataclasses.dataclass(frozen=True)
+class _Job:
+    """One prep job's inputs and settings (what run_prep checked and derived)."""
+
+    output: Path
+    files: list[str]
+    mine: list[tuple[int, str]]
+    split: str
+    workers: int
+    shard_index: int
+    num_shards: int
+    on_error: str
+    scenes_per_shard: int | None
+    max_map_segments: int
+    progress: bool
+    created_by: dict[str, Any]
+    settings: dict[str, Any]
+    key: str
+
+
 def run_prep(
     inputs: str | os.PathLike | list,
     output: str | os.PathLike,
@@ -497,125 +585,136 @@ def run_prep(
 
     `overwrite` lets it write into a directory that holds files prep did not write (left untouched).
     """
-    if split not in SPLITS:
-        raise PrepError(f"--split must be one of {SPLITS}, got {split!r}")
-    if on_error not in ("skip", "fail"):
-        raise PrepError(f"--on-error must be skip or fail, got {on_error!r}")
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
-        raise PrepError(f"--shard-index {shard_index} must be in [0, --num-shards {num_shards})")
-    if scenes_per_shard is not None and scenes_per_shard < 1:
-        raise PrepError(f"scenes_per_shard must be >= 1, got {scenes_per_shard}")
+    _check_args(split, on_error, shard_index, num_shards, scenes_per_shard)
     files = list_inputs(inputs)
     output = Path(output)
-    if output.exists() and not output.is_dir():
-        raise PrepError(f"--output {output}: is a file, expected a directory")
-    foreign = foreign_files(output)
-    if foreign and not overwrite:
-        listed = ", ".join(foreign[:8]) + (f" and {len(foreign) - 8} more" if len(foreign) > 8 else "")
-        raise PrepError(
-            f"--output {output}: holds files prep did not write ({listed}); choose an empty directory, or pass "
-            "--overwrite to prep into it anyway (those files are left untouched)"
-        )
-    output.mkdir(parents=True, exist_ok=True)
+    _open_output(output, overwrite)
     settings = _settings(split, scenes_per_shard, max_map_segments)
-    key = run_key(files, settings, num_shards)
-    mine = [(i, f) for i, f in enumerate(files) if i % num_shards == shard_index]
-    created_by = {
-        "tool": "flows prep",
-        "inputs": [os.fspath(p) for p in ([inputs] if isinstance(inputs, str | os.PathLike) else inputs)],
-        "num_input_files": len(files),
-        "num_shards": num_shards,
-        "scenes_per_shard": scenes_per_shard,
-        "max_map_segments": max_map_segments,
-        "python": sys.version.split()[0],
-    }
+    job = _Job(
+        output=output, files=files, mine=[(i, f) for i, f in enumerate(files) if i % num_shards == shard_index],
+        split=split, workers=workers, shard_index=shard_index, num_shards=num_shards, on_error=on_error,
+        scenes_per_shard=scenes_per_shard, max_map_segments=max_map_segments, progress=progress,
+        created_by=_created_by(inputs, files, num_shards, scenes_per_shard, max_map_segments),
+        settings=settings, key=run_key(files, settings, num_shards),
+    )
     (output / STATE_DIR).mkdir(exist_ok=True)
     with job_lock(output, shard_index, num_shards):
-        return _run_locked(output, files, mine, split, workers, shard_index, num_shards, on_error,
-                           scenes_per_shard, max_map_segments, progress, created_by, settings, key)
+        return _run_locked(job)
 
 
-def _run_locked(output: Path, files: list[str], mine: list[tuple[int, str]], split: str, workers: int,
-                shard_index: int, num_shards: int, on_error: str, scenes_per_shard: int | None,
-                max_map_segments: int, progress: bool, created_by: dict[str, Any], settings: dict[str, Any],
-                key: str) -> dict[str, Any]:
-    job_path = _job_path(output, shard_index, num_shards)
-    job_path.unlink(missing_ok=True)  # not complete until this run ends
+def _files_to_do(job: _Job) -> tuple[int, list[tuple[int, str]]]:
+    """Count the job's files already done; forget the others' entries and delete their leftovers; (done, to do)."""
     done = 0
     todo = []
-    for i, f in mine:
-        entry = _load_json(_file_path(output, i))
-        if _entry_matches(entry, f, settings) and _entry_is_done(output, entry):
+    for i, f in job.mine:
+        entry = _load_json(_file_path(job.output, i))
+        if _entry_matches(entry, f, job.settings) and _entry_is_done(job.output, entry):
             done += 1
         else:
-            _file_path(output, i).unlink(missing_ok=True)
+            _file_path(job.output, i).unlink(missing_ok=True)
             todo.append((i, f))
     if todo:
         # the split is about to change: a manifest of its former state must not outlive it
-        (output / shards_mod.MANIFEST_NAME).unlink(missing_ok=True)
+        (job.output / shards_mod.MANIFEST_NAME).unlink(missing_ok=True)
     # leftovers of an interrupted run of these files (temp files, shards never listed)
     for i, _ in todo:
-        for stale in _own_leftovers(output, i):
+        for stale in _own_leftovers(job.output, i):
             stale.unlink()
+    return done, todo
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(total=None, unit="scene", desc=f"prep {split} job {shard_index}/{num_shards}",
-                   dynamic_ncols=True, file=sys.stderr)
-    args = [(f, i, os.fspath(output), split, on_error, scenes_per_shard, max_map_segments) for i, f in todo]
-    t0 = time.perf_counter()
+def _open_bar(job: _Job) -> Any:
+    """The job's tqdm progress bar on stderr (None without progress)."""
+    if not job.progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=None, unit="scene", desc=f"prep {job.split} job {job.shard_index}/{job.num_shards}",
+                dynamic_ncols=True, file=sys.stderr)
+
+
+@contextlib.contextmanager
+def _file_results(args: list[tuple], workers: int, bar: Any) -> Iterator[tuple[Iterator[dict[str, Any]], Any]]:
+    """process_file entries over `args` (inline, or a spawn pool terminated on exit) and the pool's scene counter."""
+    if workers <= 1 or len(args) <= 1:
+        on_scene = (lambda: bar.update(1)) if bar is not None else None
+        yield (process_file(*a, on_scene=on_scene) for a in args), None
+        return
+    ctx = multiprocessing.get_context("spawn")
+    counter = ctx.Value("q", 0)
+    pool = ctx.Pool(min(workers, len(args)), initializer=_init_worker, initargs=(_CountScenes(counter),))
+    try:
+        yield _poll(pool.imap_unordered(_process_star, args), bar, counter), counter
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def _show_progress(bar: Any, counter: Any, files: str, skipped: int) -> None:
+    """Bring the bar up to the workers' scene count (pool) and show files done and records skipped."""
+    if bar is None:
+        return
+    if counter is not None:
+        bar.update(counter.value - bar.n)
+    bar.set_postfix(files=files, skipped=skipped)
+
+
+def _report_skipped(entry: dict[str, Any]) -> None:
+    """Print a file entry's skipped records to stderr."""
+    for sk in entry["skipped"]:
+        print(f"skipped: {sk['file']}: record {sk['record']} at byte offset {sk['offset']}: "
+              f"{sk['error']}", file=sys.stderr)
+
+
+def _prep_files(job: _Job, todo: list[tuple[int, str]], done: int, bar: Any) -> int:
+    """Prep the files to do, writing each file's entry as it finishes; the number of new scenes."""
+    args = [(f, i, os.fspath(job.output), job.split, job.on_error, job.scenes_per_shard, job.max_map_segments)
+            for i, f in todo]
     new_scenes = skipped = finished = 0
     try:
-        global _on_scene
-        counter = None
-        if workers <= 1 or len(args) <= 1:
-            _on_scene = (lambda: bar.update(1)) if bar is not None else None
-            results = map(_process_star, args)
-            pool = None
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            counter = ctx.Value("q", 0)
-            pool = ctx.Pool(min(workers, len(args)), initializer=_init_worker, initargs=(counter,))
-            results = _poll(pool.imap_unordered(_process_star, args), bar, counter)
-        try:
+        with _file_results(args, job.workers, bar) as (results, counter):
             for entry in results:
-                entry.update(split=split, scenes_per_shard=scenes_per_shard, settings=settings)
-                _write_json(_file_path(output, entry["file_index"]), entry)
+                entry.update(split=job.split, scenes_per_shard=job.scenes_per_shard, settings=job.settings)
+                _write_json(_file_path(job.output, entry["file_index"]), entry)
                 new_scenes += entry["num_scenes"]
                 skipped += len(entry["skipped"])
                 finished += 1
-                if bar is not None:
-                    if counter is not None:
-                        bar.update(counter.value - bar.n)
-                    bar.set_postfix(files=f"{done + finished}/{len(mine)}", skipped=skipped)
-                for sk in entry["skipped"]:
-                    print(f"skipped: {sk['file']}: record {sk['record']} at byte offset {sk['offset']}: "
-                          f"{sk['error']}", file=sys.stderr)
-        finally:
-            _on_scene = None
-            if pool is not None:
-                pool.terminate()
-                pool.join()
+                _show_progress(bar, counter, f"{done + finished}/{len(job.mine)}", skipped)
+                _report_skipped(entry)
     except TFRecordError as err:
         raise PrepError(f"corrupt record (use --on-error skip to go on): {err}") from err
-    finally:
-        if bar is not None:
-            bar.close()
-    _write_json(job_path, {"split": split, "job": shard_index, "num_shards": num_shards, "complete": True,
-                           "file_indices": [i for i, _ in mine], "files": [f for _, f in mine],
-                           "run_key": key, "created_by": created_by})
-    elapsed = time.perf_counter() - t0
+    return new_scenes
+
+
+def _finish_job(job: _Job, done: int, new_scenes: int, elapsed: float) -> dict[str, Any]:
+    """Write the job's completion record, merge the manifest when every job is done; the run's summary."""
+    _write_json(_job_path(job.output, job.shard_index, job.num_shards),
+                {"split": job.split, "job": job.shard_index, "num_shards": job.num_shards, "complete": True,
+                 "file_indices": [i for i, _ in job.mine], "files": [f for _, f in job.mine],
+                 "run_key": job.key, "created_by": job.created_by})
     summary: dict[str, Any] = {
-        "output": os.fspath(output), "split": split, "job": shard_index, "num_shards": num_shards,
-        "files": len(mine), "files_skipped_as_done": done, "new_scenes": new_scenes,
+        "output": os.fspath(job.output), "split": job.split, "job": job.shard_index, "num_shards": job.num_shards,
+        "files": len(job.mine), "files_skipped_as_done": done, "new_scenes": new_scenes,
         "seconds": elapsed, "scenes_per_s": new_scenes / elapsed if elapsed > 0 else 0.0,
     }
     try:
-        merge_manifests(output, num_shards, created_by, expected_run_key=key)
-        summary["manifest"] = shards_mod.read_manifest(output)
+        merge_manifests(job.output, job.num_shards, job.created_by, expected_run_key=job.key)
+        summary["manifest"] = shards_mod.read_manifest(job.output)
     except MergePending as exc:
         summary["merge_pending"] = str(exc)
     # any other PrepError (the same scenario twice ...) propagates: the split has no manifest
     return summary
+
+
+def _run_locked(job: _Job) -> dict[str, Any]:
+    """Run the job while holding its lock: redo the files not done, then record and merge."""
+    _job_path(job.output, job.shard_index, job.num_shards).unlink(missing_ok=True)  # not complete until this run ends
+    done, todo = _files_to_do(job)
+    bar = _open_bar(job)
+    t0 = time.perf_counter()
+    try:
+        new_scenes = _prep_files(job, todo, done, bar)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _finish_job(job, done, new_scenes, time.perf_counter() - t0)
