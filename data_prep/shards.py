@@ -42,6 +42,8 @@ from typing import Any
 
 import numpy as np
 
+from data_prep.atomic_file import atomic_file
+
 SCHEMA_VERSION = 2  # 2: fixed-point scene-frame x, y (module docstring)
 MAGIC = b"FLOWSHD1"
 ALIGN = 64
@@ -74,17 +76,8 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
     """Write `data` to a temp name in the same directory, fsync, then rename over `path`."""
     path = Path(path)
-    tmp = temp_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        # a full disk (or any failure) leaves neither a truncated file nor a hidden temp behind
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(path, temp_path(path)) as f:
+        f.write(data)
 
 
 def temp_path(path: Path) -> Path:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import google_crc32c
 
+from data_prep.atomic_file import atomic_file
+
 _MASK_DELTA = 0xA282EAD8
 _HEADER = 12  # u64 length + u32 crc
 _FOOTER = 4
@@ -141,17 +143,9 @@ def encode_record(payload: bytes) -> bytes:
 def write_records(path: str | os.PathLike, payloads: Iterable[bytes]) -> int:
     """Write payloads as a TFRecord file atomically (temp name + rename); returns the record count."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     count = 0
-    try:
-        with open(tmp, "wb") as f:
-            for payload in payloads:
-                f.write(encode_record(bytes(payload)))
-                count += 1
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    with atomic_file(path, path.with_name(f".{path.name}.{os.getpid()}.tmp")) as f:
+        for payload in payloads:
+            f.write(encode_record(bytes(payload)))
+            count += 1
     return count
