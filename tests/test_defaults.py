@@ -17,6 +17,7 @@ from flows.data.datamodule import FlowsDataModule
 from flows.losses.objective import FlowsObjective
 from flows.model.displacement_field import DisplacementField
 from flows.model.encoder import SceneEncoder
+from flows.model.flows_model import OBJECTIVE_FIELD_KEYS
 from flows.model.nms import nms
 from flows.model.prior import LearnedPrior
 from flows.model.scoring import ScoringHead
@@ -24,7 +25,7 @@ from flows.module import _INFERENCE_DEFAULTS, _OPTIM_DEFAULTS
 
 MODEL_YAML = Path(__file__).resolve().parents[1] / "configs" / "model" / "flows.yaml"
 # Keys of a model section that FlowsModel.build reads itself (not constructor arguments of the part).
-_BUILD_KEYS = {"enabled", "samples", "consistency", "pairing", "tau_pair"}
+_BUILD_KEYS = {"enabled", "samples", *OBJECTIVE_FIELD_KEYS}
 
 
 def _defaults(fn) -> dict:
@@ -82,6 +83,9 @@ def test_normalizer_defaults(model_yaml):
 
 def test_loss_defaults(model_yaml):
     assert _common(model_yaml["loss"], _defaults(FlowsObjective.__init__)) == []
+    # the training-only keys of model.field are the objective's arguments, with the same defaults
+    field = {k: v for k, v in model_yaml["model"]["field"].items() if k in OBJECTIVE_FIELD_KEYS}
+    assert set(field) == set(OBJECTIVE_FIELD_KEYS) and _common(field, _defaults(FlowsObjective.__init__)) == []
 
 
 def test_optim_and_inference_defaults(model_yaml):

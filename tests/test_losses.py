@@ -183,7 +183,7 @@ def test_step_sampler_ranges():
 
 def _objective_run(batch, pairing="wta", seed=0):
     model, teacher = student_and_teacher(pairing)
-    obj = FlowsObjective(consistency_fraction=0.5)
+    obj = FlowsObjective(consistency_fraction=0.5, pairing=pairing)
     torch.manual_seed(seed)
     return obj(model, batch, teacher=teacher)
 
@@ -222,14 +222,13 @@ def _pairing_case():
 def test_pairing_choices():
     base, nll, dist = _pairing_case()
     model = FlowsModel.build(tiny_config()["model"])
-    obj = FlowsObjective()
-    model.pairing = "wta"
+    obj = FlowsObjective(pairing="wta")
     pa, pm, ps = obj._pair(model, base, nll, dist, None, None)
     assert pm.tolist() == [[[1]]] and ps.tolist() == [[[3]]] and torch.equal(pa[0, 0, 0], base.anchors[0, 0, 3])  # wta: winner mode, nearest sample
-    model.pairing = "uniform"
+    obj = FlowsObjective(pairing="uniform")
     pa, pm, ps = obj._pair(model, base, nll, dist, None, None)
     assert torch.equal(pa, base.anchors) and torch.equal(pm, base.mode) and torch.equal(ps, base.slot)
-    model.pairing, model.tau_pair = "posterior", 1.0
+    obj = FlowsObjective(pairing="posterior", tau_pair=1.0)
     g = torch.Generator().manual_seed(0)
     counts = torch.zeros(6)
     for _ in range(3000):

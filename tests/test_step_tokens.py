@@ -60,7 +60,7 @@ def test_queried_step_tokens_lie_in_the_trained_set(config: Path) -> None:
     if model.field is None:
         pytest.skip("no displacement field (anchors only)")
     trained = {round(t, 6) for t in model.step_tokens}
-    assert trained == {round(t, 6) for t in module.objective.trained_step_tokens(model.consistency)}
+    assert trained == {round(t, 6) for t in module.objective.trained_step_tokens()}
     assert trained == {round(t, 6) for t in teacher.step_tokens}  # the EMA copy (and so the export) carries it
 
     student_rec, teacher_rec = TokenRecorder(model.field), TokenRecorder(teacher.field)
@@ -81,7 +81,7 @@ def test_queried_step_tokens_lie_in_the_trained_set(config: Path) -> None:
         transport.transport_batch(teacher, batch, tau=0.0)
     assert query.tokens, "nothing queried the field"
     assert query.tokens <= trained, f"{config.stem}: queried {sorted(query.tokens)} outside trained {sorted(trained)}"
-    if not model.consistency:
+    if not module.objective.consistency:
         assert query.tokens == {0.0}  # plain flow matching integrates its velocity
 
 

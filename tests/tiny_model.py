@@ -34,14 +34,14 @@ def tiny_config(**model_overrides: dict) -> dict:
     return cfg
 
 
-def activate_field(model: FlowsModel, std: float = 0.05) -> FlowsModel:
+def activate_field(model: FlowsModel, std: float = 0.05, consistency: bool = True) -> FlowsModel:
     """The field's output layer starts at zero (an untrained field is a no-op): give it random weights, and the
     step tokens its objective would train (velocity and the consistency jumps, FlowsObjective defaults)."""
     from flows.losses.objective import FlowsObjective
 
     for p in model.field.out.parameters():
         torch.nn.init.normal_(p, std=std)
-    model.set_step_tokens(FlowsObjective().trained_step_tokens(model.consistency))
+    model.set_step_tokens(FlowsObjective(consistency=consistency).trained_step_tokens())
     return model
 
 

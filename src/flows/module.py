@@ -44,9 +44,10 @@ class FlowsModule(PredictionSteps, L.LightningModule):
         if self.optim_cfg["schedule"] not in SCHEDULES:
             raise ValueError(f"optim.schedule: expected one of {SCHEDULES}, got {self.optim_cfg['schedule']!r}")
         self.model = FlowsModel.build(dict(model), normalization)
-        self.objective = FlowsObjective(**dict(loss or {}))
+        self.objective = FlowsObjective.from_config(loss, model)
         # The field is queried only on the step tokens its objective trains (saved in the weights).
-        self.model.set_step_tokens(self.objective.trained_step_tokens(self.model.consistency))
+        if self.model.field_enabled:
+            self.model.set_step_tokens(self.objective.trained_step_tokens())
         self.ema_model = make_ema(self.model)
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
 

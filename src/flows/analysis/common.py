@@ -120,6 +120,7 @@ def sqrt_dim(future_steps: int) -> float:
 def describe_inputs(inputs: AnalysisInputs) -> dict[str, Any]:
     """Provenance of a result: checkpoint, split, scenes, model switches, inference settings."""
     model = inputs.model
+    field_cfg = ((inputs.predictor.config or {}).get("model") or {}).get("field") or {}  # training-only switches
     return {
         "ckpt": inputs.ckpt,
         "data": inputs.data,
@@ -127,8 +128,8 @@ def describe_inputs(inputs: AnalysisInputs) -> dict[str, Any]:
         "seed": inputs.seed,
         "prior_enabled": bool(model.prior_enabled),
         "field_enabled": bool(model.field_enabled),
-        "consistency": bool(model.consistency),
-        "pairing": str(model.pairing),
+        "step_tokens": list(model.step_tokens),
+        **{k: field_cfg[k] for k in ("consistency", "pairing") if k in field_cfg},
         "num_candidates": int(model.num_candidates),
         "inference": inputs.inference,
         "device": str(inputs.device),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 import json
 from dataclasses import dataclass, field
 from typing import Any
@@ -11,12 +12,26 @@ import torch
 
 from flows.checkpoint.errors import CheckpointError
 from flows.checkpoint.strict import load_state_dict_strict
-from flows.model.flows_model import FlowsModel
+from flows.model.displacement_field import DisplacementField
+from flows.model.encoder import SceneEncoder
+from flows.model.flows_model import OBJECTIVE_FIELD_KEYS, FlowsModel
 from flows.model.normalizer import TYPE_NAMES
+from flows.model.prior import LearnedPrior
+from flows.model.scoring import ScoringHead
 
 ENSEMBLE_KIND = "ensemble"
-# Model-config keys that only act while training; members differing only there share one architecture.
-_TRAIN_ONLY_KEYS = ("dropout", "consistency", "pairing", "tau_pair")
+
+
+def _training_only_keys() -> frozenset[str]:
+    """Model-config keys that cannot change an evaluation pass, derived from the code: the objective's keys
+    in `model.field` and every part's dropout arguments (inactive in eval)."""
+    parts = (SceneEncoder, LearnedPrior, DisplacementField, ScoringHead)
+    dropout = {name for part in parts for name in inspect.signature(part).parameters if "dropout" in name}
+    return frozenset(OBJECTIVE_FIELD_KEYS) | dropout
+
+
+# Members differing only in these keys share one architecture.
+_TRAIN_ONLY_KEYS = _training_only_keys()
 
 
 class EnsembleError(CheckpointError):

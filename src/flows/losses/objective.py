@@ -22,9 +22,10 @@ from flows.losses.prior_losses import (
 )
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
 from flows.model.context import SceneContext
-from flows.model.flows_model import FlowsModel
+from flows.model.flows_model import OBJECTIVE_FIELD_KEYS, FlowsModel
 from flows.model.scene_geometry import SceneGeometry
 
+PAIRINGS = ("wta", "posterior", "uniform")
 LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "jump", "rank", "conf")
 
 
@@ -54,11 +55,19 @@ class FlowsObjective:
         teacher_context: str = "ema",
         consistency_base: str = "velocity",
         field_context_grad: bool = True,
+        consistency: bool = True,
+        pairing: str = "posterior",
+        tau_pair: float = 1.0,
     ) -> None:
         if consistency_base not in ("velocity", "field"):
             raise ValueError(f"loss.consistency_base: expected 'velocity' or 'field', got {consistency_base!r}")
         if teacher_context not in ("ema", "student"):
             raise ValueError(f"loss.teacher_context: expected 'ema' or 'student', got {teacher_context!r}")
+        if pairing not in PAIRINGS:
+            raise ValueError(f"model.field.pairing: expected one of {PAIRINGS}, got {pairing!r}")
+        # Training-only switches (config keys model.field.consistency / pairing / tau_pair): which
+        # anchor a ground truth trains (docs/decisions.md, pairing) and whether L_cons is on.
+        self.consistency, self.pairing, self.tau_pair = bool(consistency), pairing, float(tau_pair)
         if tau_mix <= 0 or div_margin <= 0:
             raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
         self.weights = {
@@ -78,9 +87,15 @@ class FlowsObjective:
         # False: L_flow / L_cons train the field only, not the shared encoder through its context.
         self.field_context_grad = field_context_grad
 
-    def trained_step_tokens(self, consistency: bool) -> tuple[float, ...]:
+    @classmethod
+    def from_config(cls, loss: dict | None, model: dict | None) -> FlowsObjective:
+        """The objective of a run: the `loss` section plus the training-only keys of `model.field`."""
+        field = dict((model or {}).get("field") or {})
+        return cls(**dict(loss or {}), **{k: field[k] for k in OBJECTIVE_FIELD_KEYS if k in field})
+
+    def trained_step_tokens(self) -> tuple[float, ...]:
         """Every step token the field is trained on: 0 (L_flow) and, with L_cons, the student's jumps 2d."""
-        return (0.0, *consistency_step_tokens(self.consistency_levels)) if consistency else (0.0,)
+        return (0.0, *consistency_step_tokens(self.consistency_levels)) if self.consistency else (0.0,)
 
     def _pair(self, model: FlowsModel, base, nll, dist_m, cand_dist_m, generator):
         """Which starts carry L_flow / L_cons (docs/decisions.md, pairing) -> (starts [B, N, P, T, 2], mode, slot [B, N, P])."""
@@ -92,15 +107,15 @@ class FlowsObjective:
             # one-step prediction lands nearest the ground truth is trained on it (winner-take-all, as
             # multi-shot decoders assign queries), so slots specialise and one step gives Q hypotheses.
             idx = cand_dist_m.argmin(-1, keepdim=True)  # [B, N, 1]
-        elif model.pairing == "uniform":
+        elif self.pairing == "uniform":
             return a, mode, slot
-        elif model.pairing == "wta":
+        elif self.pairing == "wta":
             # Winner mode by NLL, then its sample nearest the ground truth.
             k_star = nll.argmin(-1)  # [B, N]
             score = dist_m.masked_fill(mode != k_star[..., None], float("inf"))
             idx = score.argmin(-1, keepdim=True)
         else:  # posterior: anchor drawn with probability softmax(-dist / tau_pair)
-            probs = torch.softmax(-dist_m / model.tau_pair, -1).reshape(B * N, Q)
+            probs = torch.softmax(-dist_m / self.tau_pair, -1).reshape(B * N, Q)
             idx = torch.multinomial(probs, 1, generator=generator).reshape(B, N, 1)
         pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
         return pa, torch.gather(mode, 2, idx), torch.gather(slot, 2, idx)
@@ -207,7 +222,7 @@ class FlowsObjective:
             P = pa.shape[2]
             p_valid = valid[:, :, None].expand(-1, -1, P, -1)
             y_fill = torch.where(p_valid[..., None], y[:, :, None], pa)  # invalid steps stay on the anchor
-            use_cons = model.consistency and teacher is not None and self.weights["cons"] > 0
+            use_cons = self.consistency and teacher is not None and self.weights["cons"] > 0
             steps = sample_steps(pa.shape[:3], self.consistency_fraction if use_cons else 0.0,
                                  self.consistency_levels, y.device, generator)
             x_t = interpolant(pa, y_fill, steps.t)

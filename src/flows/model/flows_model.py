@@ -15,7 +15,9 @@ from flows.model.prior import LearnedPrior, PriorOutput, anchors
 from flows.model.scene_geometry import SceneGeometry
 from flows.model.scoring import ScoringHead
 
-PAIRINGS = ("wta", "posterior", "uniform")
+# Keys of `model.field` that configure training, not the network: read by the objective
+# (FlowsObjective.from_config), skipped when building the model. Config keys users write stay valid.
+OBJECTIVE_FIELD_KEYS = ("consistency", "pairing", "tau_pair")
 # Step tokens of a field trained by flow matching only: the velocity v = s(., 0) (eqs. 2-4).
 VELOCITY_TOKENS = (0.0,)
 MAX_STEP_TOKENS = 16  # capacity of the saved trained-token set (padded with -1)
@@ -45,9 +47,6 @@ class FlowsModel(nn.Module):
         num_modes: int = 6,
         future_steps: int = 80,
         samples: int = 1,
-        consistency: bool = True,
-        pairing: str = "wta",
-        tau_pair: float = 1.0,
         nms_args: dict | None = None,
         step_tokens: tuple[float, ...] | list[float] | None = None,
     ) -> None:
@@ -56,16 +55,12 @@ class FlowsModel(nn.Module):
         prior_enabled, field_enabled = prior is not None, field is not None
         if not (prior_enabled or field_enabled):
             raise ValueError("model: prior.enabled and field.enabled cannot both be false (nothing would predict)")
-        if pairing not in PAIRINGS:
-            raise ValueError(f"model.field.pairing: expected one of {PAIRINGS}, got {pairing!r}")
         if samples < 1:
             raise ValueError(f"model.prior.samples must be >= 1, got {samples}")
         self.encoder, self.prior, self.field, self.scoring = encoder, prior, field, scoring
         self.normalizer = normalizer
         self.samples, self.num_modes, self.future_steps = samples, num_modes, future_steps
         self.prior_enabled, self.field_enabled = prior_enabled, field_enabled
-        self.consistency = consistency and field_enabled
-        self.pairing, self.tau_pair = pairing, tau_pair
         self.nms_args = dict(nms_args or {})
         # The step tokens d the field was trained on, saved with the weights so that inference and
         # analyses never query an untrained token (issue 17). Set by the training module from its
@@ -140,9 +135,8 @@ class FlowsModel(nn.Module):
         prior_enabled = bool(prior_cfg.pop("enabled", True))
         samples = int(prior_cfg.pop("samples", 1))
         field_enabled = bool(field_cfg.pop("enabled", True))
-        consistency = bool(field_cfg.pop("consistency", True))
-        pairing = str(field_cfg.pop("pairing", "wta"))
-        tau_pair = float(field_cfg.pop("tau_pair", 1.0))
+        for key in OBJECTIVE_FIELD_KEYS:
+            field_cfg.pop(key, None)
         future_steps = int(prior_cfg.get("future_steps", 80))
         num_modes = int(prior_cfg.get("num_modes", 6))
         prior = LearnedPrior(context_dim=d, **prior_cfg) if prior_enabled else None
@@ -157,7 +151,7 @@ class FlowsModel(nn.Module):
         return cls(
             encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps, **cfg["normalizer"]),
             num_modes=num_modes, future_steps=future_steps, samples=samples,
-            consistency=consistency, pairing=pairing, tau_pair=tau_pair, nms_args=cfg["nms"],
+            nms_args=cfg["nms"],
         )
 
     def geometry(self, batch: dict) -> SceneGeometry:
