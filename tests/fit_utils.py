@@ -6,6 +6,7 @@ import csv
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 from data_scene_factory import random_scene, write_split
@@ -63,3 +64,21 @@ def logged_series(run_dir: Path, key: str) -> dict[int, float]:
                 if row.get(key) not in (None, ""):
                     series[int(row["step"])] = float(row[key])
     return series
+
+
+def signal_after_first_checkpoint(fit_args: list[str], run_dir: Path, sig: int) -> tuple[int, str, Path]:
+    """`flows fit FIT_ARGS` in a subprocess, sent `sig` once run_dir/checkpoints/last.ckpt exists -> (exit status, output, last.ckpt)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    env.pop("FLOWS_RUN_TIMESTAMP", None)
+    proc = subprocess.Popen([sys.executable, "-m", "flows", "fit", *fit_args], cwd=REPO_ROOT, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    last = run_dir / "checkpoints" / "last.ckpt"
+    deadline = time.time() + 120
+    while not last.is_file() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    if not last.is_file():
+        proc.kill()
+        raise AssertionError(f"training never reached its first checkpoint:\n{proc.communicate()[0][-3000:]}")
+    proc.send_signal(sig)
+    out, _ = proc.communicate(timeout=120)
+    return proc.returncode, out, last

@@ -4,17 +4,13 @@ a non-zero status after saving, bad configs and checkpoints are one line. Tiny m
 from __future__ import annotations
 
 import errno
-import os
 import signal
-import subprocess
-import sys
-import time
 
 import numpy as np
 import pytest
 import torch
 from data_scene_factory import random_scene, write_split
-from fit_utils import DEMO_CONFIG, REPO_ROOT, make_data_root, tiny_overrides
+from fit_utils import DEMO_CONFIG, make_data_root, signal_after_first_checkpoint, tiny_overrides
 
 from flows.cli import main
 from flows.config import load_config
@@ -187,19 +183,10 @@ def test_full_disk_during_a_checkpoint_save_keeps_the_old_file(tmp_path, monkeyp
 
 def test_sigint_saves_last_and_exits_non_zero(data_root, tmp_path):
     run = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    env.pop("FLOWS_RUN_TIMESTAMP", None)
-    args = [sys.executable, "-m", "flows", "fit", "--config", str(DEMO_CONFIG), *tiny_overrides(data_root, run), *FAST,
+    args = ["--config", str(DEMO_CONFIG), *tiny_overrides(data_root, run), *FAST,
             "trainer.max_steps=100000", "callbacks.checkpoint.every_n_train_steps=1"]
-    proc = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    last = run / "checkpoints" / "last.ckpt"
-    deadline = time.time() + 120
-    while not last.is_file() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    assert last.is_file(), "training never reached its first checkpoint"
-    proc.send_signal(signal.SIGINT)
-    out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + signal.SIGINT, out[-3000:]
+    status, out, last = signal_after_first_checkpoint(args, run, signal.SIGINT)
+    assert status == 128 + signal.SIGINT, out[-3000:]
     assert "interrupted at step" in out
     stopped = torch.load(last, map_location="cpu", weights_only=False)["global_step"]
     assert 1 <= stopped < 100000

@@ -3,15 +3,18 @@
 
 from __future__ import annotations
 
-import os
 import signal
-import subprocess
-import sys
-import time
 
 import pytest
 import torch
-from fit_utils import DEMO_CONFIG, REPO_ROOT, flows_cli, logged_series, make_data_root, tiny_overrides
+from fit_utils import (
+    DEMO_CONFIG,
+    flows_cli,
+    logged_series,
+    make_data_root,
+    signal_after_first_checkpoint,
+    tiny_overrides,
+)
 
 from flows.cli import main
 
@@ -77,20 +80,9 @@ def test_resume_by_path_and_missing(data_root, reference, tmp_path, capsys):
 @pytest.mark.parametrize("signame", ["SIGTERM", "SIGUSR1"])
 def test_signal_saves_and_resume_loses_nothing(signame, data_root, reference, tmp_path):
     run = tmp_path / "run"
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    env.pop("FLOWS_RUN_TIMESTAMP", None)
-    # slow steps down a little (bigger data per step is not needed: we only need time to signal)
-    args = [sys.executable, "-m", "flows", "fit", "--config", str(DEMO_CONFIG), *tiny_overrides(data_root, run),
-            *COMMON, "trainer.max_steps=1000"]
-    proc = subprocess.Popen(args, cwd=REPO_ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    last = run / "checkpoints" / "last.ckpt"
-    deadline = time.time() + 120
-    while not last.is_file() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    assert last.is_file(), "training never reached its first checkpoint"
-    proc.send_signal(getattr(signal, signame))
-    out, _ = proc.communicate(timeout=120)
-    assert proc.returncode == 128 + getattr(signal, signame), out[-3000:]  # interrupted: 143 for SIGTERM
+    args = ["--config", str(DEMO_CONFIG), *tiny_overrides(data_root, run), *COMMON, "trainer.max_steps=1000"]
+    status, out, last = signal_after_first_checkpoint(args, run, getattr(signal, signame))
+    assert status == 128 + getattr(signal, signame), out[-3000:]  # interrupted: 143 for SIGTERM
     assert "pre-empted" in out or "interrupted" in out
     ckpt = torch.load(last, map_location="cpu", weights_only=False)
     stopped = ckpt["global_step"]

@@ -80,7 +80,7 @@ def field_diagnostics(ckpt: Path, val: Path) -> dict[str, float]:
     rough = smoothness.analyze(inputs).data["rows"][0]
     out = {"roughness_ratio": rough["ratio"], "roughness": rough["prediction"], "roughness_gt": rough["ground_truth"]}
     if inputs.model.field_enabled:
-        row = scale.analyze(open_inputs(ckpt, val, batch_size=32), points=((0.0, 1.0),)).data["rows"][0]
+        row = scale.analyze(inputs, points=((0.0, 1.0),)).data["rows"][0]  # tau = 0: deterministic anchors
         out.update(cosine_t0_d1=row["cosine"], norm_ratio_t0_d1=row["displacement_rms"] / row["target_rms"])
     return out
 

@@ -99,13 +99,11 @@ class FlowsModel(nn.Module):
                 return tok
         raise ValueError(
             f"step size d = {d:g} was never trained: this field knows jumps {[t for t in self.step_tokens if t > 0]} "
-            f"(and the velocity d = 0); use inference.steps in {self.trainable_step_counts()} or retrain with more "
+            f"(and the velocity d = 0); use inference.steps in {self._jump_counts()} or retrain with more "
             f"loss.consistency_levels")
 
-    def trainable_step_counts(self) -> list[int]:
-        """The inference.steps values this model answers with trained tokens only."""
-        if not self.step_consistent:
-            return [1, 2, 4, 8, 16, 32]  # any count: Euler steps of the velocity
+    def _jump_counts(self) -> list[int]:
+        """The inference.steps values a step-consistent field answers with trained jumps 1/n."""
         return sorted(round(1 / t) for t in self.step_tokens if t > 0 and abs(1 / t - round(1 / t)) < 1e-6)
 
     def step_field(self, x: torch.Tensor, t: torch.Tensor, d: float, slot: torch.Tensor, ctx: SceneContext,
