@@ -115,7 +115,16 @@ def reference_rows(raw_val: Path, work: Path, samples: int = 64) -> dict[str, An
         raise SystemExit(f"{raw_val}: no TFRecord files for the oracle")
     out = Path(work) / "references"
     out.mkdir(parents=True, exist_ok=True)
-    return {"oracle": oracle_row(files, out, samples), "constant_velocity": constant_velocity_row(files, out)}
+    # Reused from --work like the bench's checkpoints when the same scenes and M made them (the oracle is deterministic).
+    cache = out / "reference_rows.json"
+    key = {"files": [(Path(f).name, Path(f).stat().st_size) for f in files], "samples": samples}
+    if cache.is_file():
+        cached = json.loads(cache.read_text())
+        if cached.get("key") == json.loads(json.dumps(key)):
+            return cached["rows"]
+    rows = {"oracle": oracle_row(files, out, samples), "constant_velocity": constant_velocity_row(files, out)}
+    atomic_write_text(cache, json.dumps({"key": key, "rows": rows}))
+    return rows
 
 
 def _f(v: float | None, digits: int = 4) -> str:

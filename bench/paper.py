@@ -85,6 +85,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--work", default=None, help="working directory (default: a temporary one, removed at the end)")
     p.add_argument("--keep", action="store_true", help="keep the working directory")
     p.add_argument("--only", default=None, help="comma-separated run names (default: all)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="a config override appended to every run (repeatable; a variant of the whole bench)")
     p.add_argument("--results", default=str(RESULTS / "paper.json"))
     p.add_argument("--doc", default=str(DOC))
     p.add_argument("--from-json", action="store_true",
@@ -134,8 +136,9 @@ def make_data(work: Path, sz: dict[str, int], env: dict[str, str]) -> Path:
     return root
 
 
-def train(name: str, seed: int, data_root: Path, work: Path, sz: dict[str, int], env: dict[str, str]) -> tuple[Path, float]:
-    """`flows fit` of one run -> (exported inference checkpoint, seconds)."""
+def train(name: str, seed: int, data_root: Path, work: Path, sz: dict[str, int], env: dict[str, str],
+          bench_overrides: list[str] = ()) -> tuple[Path, float]:
+    """`flows fit` of one run (+ the bench's `--set` overrides) -> (exported inference checkpoint, seconds)."""
     config, extra, _ = RUNS[name]
     run_dir = work / "runs" / f"{name}_s{seed}"
     ckpt = run_dir / "export" / "flows.ckpt"
@@ -147,6 +150,7 @@ def train(name: str, seed: int, data_root: Path, work: Path, sz: dict[str, int],
         "data.max_agents=32", "data.max_map=96", *SMALL_MODEL, f"optim.warmup_steps={sz['warmup_steps']}",
         f"trainer.max_steps={sz['max_steps']}", "trainer.max_epochs=100000", "trainer.check_val_every_n_epoch=100000",
         "trainer.log_every_n_steps=50", "callbacks.checkpoint.train_time_interval_min=0", *extra,
+        *bench_overrides,
     ]
     t0 = time.perf_counter()
     run_cli(["fit", "--config", str(REPO / "configs" / "experiment" / config), *overrides], env, work / f"fit_{name}_s{seed}.log")
@@ -485,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in range(args.seeds if RUNS[name][2] == "ablation" else args.pairing_seeds)]
         # Fits are independent processes of `threads` threads each: `--jobs` of them run at once.
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            fitted = dict(zip(jobs, pool.map(lambda j: train(j[0], j[1], data_root, work, sz, env), jobs), strict=True))
+            fitted = dict(zip(jobs, pool.map(lambda j: train(j[0], j[1], data_root, work, sz, env, args.overrides), jobs), strict=True))
         for name, seed in jobs:
             ckpt, fit_s = fitted[(name, seed)]
             ckpts.setdefault(name, ckpt)
@@ -518,7 +522,7 @@ def main(argv: list[str] | None = None) -> int:
             "shrunk": bool(args.budget_scale < 1.0 or args.seeds < 3),
             "settings": {"budget_scale": args.budget_scale, "seeds": args.seeds, "pairing_seeds": args.pairing_seeds,
                          "seed_list": list(range(args.seeds)), "sizes": sz, "threads": args.threads, "jobs": args.jobs,
-                         "model_overrides": SMALL_MODEL, "runs": {n: RUNS[n] for n in names},
+                         "model_overrides": SMALL_MODEL, "overrides": args.overrides, "runs": {n: RUNS[n] for n in names},
                          "machine": f"{platform.machine()} {os.cpu_count()} cpus (shared, loaded)",
                          "git": code, "tree_clean": not code.endswith("(dirty)") and code != "unknown",
                          "git_at_end": git_state(),

@@ -77,3 +77,54 @@ def test_predict_outputs_per_contract_with_more_candidates_than_outputs():
     assert torch.allclose(pred["score"].sum(-1), torch.ones(2, 3), atol=1e-6)
     idx = pred["index"]
     assert torch.equal(pred["trajectory"], torch.gather(pred["candidates"], 2, idx[..., None, None].expand(-1, -1, -1, 80, 2)))
+
+
+def test_endpoint_field_one_step_is_its_predicted_end_and_steps_compose_on_a_fixed_end():
+    """'endpoint': one step from the anchor lands on Y_hat = P(A) + h; with an end independent of (x, t),
+    n steps land on the same end (s = (Y_hat - X_t) / (1 - t) walks the straight line to it)."""
+    from flows.model.trajectory_basis import basis_projection
+
+    model, batch = _model(field={"parametrization": "endpoint"}), random_batch()
+    field = model.field
+    with torch.no_grad():
+        ctx = model.encode(batch)
+        base = model.base(ctx, tau=0.0)
+        a = base.anchors
+        ones = torch.ones(a.shape[:3])
+        h = field.out(field.out_norm(torch.randn(*a.shape[:3], field.out_norm.normalized_shape[0]))).reshape(a.shape)
+        P = basis_projection(field.out.basis)
+        end = h + torch.einsum("bnqtj,ts->bnqsj", a, P)
+        assert torch.allclose(a + field._displacement(h, a, 0 * ones, a), end, atol=1e-5)
+        x = a
+        for i in range(4):  # four jumps of 1/4 towards the same end
+            x = x + 0.25 * field._displacement(h, x, ones * (i / 4), a)
+        assert torch.allclose(x, end, atol=1e-4)
+        # the whole model: one step = the head's end, which lies in the spline space (smooth)
+        one = model.refine(a, base.slot, ctx, steps=1)
+        assert torch.allclose(torch.einsum("bnqtj,ts->bnqsj", one, P), one, atol=1e-4)
+
+
+def test_basis_projection_is_the_least_squares_projection_onto_the_splines():
+    from flows.model.trajectory_basis import basis_projection, bspline_basis
+
+    B = bspline_basis(16, 80)
+    P = basis_projection(B)
+    assert torch.allclose(P, P.T, atol=1e-5) and torch.allclose(P @ P, P, atol=1e-4)
+    curve = torch.randn(16) @ B  # a spline is its own projection
+    assert torch.allclose(curve @ P, curve, atol=1e-4)
+    x = torch.randn(80)
+    coef = torch.linalg.lstsq(B.T.double(), x.double()[:, None]).solution[:, 0]
+    assert torch.allclose(x @ P, (coef @ B.double()).float(), atol=1e-4)  # the least-squares fit, computed independently
+
+
+def test_endpoint_loss_weight_turns_displacement_error_into_endpoint_error():
+    """On the conditional path X_t = (1 - t) A + t Y: (1 - t)^2 |s - (Y - A)|^2 = |Y_hat - Y|^2."""
+    model = _model(field={"parametrization": "endpoint", "endpoint_reference": "zero"})
+    field = model.field
+    a, y, end = torch.randn(3, 1, 2, 4, 80, 2).unbind(0)
+    t = torch.rand(1, 2, 4) * 0.9
+    x_t = a + t[..., None, None] * (y - a)
+    s = field._displacement(end, x_t, t, a)
+    lhs = field.loss_weight(t)[..., None, None] * (s - (y - a)) ** 2
+    assert torch.allclose(lhs, (end - y) ** 2, atol=1e-4)
+    assert torch.equal(_model().field.loss_weight(t), torch.ones_like(t))  # displacement form: unweighted

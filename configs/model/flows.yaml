@@ -48,6 +48,8 @@ model:
     path_waypoints: [9, 29, 49, 79]   # future step indices (1, 3, 5, 8 s)
     output_control_points: 16         # cubic B-spline control points of the displacement (0: raw T x 2 output)
     start_conditioning: true          # the path's start (anchor) as an input of the field
+    parametrization: displacement     # displacement: the head emits s; endpoint: it emits the path's end Y_hat, s = (Y_hat - X_t) / (1 - t)
+    endpoint_reference: start         # endpoint only: Y_hat = R + head, R = the start projected onto the head's basis (start) or 0 (zero)
   scoring:
     hidden_dim: 128
     num_heads: 4

@@ -229,14 +229,16 @@ class FlowsObjective:
             fctx = ctx if self.field_context_grad else _detached(ctx)
             s = model.field(x_t, steps.t, steps.d_student, pslot, fctx, pa)  # [B, N, P, T, 2]
             pair_sup = sup[..., None].expand(-1, -1, P)
-            flow_err = per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
+            # An endpoint field's errors are weighted into errors of its predicted end (1 - t)^2 (s - u)^2.
+            weight = model.field.loss_weight(steps.t)  # [B, N, P]
+            flow_err = weight * per_step_mean((s - velocity_target(pa, y_fill)) ** 2, p_valid)
             losses["flow"] = masked_mean(flow_err, pair_sup & ~steps.is_consistency)
             if use_cons:
                 cons_pairs = pair_sup & steps.is_consistency  # [B, N, P]
                 with torch.no_grad():
                     shared = geometry if teacher.geometry_key == model.geometry_key else None
                     target = self.consistency_target(teacher, batch, ctx, x_t, steps, pslot, pa, cons_pairs, s, shared)
-                cons_err = per_step_mean((s - target) ** 2, p_valid)
+                cons_err = weight * per_step_mean((s - target) ** 2, p_valid)
                 losses["cons"] = masked_mean(cons_err, cons_pairs)
                 # The conditional path is straight, so its exact displacement over any jump is Y - A:
                 # regressing the jumps on it too grounds every level at once, where the bootstrap

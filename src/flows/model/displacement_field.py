@@ -9,7 +9,13 @@ from torch import nn
 from flows.model.context import SceneContext
 from flows.model.embeddings import sinusoidal_embedding
 from flows.model.path_memory import PathMemory
-from flows.model.trajectory_basis import SplineHead
+from flows.model.trajectory_basis import SplineHead, basis_projection
+
+PARAMETRIZATIONS = ("displacement", "endpoint")
+ENDPOINT_REFERENCES = ("start", "zero")
+# 1 - t is clamped here in the endpoint form s = (Y_hat - X_t) / (1 - t): no query reaches it
+# (inference and L_cons use 1 - t >= 1/32), only flow pairs drawn within 1e-2 of t = 1.
+MIN_REMAINING = 1e-2
 
 
 def memory_attention_mask(memory_mask: torch.Tensor) -> torch.Tensor:
@@ -53,9 +59,18 @@ class DisplacementField(nn.Module):
     learned embedding per candidate slot, the decoder's N_q query tokens of eq. 20, so candidates
     from one base sample still differ), the target context c, and sinusoidal t and d embeddings.
     It attends over the target's memory (tokens nearest the agent) and, with `path_neighbors` > 0,
-    over its path memory (tokens nearest to waypoints of X_t, flows.model.path_memory). The output
-    is `output_control_points` control points of a cubic B-spline over the T steps (0: a raw
-    T x 2 linear output), so displacements are smooth by construction.
+    over its path memory (tokens nearest to waypoints of X_t, flows.model.path_memory). The head
+    emits `output_control_points` control points of a cubic B-spline over the T steps (0: a raw
+    T x 2 linear output).
+
+    `parametrization` says what the head's output h is:
+    - 'displacement': h is s itself (the displacement per unit step);
+    - 'endpoint': h is the predicted end of the path, Y_hat = R + h, and the displacement follows
+      as s = (Y_hat - X_t) / (1 - t), so one jump d moves X_t the fraction d / (1 - t) of the way to
+      Y_hat and a one-step output (t = 0, d = 1) is Y_hat itself. R (`endpoint_reference`) is the
+      path's start projected onto the head's basis ('start': the anchor's smooth part) or 0
+      ('zero': for a N(0, I) start, which then never has to be cancelled by the head). With the
+      spline head a one-step output is therefore smooth whatever the anchor's roughness.
     """
 
     def __init__(
@@ -72,8 +87,15 @@ class DisplacementField(nn.Module):
         path_waypoints: tuple[int, ...] | list[int] = (9, 29, 49, 79),
         output_control_points: int = 16,
         start_conditioning: bool = True,
+        parametrization: str = "displacement",
+        endpoint_reference: str = "start",
     ) -> None:
         super().__init__()
+        if parametrization not in PARAMETRIZATIONS:
+            raise ValueError(f"field.parametrization: expected one of {PARAMETRIZATIONS}, got {parametrization!r}")
+        if endpoint_reference not in ENDPOINT_REFERENCES:
+            raise ValueError(f"field.endpoint_reference: expected one of {ENDPOINT_REFERENCES}, got {endpoint_reference!r}")
+        self.parametrization, self.endpoint_reference = parametrization, endpoint_reference
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
         self.num_candidates = int(num_candidates)
         self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
@@ -95,10 +117,37 @@ class DisplacementField(nn.Module):
         # Zero output at initialisation: an untrained field leaves the anchors where they are.
         if output_control_points > 0:
             self.out = SplineHead(hidden_dim, min(output_control_points, future_steps), future_steps)
+            projection = basis_projection(self.out.basis)
         else:
+            projection = torch.eye(future_steps)
             self.out = nn.Linear(hidden_dim, future_steps * 2)
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
+        self.register_buffer("reference_projection", projection, persistent=False)  # [T, T]
+
+    @property
+    def endpoint(self) -> bool:
+        """True when the head predicts the path's end (Y_hat) rather than the displacement."""
+        return self.parametrization == "endpoint"
+
+    def loss_weight(self, t: torch.Tensor) -> torch.Tensor:
+        """Weight of a squared displacement error at flow time t [...]: (1 - t)^2 for an endpoint field,
+        which makes it the squared error of Y_hat (s - u = (Y_hat - Y) / (1 - t)); 1 otherwise."""
+        if not self.endpoint:
+            return torch.ones_like(t)
+        return (1.0 - t).clamp_min(MIN_REMAINING).square()
+
+    def _displacement(self, h: torch.Tensor, x_t: torch.Tensor, t: torch.Tensor, start: torch.Tensor | None) -> torch.Tensor:
+        """The head's output h [B, N, Q, T, 2] as the displacement s (see `parametrization`)."""
+        if not self.endpoint:
+            return h
+        end = h
+        if self.endpoint_reference == "start":
+            if start is None:
+                raise ValueError("DisplacementField: the 'start' endpoint reference needs the path's start X_0")
+            end = h + torch.einsum("bnqtj,ts->bnqsj", start, self.reference_projection.to(h.dtype))
+        remaining = (1.0 - t).clamp_min(MIN_REMAINING)[..., None, None]
+        return (end - x_t) / remaining
 
     def _memory(self, x_t: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys of each query row: without path memory the target memory [B*N, Km, D], shared by its Q
@@ -139,4 +188,5 @@ class DisplacementField(nn.Module):
         h = h.reshape(memory.shape[0], -1, h.shape[-1])
         for block in self.blocks:
             h = block(h, memory, mask)
-        return self.out(self.out_norm(h)).reshape(B, N, Q, T, 2)
+        out = self.out(self.out_norm(h)).reshape(B, N, Q, T, 2)
+        return self._displacement(out, x_t, t, start)

@@ -41,6 +41,12 @@ def bspline_basis(num_control: int, num_steps: int, degree: int = 3) -> torch.Te
     return n.float()  # [num_control, num_steps]
 
 
+def basis_projection(basis: torch.Tensor) -> torch.Tensor:
+    """[T, T] least-squares projection onto the span of `basis` [C, T]: x [..., T] @ P is the nearest curve of the basis."""
+    b = basis.double()
+    return (b.T @ torch.linalg.solve(b @ b.T, b)).float()
+
+
 class SplineHead(nn.Module):
     """Linear map from features to C control points per coordinate, then the fixed cubic B-spline basis."""
 
