@@ -15,22 +15,25 @@ def add_config_args(parser: argparse.ArgumentParser, required: bool = True) -> N
                         help="dotlist overrides (trainer.max_steps=100) or group choices (trainer=cpu)")
 
 
-def expected_errors() -> tuple[type[BaseException], ...]:
-    """Errors that mean "this input cannot be used" (reported as one line, not a traceback)."""
-    from data_prep.prep import PrepError
-    from data_prep.scenario_features import SceneError
-    from data_prep.shards import ShardError
-    from data_prep.tfrecord import TFRecordError
-    from flows.callbacks.finite_loss import NonFiniteLossError
-    from flows.checkpoint.errors import CheckpointError
-    from flows.config import ConfigError
-    from flows.io.predictions import PredictionsError
-    from flows.metrics.checks import MetricsError
-    from flows.train import RunError
+# Where each "this input cannot be used" error is defined (module, class).
+EXPECTED_ERRORS = (
+    ("flows.config.errors", "ConfigError"), ("flows.checkpoint.errors", "CheckpointError"),
+    ("data_prep.shards", "ShardError"), ("data_prep.tfrecord", "TFRecordError"), ("data_prep.prep", "PrepError"),
+    ("data_prep.scenario_features", "SceneError"), ("flows.io.predictions", "PredictionsError"),
+    ("flows.metrics.checks", "MetricsError"), ("flows.train", "RunError"),
+    ("flows.callbacks.finite_loss", "NonFiniteLossError"),
+)
 
+
+def expected_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean "this input cannot be used" (reported as one line, not a traceback).
+
+    Only the modules already imported are asked: an error can only come from a module that ran, and
+    importing the others (torch, Lightning) would make a typo in an override take seconds to report.
+    """
+    found = [getattr(sys.modules[module], name) for module, name in EXPECTED_ERRORS if module in sys.modules]
     # OSError: a missing file, a read-only or full disk, a file where a directory was expected ...
-    return (ConfigError, CheckpointError, ShardError, TFRecordError, PrepError, SceneError, PredictionsError,
-            MetricsError, RunError, NonFiniteLossError, OSError)
+    return (*found, OSError)
 
 
 def report_error(command: str, error: BaseException) -> int:

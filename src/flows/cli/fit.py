@@ -27,12 +27,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     from flows.config.checks import check_values
     from flows.config.compose import compose_config, resolve, run_dir_is_per_launch
-    from flows.train import check_config_for_fit, fit
 
+    # the config (schema, values, data paths) is checked before torch and Lightning are imported: a typo
+    # in an override is reported at once
     raw = compose_config(args.config, args.overrides)
     per_launch = run_dir_is_per_launch(raw)
     cfg = resolve(raw)
     check_values(cfg)
+    from flows.train import check_config_for_fit, fit
+
     check_config_for_fit(cfg)
     result = fit(cfg, resume=args.resume, overwrite=args.overwrite, per_launch_dir=per_launch)
     _report(result)

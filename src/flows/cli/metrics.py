@@ -6,9 +6,6 @@ import argparse
 import json
 import sys
 
-from flows.io.atomic import atomic_write
-from flows.io.predictions import PredictionsError, read_predictions
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `metrics` subcommand."""
@@ -22,6 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Compute, print the table, optionally write the JSON; exit code 1 on invalid input."""
     from data_prep.tfrecord import TFRecordError
+    from flows.io.atomic import atomic_write
+    from flows.io.predictions import PredictionsError, read_predictions
     from flows.metrics.evaluate import evaluate_scenarios, json_safe
     from flows.metrics.report import format_table
 
