@@ -101,8 +101,8 @@ def scene_to_global(scene: dict) -> dict[str, np.ndarray]:
     }
 
 
-def dump_scene(data_dir: str | os.PathLike, scenario_id: str, out_npz: str | os.PathLike) -> Path:
-    """Write one scene of a prepared split in the global frame to `out_npz` (atomically)."""
+def read_scene_global(data_dir: str | os.PathLike, scenario_id: str) -> dict[str, np.ndarray]:
+    """One scene of a prepared split in the global frame (its shard's sha256 checked; KeyError when absent)."""
     split = shards_mod.open_split(data_dir, verify=False)
     index = split.index_of(scenario_id)
     shard_no, _ = split.locate(index)
@@ -112,7 +112,12 @@ def dump_scene(data_dir: str | os.PathLike, scenario_id: str, out_npz: str | os.
         raise shards_mod.ShardError(
             f"{split.shards[shard_no].path}: sha256 mismatch: manifest expects {entry['sha256']}, file has {actual}"
         )
-    arrays = scene_to_global(split.get(index, exact=True))
+    return scene_to_global(split.get(index, exact=True))
+
+
+def dump_scene(data_dir: str | os.PathLike, scenario_id: str, out_npz: str | os.PathLike) -> Path:
+    """Write one scene of a prepared split in the global frame to `out_npz` (atomically)."""
+    arrays = read_scene_global(data_dir, scenario_id)
     out = Path(out_npz)
     if out.suffix != ".npz":
         out = out.with_name(out.name + ".npz")  # np.savez would append it to the temp name otherwise

@@ -623,13 +623,17 @@ def _files_to_do(job: _Job) -> tuple[int, list[tuple[int, str]]]:
     return done, todo
 
 
-def _open_bar(job: _Job) -> Any:
-    """The job's tqdm progress bar on stderr (None without progress)."""
+def _open_bar(job: _Job, todo: list[tuple[int, str]]) -> Any:
+    """The job's tqdm progress bar on stderr (None without progress); its total is the records of the files to do."""
     if not job.progress:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=None, unit="scene", desc=f"prep {job.split} job {job.shard_index}/{job.num_shards}",
+    from data_prep.tfrecord import count_records
+
+    # one hop over the length fields per record: the total (and so the ETA) costs no parse
+    total = sum(count_records(f) for _, f in todo)
+    return tqdm(total=total, unit="scene", desc=f"prep {job.split} job {job.shard_index}/{job.num_shards}",
                 dynamic_ncols=True, file=sys.stderr)
 
 
@@ -710,7 +714,7 @@ def _run_locked(job: _Job) -> dict[str, Any]:
     """Run the job while holding its lock: redo the files not done, then record and merge."""
     _job_path(job.output, job.shard_index, job.num_shards).unlink(missing_ok=True)  # not complete until this run ends
     done, todo = _files_to_do(job)
-    bar = _open_bar(job)
+    bar = _open_bar(job, todo)
     t0 = time.perf_counter()
     try:
         new_scenes = _prep_files(job, todo, done, bar)

@@ -149,3 +149,22 @@ def write_records(path: str | os.PathLike, payloads: Iterable[bytes]) -> int:
             f.write(encode_record(bytes(payload)))
             count += 1
     return count
+
+
+def count_records(path: str | os.PathLike) -> int:
+    """Records in a TFRecord file, counted by hopping over the length fields (no payload read, no CRC checked).
+
+    For progress totals: a damaged file counts the records before the damage (reading it reports the damage).
+    """
+    count = 0
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        offset = 0
+        while offset + _HEADER <= size:
+            f.seek(offset)
+            (length,) = struct.unpack("<Q", f.read(8))
+            offset += _HEADER + length + _FOOTER
+            if offset > size:
+                break
+            count += 1
+    return count

@@ -45,7 +45,7 @@ def test_predict_and_submit_agree(ensemble, tmp_path):
     sub = tmp_path / "sub.tar.gz"
     assert main(["submit", "--ckpt", str(ens), "--data", str(data / "val"), "--out", str(sub),
                  "--account-name", "a@example.org", "--method-name", "flows-ens", "--authors", "A",
-                 "--affiliation", "Lab", "--num-model-parameters", "2x12k", "--uses-lidar-data", "false"]) == 0
+                 "--affiliation", "Lab", "--description", "d", "--num-model-parameters", "2x12k", "--uses-lidar-data", "false"]) == 0
     got = submission_to_predictions(read_submission(sub))
     with np.load(npz) as f:
         ref = {k: f[k] for k in ("scenario_id", "object_id", "trajectory", "score")}

@@ -16,7 +16,8 @@ from flows.metrics.checks import MetricsError
 from flows.metrics.motion_metrics import MotionMetrics
 
 NUM_VAL = 4
-SUBMIT_META = ["--account-name", "a@example.org", "--method-name", "m"]
+SUBMIT_META = ["--account-name", "a@example.org", "--method-name", "m", "--authors", "A", "--affiliation", "Lab",
+               "--description", "d"]
 
 
 @pytest.fixture(scope="module")

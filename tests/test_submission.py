@@ -76,6 +76,7 @@ def test_cli_from_official_case_and_refusal(tmp_path, womd_sample_file, metric_c
     npz = metric_cases_dir / "gt_noisy.npz"
     rc = main(["submit", "--out", str(out), "--predictions", str(npz), "--scenarios", str(womd_sample_file),
                "--account-name", "a@b.c", "--method-name", "FlowS", "--authors", "X", "Y", "--shards", "1",
+               "--affiliation", "Lab", "--description", "one-step flows",
                "--uses-lidar-data", "false", "--num-model-parameters", "3.1M"])
     assert rc == 0
     back = submission_to_predictions(read_submission(out))
@@ -91,7 +92,8 @@ def test_cli_from_official_case_and_refusal(tmp_path, womd_sample_file, metric_c
     np.savez(bad, **pred)
     out2 = tmp_path / "never.tar.gz"
     rc = main(["submit", "--out", str(out2), "--predictions", str(bad), "--scenarios", str(womd_sample_file),
-               "--account-name", "a", "--method-name", "m"])
+               "--account-name", "a", "--method-name", "m", "--authors", "X", "--affiliation", "Lab",
+               "--description", "d", "--num-model-parameters", "1"])
     assert rc == 1 and not out2.exists()
     assert f"scenario 637f20cafde22ff8 object {missing}" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.npz", "sub.tar.gz"]

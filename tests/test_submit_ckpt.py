@@ -40,7 +40,7 @@ def test_submit_ckpt_matches_predict(exported, tmp_path):
     out = tmp_path / "sub.tar.gz"
     assert main(["submit", "--ckpt", str(ckpt), "--data", str(data / "val"), "--out", str(out),
                  "--account-name", "acct@example.org", "--method-name", "flows-tiny", "--authors", "A", "B",
-                 "--affiliation", "Lab", "--num-model-parameters", "12k", "--uses-lidar-data", "false"]) == 0
+                 "--affiliation", "Lab", "--description", "d", "--num-model-parameters", "12k", "--uses-lidar-data", "false"]) == 0
     assert not list(tmp_path.glob("*.tmp*"))  # nothing half-written left behind
 
     shards = read_submission(out)

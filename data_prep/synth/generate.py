@@ -10,7 +10,7 @@ with everything the generator knew (the oracle's input, `data_prep.synth.oracle`
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -394,16 +394,24 @@ def shard_paths(out_dir: str | Path, shards: int) -> list[Path]:
     return [Path(out_dir) / f"synth-{k:05d}-of-{shards:05d}.tfrecord" for k in range(shards)]
 
 
-def _write_shard(path: Path, count: int, seed: int, start: int) -> int:
+def _write_shard(path: Path, count: int, seed: int, start: int, on_scene: Callable[[], None] | None = None) -> int:
     from data_prep.tfrecord import write_records
 
-    return write_records(path, generate_scenario_bytes(count, seed, start))
+    def scenes() -> Iterator[bytes]:
+        for payload in generate_scenario_bytes(count, seed, start):
+            yield payload
+            if on_scene is not None:
+                on_scene()
+
+    return write_records(path, scenes())
 
 
-def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1, workers: int = 1) -> list[Path]:
+def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1, workers: int = 1,
+                on_scenes: Callable[[int], None] | None = None) -> list[Path]:
     """Write num_scenes scenes split over `shards` TFRecord files (contiguous index ranges), atomically.
 
-    `workers` > 1 writes shards in parallel processes; the bytes are the same either way.
+    `workers` > 1 writes shards in parallel processes; the bytes are the same either way. `on_scenes(n)`
+    (a progress hook) is called as scenes are written: per scene in process, per finished shard with workers.
     """
     if num_scenes < 0 or shards < 1 or workers < 1:
         raise ValueError(f"num_scenes must be >= 0, shards and workers >= 1 (got {num_scenes}, {shards}, {workers})")
@@ -415,12 +423,16 @@ def write_synth(out_dir: str | Path, num_scenes: int, seed: int, shards: int = 1
     paths = shard_paths(out, shards)
     jobs = [(path, int(bounds[k + 1] - bounds[k]), seed, int(bounds[k])) for k, path in enumerate(paths)]
     if workers == 1 or shards == 1:
+        one = (lambda: on_scenes(1)) if on_scenes is not None else None
         for job in jobs:
-            _write_shard(*job)
+            _write_shard(*job, on_scene=one)
     else:
-        from concurrent.futures import ProcessPoolExecutor
+        from concurrent.futures import ProcessPoolExecutor, as_completed
 
         with ProcessPoolExecutor(max_workers=min(workers, shards)) as pool:
-            for _ in pool.map(_write_shard, *zip(*jobs, strict=True)):
-                pass
+            futures = {pool.submit(_write_shard, *job): job[1] for job in jobs}
+            for done in as_completed(futures):
+                done.result()
+                if on_scenes is not None:
+                    on_scenes(futures[done])
     return paths

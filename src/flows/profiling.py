@@ -16,7 +16,7 @@ import contextlib
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -80,8 +80,12 @@ def profile(
     warmup: int = 2,
     repeats: int = 3,
     latency_scenes: int = 16,
+    track: Callable[[Iterable, str], Iterable] | None = None,
 ) -> ProfileResult:
-    """Latency for every (steps, batch size) pair and, when `with_metrics`, the metrics per step count."""
+    """Latency for every (steps, batch size) pair and, when `with_metrics`, the metrics per step count.
+
+    `track(items, what)` may wrap each long loop (the metric passes, the timing grid) to show progress."""
+    track = track or (lambda items, _what: items)
     device = predictor.device
     split_dir = Path(split_dir)
     base = eval_loader(predictor, split_dir, max_scenes=max_scenes)
@@ -89,15 +93,16 @@ def profile(
     pools = {b: latency_batches(dataset, collate_fn, b, max(latency_scenes, b), device) for b in batch_sizes}
     rows: list[dict[str, Any]] = []
     metrics: dict[int, dict[str, float]] = {}
-    for s in steps:
-        if with_metrics:
-            report = evaluate_loader(predictor, base, steps=int(s))
+    if with_metrics:
+        for s in steps:
+            report = evaluate_loader(predictor, track(base, f"profile: mAP at {s} step(s)"), steps=int(s))
             metrics[int(s)] = {k: float(report["average"][k]) for k in METRIC_KEYS}
-        for b in batch_sizes:
-            lat = measure_latency(lambda batch, s=int(s): predictor.module.predict(batch, steps=s), pools[b], warmup, repeats)
-            row = {"steps": int(s), "batch_size": int(b), **lat}
-            row["mAP"] = metrics[int(s)]["mAP"] if with_metrics else None
-            rows.append(row)
+    grid = [(int(s), int(b)) for s in steps for b in batch_sizes]
+    for s, b in track(grid, "profile: latency (steps x batch size)"):
+        lat = measure_latency(lambda batch, s=s: predictor.module.predict(batch, steps=s), pools[b], warmup, repeats)
+        row = {"steps": s, "batch_size": b, **lat}
+        row["mAP"] = metrics[s]["mAP"] if with_metrics else None
+        rows.append(row)
     meta = {
         "checkpoint": str(predictor.path),
         "kind": predictor.kind,

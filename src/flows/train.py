@@ -34,13 +34,12 @@ from lightning.pytorch.loggers import CSVLogger, Logger
 from lightning.pytorch.utilities.rank_zero import rank_zero_info, rank_zero_only
 from omegaconf import DictConfig
 
+from flows.checkpoint.locations import CHECKPOINTS, EXPORT_DIR
 from flows.checkpoint.strict import mismatch_summary
 from flows.config import ConfigError, save_config, to_dict
 
-CHECKPOINTS = "checkpoints"
 LAST = "last.ckpt"
 BEST = "best.ckpt"
-EXPORT_DIR = "export"
 EXPORT_FINAL = "flows.ckpt"
 EXPORT_BEST = "best.ckpt"
 LOCK_NAME = ".fit.lock"
@@ -375,6 +374,9 @@ def fit(cfg: DictConfig, resume: str | None = None, module: pl.LightningModule |
     `overwrite` replaces a run already in run.dir; `per_launch_dir` (run.dir named per launch) lets
     `--resume last` continue the newest sibling run. Raises RunError / NonFiniteLossError.
     """
+    # stored absolute: a run directory (or a checkpoint) used from elsewhere still finds its data and itself
+    cfg.data.root = os.path.abspath(str(cfg.data.root))
+    cfg.run.dir = os.path.abspath(str(cfg.run.dir))
     ckpt_path = resolve_resume(resume, cfg, per_launch_dir)
     if ckpt_path is not None and resume == "last":
         # `last` continues that run in its own directory

@@ -19,7 +19,19 @@ def build_parser() -> argparse.ArgumentParser:
         register = getattr(module, "register", None)
         if register is not None:
             register(subparsers)
+    _add_no_progress(subparsers)
     return parser
+
+
+def _add_no_progress(subparsers: argparse._SubParsersAction) -> None:
+    """--no-progress on every (sub)command: one switch for every progress bar."""
+    from flows.cli._progress import add_no_progress
+
+    for parser in subparsers.choices.values():
+        add_no_progress(parser)
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                _add_no_progress(action)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -80,3 +80,12 @@ def comma_list(kind: Callable[[str], Any], what: str) -> Callable[[str], list]:
             raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got {text!r}") from e
 
     return parse
+
+
+def require_file(flag: str, path: str | None, noun: str = "file") -> None:
+    """FileNotFoundError naming the flag when `path` is not a file (checked before any heavy import)."""
+    import os
+
+    if path is not None and not os.path.isfile(path):
+        what = f"a directory, expected a {noun}" if os.path.isdir(path) else f"no such {noun}"
+        raise FileNotFoundError(f"{flag} {path}: {what}")

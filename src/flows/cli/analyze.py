@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import argparse
 
-from flows.cli._common import comma_list, device_arg, guarded, pick_device
+from flows.cli._common import comma_list, device_arg, guarded, pick_device, require_file
 
 KINDS = ("transport", "steps", "scale", "horizon", "density", "classes", "smoothness")
 
@@ -23,7 +23,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("kind", choices=KINDS)
     p.add_argument("--ckpt", required=True, help="training or exported checkpoint (a single model)")
-    p.add_argument("--data", required=True, help="prepared split directory with ground truth (e.g. data/val)")
+    from flows.cli._data import add_data_arg
+
+    add_data_arg(p, "--data", "--scenarios", required=True, help_suffix="; with ground truth (e.g. data/val)")
     p.add_argument("--out", default="analysis", help="output directory (default: ./analysis)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--max-scenes", type=int, default=None, help="analyse only the first N scenes")
@@ -43,17 +45,34 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run_analysis(args: argparse.Namespace):
     """Load the checkpoint(s), run the chosen analysis, return its AnalysisResult."""
-    from flows.analysis import classes, density, horizon, scale, smoothness, steps, transport
-    from flows.analysis.common import open_inputs
+    from flows.cli._data import prepared_split, scenario_source
+    from flows.cli._progress import progress_enabled
 
     if args.max_scenes is not None and args.max_scenes < 1:
         raise ValueError(f"--max-scenes must be >= 1, got {args.max_scenes}")
+    require_file("--ckpt", args.ckpt, "checkpoint file")
+    require_file("--reference-ckpt", args.reference_ckpt, "checkpoint file")
+    source = scenario_source(args.data, "--data")
+    with prepared_split(source, "val", progress_enabled(args)) as data:
+        return _analyze(args, data)
+
+
+def _analyze(args: argparse.Namespace, data):
+    from flows.analysis import classes, density, horizon, scale, smoothness, steps, transport
+    from flows.analysis.common import open_inputs
+    from flows.cli._progress import ProgressLoader
+
     device = pick_device(args.device)
-    inputs = open_inputs(args.ckpt, args.data, device, args.batch_size, args.max_scenes, args.seed)
+
+    def inputs_of(ckpt: str):
+        inputs = open_inputs(ckpt, data, device, args.batch_size, args.max_scenes, args.seed)
+        inputs.loader = ProgressLoader(inputs.loader, args, f"analyze {args.kind}")
+        inputs.data = " ".join(args.data)
+        return inputs
+
+    inputs = inputs_of(args.ckpt)
     if args.kind == "transport":
-        ref = None
-        if args.reference_ckpt:
-            ref = open_inputs(args.reference_ckpt, args.data, device, args.batch_size, args.max_scenes, args.seed)
+        ref = inputs_of(args.reference_ckpt) if args.reference_ckpt else None
         return transport.analyze(inputs, args.tau, ref)
     if args.kind == "steps":
         if args.timing_repeats < 1:

@@ -57,9 +57,21 @@ def _run(args: argparse.Namespace) -> int:
     payload = build_from_files(args.members, args.weights, aggregation=args.aggregation, ranking=args.ranking, merge_tol=args.merge_tol,
                                steps=args.steps, tau=args.tau, stacking=args.stacking)
     path = save_ensemble(payload, args.out)
+    _warn_identical(payload["members"])
     print(f"ensemble of {len(payload['members'])} members -> {path}")
     for record, w in zip(payload["members"], payload["weights"], strict=True):
         print(f"  {w:.4f}  {record['source']}")
     print(f"aggregation: {payload['aggregation']['method']} ranked by {payload['aggregation']['ranking']}, stacking: {payload['stacking']}, "
           f"inference: {payload['inference']}")
     return 0
+
+
+def _warn_identical(records: list[dict]) -> None:
+    """A warning on stderr for every pair of members with identical weights (the ensemble gains nothing from the copy)."""
+    import sys
+
+    from flows.ensemble.parameters import identical_pairs
+
+    for i, j in identical_pairs(records):
+        print(f"flows ensemble: warning: members {i + 1} ({records[i]['source']}) and {j + 1} ({records[j]['source']}) "
+              "have identical weights: the copy only changes the weighting, it adds no second opinion", file=sys.stderr)

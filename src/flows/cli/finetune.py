@@ -23,6 +23,7 @@ def _run(args: argparse.Namespace) -> int:
     from flows.cli.fit import _report
     from flows.finetune import finetune
 
-    result = finetune(args.source, args.config, args.overrides, overwrite=args.overwrite)
+    overrides = [*args.overrides, *(["callbacks.progress_bar=false"] if args.no_progress else [])]
+    result = finetune(args.source, args.config, overrides, overwrite=args.overwrite)
     _report(result)
     return 128 + result.signal if result.interrupted and result.signal else 0

@@ -30,7 +30,8 @@ def _run(args: argparse.Namespace) -> int:
 
     # the config (schema, values, data paths) is checked before torch and Lightning are imported: a typo
     # in an override is reported at once
-    raw = compose_config(args.config, args.overrides)
+    overrides = [*args.overrides, *(["callbacks.progress_bar=false"] if args.no_progress else [])]
+    raw = compose_config(args.config, overrides)
     per_launch = run_dir_is_per_launch(raw)
     cfg = resolve(raw)
     check_values(cfg)

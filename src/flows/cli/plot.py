@@ -1,4 +1,5 @@
-"""`flows plot`: one scenario's map, histories, ground truth and predicted modes to a PNG."""
+"""`flows plot --scenarios SPLIT_DIR|TFRECORD... --predictions P.npz --scenario-id ID --out fig.png`: one scenario's
+map, histories, ground truth and predicted modes to a PNG (from a prepared split or the scenario TFRecords)."""
 
 from __future__ import annotations
 
@@ -8,8 +9,10 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `plot` subcommand."""
-    p = subparsers.add_parser("plot", help="draw a scenario with its predictions to a PNG")
-    p.add_argument("--scenarios", nargs="+", required=True, help="Scenario TFRecord file(s)")
+    from flows.cli._data import add_data_arg
+
+    p = subparsers.add_parser("plot", help="draw a scenario with its predictions to a PNG", description=__doc__)
+    add_data_arg(p, "--scenarios", "--data", required=True)
     p.add_argument("--predictions", required=True, help="predictions npz (global frame)")
     p.add_argument("--scenario-id", required=True)
     p.add_argument("--out", required=True, help="output PNG")
@@ -24,22 +27,22 @@ def run(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
     import numpy as np
 
+    from data_prep.shards import ShardError
     from data_prep.tfrecord import TFRecordError
+    from flows.cli._data import scenario_source
     from flows.io.atomic import atomic_write
     from flows.io.predictions import PredictionsError, read_predictions
-    from flows.metrics.evaluate import iter_scenario_protos
-    from flows.plotting.scene import draw_scene, scenario_arrays
+    from flows.plotting.scene import draw_scene
 
     try:
+        source = scenario_source(args.scenarios, "--scenarios")
         pred = read_predictions(args.predictions)
-        scenario = next((s for s in iter_scenario_protos(args.scenarios) if s.scenario_id == args.scenario_id), None)
-        if scenario is None:
-            raise ValueError(f"scenario {args.scenario_id} not found in {', '.join(args.scenarios)}")
+        scene = _find_scene(args, source)
         rows = np.nonzero(pred["scenario_id"] == args.scenario_id)[0]
         if len(rows) == 0:
             raise ValueError(f"{args.predictions}: no predictions for scenario {args.scenario_id}")
-        arrays = scenario_arrays(scenario, pred["object_id"][rows].tolist())
-    except (PredictionsError, TFRecordError, ValueError, OSError) as err:
+        arrays = scene(pred["object_id"][rows].tolist())
+    except (PredictionsError, TFRecordError, ShardError, ValueError, OSError) as err:
         print(f"flows plot: error: {err}", file=sys.stderr)
         return 1
     score = pred["score"][rows].astype(np.float64)
@@ -58,3 +61,29 @@ def run(args: argparse.Namespace) -> int:
     plt.close(fig)
     print(f"wrote {args.out}")
     return 0
+
+
+def _find_scene(args: argparse.Namespace, source):
+    """--scenario-id's drawing arrays as a function of the target ids: from its prepared scene, or the first
+    matching proto (a bar over the scan); ValueError when it is not there."""
+    from functools import partial
+
+    from flows.plotting.scene import dump_arrays, scenario_arrays
+
+    if source.split_dir is not None:
+        from data_prep.dump import read_scene_global
+
+        try:
+            return partial(dump_arrays, read_scene_global(source.split_dir, args.scenario_id))
+        except KeyError:
+            raise ValueError(f"scenario {args.scenario_id} not found in {source.split_dir}") from None
+    from flows.cli._data import count_scenes
+    from flows.cli._progress import bar
+    from flows.metrics.evaluate import iter_scenario_protos
+
+    with bar(args, count_scenes(source), f"plot: looking for {args.scenario_id}") as progress:
+        for scenario in iter_scenario_protos(source.files):
+            if scenario.scenario_id == args.scenario_id:
+                return partial(scenario_arrays, scenario)
+            progress.update(1)
+    raise ValueError(f"scenario {args.scenario_id} not found in {', '.join(source.given)}")

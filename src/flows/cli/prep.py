@@ -28,6 +28,7 @@ Sub-commands:
 
 def _run(args: argparse.Namespace) -> int:
     from data_prep.prep import PrepError, run_prep
+    from flows.cli._progress import progress_enabled
 
     missing = [flag for flag, value in (("--input", args.input), ("--output", args.output),
                                         ("--split", args.split)) if value is None]
@@ -38,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = run_prep(
             args.input, args.output, args.split, workers=args.workers, shard_index=args.shard_index,
             num_shards=args.num_shards, on_error=args.on_error, scenes_per_shard=args.scenes_per_shard,
-            max_map_segments=args.max_map_segments, progress=not args.no_progress, overwrite=args.overwrite,
+            max_map_segments=args.max_map_segments, progress=progress_enabled(args), overwrite=args.overwrite,
         )
     except PrepError as exc:
         print(f"flows prep: {exc}", file=sys.stderr)
@@ -93,7 +94,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--scenes-per-shard", type=int, default=None,
                    help="cut an input file into shards of this many scenes (default: one shard per file)")
     p.add_argument("--max-map-segments", type=int, default=1024)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (it is off anyway when stdout is not a terminal)")
     p.add_argument("--overwrite", action="store_true",
                    help="prep into a directory that holds files prep did not write (they are left untouched)")
     p.set_defaults(func=_run)

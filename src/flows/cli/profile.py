@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from flows.cli._common import device_arg, guarded, pick_device
+from flows.cli._common import device_arg, guarded, pick_device, require_file
 from flows.io.atomic import atomic_write_text
 
 
@@ -24,7 +24,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("profile", help="latency and mAP vs inference steps and batch sizes (table, PNG, JSON)",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--ckpt", required=True, help="training, exported or ensemble checkpoint")
-    p.add_argument("--data", default=None, help="prepared split with ground truth (default: the config's data.root/val)")
+    from flows.cli._data import add_data_arg
+
+    add_data_arg(p, "--data", "--scenarios", help_suffix="; with ground truth for mAP (default: the config's data.root/val)")
     p.add_argument("--steps", default="1,2,4,8,16", help="inference step counts (default 1,2,4,8,16)")
     p.add_argument("--batch-sizes", default="1,4,16", help="latency batch sizes (default 1,4,16)")
     p.add_argument("--max-scenes", type=int, default=None, help="use only the first N scenes of the split")
@@ -38,19 +40,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 
-def _data_dir(args: argparse.Namespace, config: dict) -> Path | None:
-    """--data, else the config's data.root/val when it is prepared, else None (synthetic latency only)."""
+def _data_source(args: argparse.Namespace, config: dict):
+    """--data, else the config's data.root/val (relocated beside a moved run) when it is prepared, else None."""
+    from flows.checkpoint.locations import data_split_dir
+    from flows.cli._data import is_prepared_split, scenario_source
+
     if args.data:
-        data = Path(args.data)
-        if not (data / "manifest.json").is_file():
-            raise FileNotFoundError(f"--data {data}: not a prepared split (no manifest.json); run `flows prep`")
-        return data
-    d = config.get("data") or {}
-    if "root" in d:
-        data = Path(d["root"]) / str(d.get("val_split", "val"))
-        if (data / "manifest.json").is_file():
-            return data
-    return None
+        return scenario_source(args.data, "--data")
+    try:
+        data = data_split_dir(config, "val", args.ckpt)
+    except FileNotFoundError:
+        return None
+    return scenario_source([str(data)], "--data") if is_prepared_split(data) else None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -68,20 +69,28 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             print(f"flows profile: error: {name} must be >= 1 (got {value})", file=sys.stderr)
             return 2
+    require_file("--ckpt", args.ckpt, "checkpoint file")
+    from flows.cli._data import prepared_split, scenario_source
+    from flows.cli._progress import progress_enabled, tracker
+
+    if args.data:
+        scenario_source(args.data, "--data")  # a bad --data is reported before the checkpoint is loaded
     predictor = load_predictor(args.ckpt, device=pick_device(args.device))
-    data = _data_dir(args, predictor.config)
+    source = _data_source(args, predictor.config)
     out = Path(args.out) if args.out else Path(args.ckpt).resolve().parent / "profile"
     out.mkdir(parents=True, exist_ok=True)
     kwargs = dict(steps=steps, batch_sizes=batch_sizes, max_scenes=args.max_scenes, warmup=args.warmup,
-                  repeats=args.repeats, latency_scenes=args.latency_scenes)
-    if data is None:
+                  repeats=args.repeats, latency_scenes=args.latency_scenes, track=tracker(args))
+    if source is None:
         print("flows profile: no --data and no prepared data.root/val in the checkpoint's config: "
               "latency on synthetic scenes (flows synth), no mAP", file=sys.stderr)
         with synthetic_split(max(args.latency_scenes, 4)) as split:
             result = profile(predictor, split, with_metrics=False, **kwargs)
         result.meta["data"] = "synthetic (flows synth, temporary)"
     else:
-        result = profile(predictor, data, with_metrics=not args.latency_only, **kwargs)
+        with prepared_split(source, "val", progress_enabled(args)) as data:
+            result = profile(predictor, data, with_metrics=not args.latency_only, **kwargs)
+        result.meta["data"] = " ".join(source.given)
     table = format_profile_table(result)
     print(f"{args.ckpt} ({result.meta['kind']}) on {result.meta['data']}, device {result.meta['device']}:\n{table}")
     atomic_write_text(out / "profile.md", table + "\n")

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import sys
 import time
@@ -64,23 +63,15 @@ def run(args: argparse.Namespace) -> int:
         print(f"flows synth: --seed must be in 0 .. 2**32 - 1 (got {args.seed}; the scenario_id holds it in 8 hex digits)",
               file=sys.stderr)
         return 2
+    from flows.cli._progress import bar
+
     t0 = time.perf_counter()
-    paths = write_synth(args.out, args.num_scenes, args.seed, args.shards, args.workers)
+    with bar(args, args.num_scenes, "synth") as progress:
+        paths = write_synth(args.out, args.num_scenes, args.seed, args.shards, args.workers, on_scenes=progress.update)
     dt = time.perf_counter() - t0
     print(f"wrote {args.num_scenes} scenes to {len(paths)} file(s) in {args.out} "
           f"({dt:.1f} s, {args.num_scenes / max(dt, 1e-9):.0f} scenes/s)")
     return 0
-
-
-def expand(patterns: list[str]) -> list[str]:
-    """Files of the given paths or globs, sorted within each pattern; ValueError naming a pattern that matches nothing."""
-    files: list[str] = []
-    for pattern in patterns:
-        found = sorted(glob.glob(pattern)) if glob.has_magic(pattern) else [pattern]
-        if not found:
-            raise ValueError(f"--scenarios {pattern!r} matches no file")
-        files += [f for f in found if f not in files]
-    return files
 
 
 def run_oracle(args: argparse.Namespace) -> int:
@@ -89,6 +80,8 @@ def run_oracle(args: argparse.Namespace) -> int:
 
     from data_prep.synth.oracle import OracleError, oracle_files
     from data_prep.tfrecord import TFRecordError
+    from flows.cli._data import expand
+    from flows.cli._progress import progress_enabled
     from flows.io.atomic import atomic_write_text
     from flows.io.predictions import write_predictions
 
@@ -101,7 +94,7 @@ def run_oracle(args: argparse.Namespace) -> int:
     try:
         files = expand(args.scenarios)
         pred = oracle_files(files, args.samples, args.oracle_seed, args.oracle_workers,
-                            progress=not args.no_progress and sys.stderr.isatty())
+                            progress=progress_enabled(args))
     except (OracleError, TFRecordError, ValueError, OSError) as err:
         print(f"flows synth oracle: error: {err}", file=sys.stderr)
         return 1

@@ -33,6 +33,7 @@ class SubmissionMetadata:
     uses_camera_data: bool = False
     uses_public_model_pretraining: bool = False
     num_model_parameters: str = ""
+    public_model_names: list[str] = field(default_factory=list)
 
 
 def shard_name(index: int, count: int) -> str:
@@ -108,6 +109,7 @@ def build_submissions(
             uses_camera_data=meta.uses_camera_data,
             uses_public_model_pretraining=meta.uses_public_model_pretraining,
             num_model_parameters=meta.num_model_parameters,
+            public_model_names=list(meta.public_model_names),
         )
         for i in part.tolist():
             sid = scenario_ids[i]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 import torch
@@ -103,16 +103,20 @@ def iter_scenario_protos(paths: Sequence[str | os.PathLike]) -> Iterable:
 
 
 def evaluate_scenarios(
-    scenario_paths: Sequence[str | os.PathLike], pred: dict, source: str = "predictions"
+    scenario_paths: Sequence[str | os.PathLike], pred: dict, source: str = "predictions",
+    on_scenes: Callable[[int], None] | None = None,
 ) -> dict:
     """Report of validated predictions (global frame) against the scenarios of TFRecord files.
 
-    Raises PredictionsError listing every scenario/object not covered exactly.
+    Raises PredictionsError listing every scenario/object not covered exactly. `on_scenes(n)` is called
+    after each chunk of n scenes (a progress hook).
     """
     metric = MotionMetrics()
     matcher = PredictionMatcher(pred, source)
     for chunk in _chunks(iter_scenario_protos(scenario_paths), SCENE_CHUNK):
         _update(metric, matcher, from_scenarios(chunk), None)
+        if on_scenes is not None:
+            on_scenes(len(chunk))
     matcher.check()
     return metric.compute()
 
@@ -125,8 +129,10 @@ def global_to_scene(trajectory: torch.Tensor, origin: torch.Tensor) -> torch.Ten
     return torch.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], dim=-1)
 
 
-def evaluate_split(pred: dict, data_dir: str | os.PathLike, source: str = "predictions") -> dict:
-    """Report of validated predictions (global frame) against the targets of a prepared split."""
+def evaluate_split(pred: dict, data_dir: str | os.PathLike, source: str = "predictions",
+                   on_scenes: Callable[[int], None] | None = None) -> dict:
+    """Report of validated predictions (global frame) against the targets of a prepared split (`on_scenes`: as
+    evaluate_scenarios)."""
     from data_prep.shards import open_split
 
     split = open_split(data_dir)
@@ -140,6 +146,8 @@ def evaluate_split(pred: dict, data_dir: str | os.PathLike, source: str = "predi
             return global_to_scene(trajectory, origins[gt.scene_index])
 
         _update(metric, matcher, from_scene_records(chunk), to_scene)
+        if on_scenes is not None:
+            on_scenes(len(chunk))
     matcher.check()
     return metric.compute()
 

@@ -98,6 +98,24 @@ def scenario_arrays(scenario, object_ids: Sequence[int]) -> dict:
             "gt_future": future.reshape(len(object_ids), -1, 2), "gt_valid": future_valid.reshape(len(object_ids), -1)}
 
 
+def dump_arrays(scene: dict, object_ids: Sequence[int]) -> dict:
+    """Arrays for `draw_scene` from a prepared scene in the global frame (`data_prep.dump.scene_to_global`),
+    targets in `object_ids` order (the same drawing as `scenario_arrays` of its proto, from the shards)."""
+    valid = np.asarray(scene["map_point_valid"], dtype=bool)
+    points = np.asarray(scene["map_points_xy"], dtype=np.float64)
+    polylines = [points[m][valid[m]] for m in range(len(points)) if valid[m].any()]
+    kinds = [map_kind(int(scene["map_types"][m])) for m in range(len(points)) if valid[m].any()]
+    targets = {int(t): i for i, t in enumerate(np.asarray(scene["target_track_ids"]).tolist())}
+    missing = [o for o in object_ids if int(o) not in targets]
+    if missing:
+        raise ValueError(f"scenario {scene['scenario_id']}: no target with object id {missing}")
+    rows = [targets[int(o)] for o in object_ids]
+    return {"map_polylines": polylines, "map_kinds": kinds, "history": np.asarray(scene["history_xy"], dtype=np.float64),
+            "history_valid": np.asarray(scene["history_valid"], dtype=bool),
+            "gt_future": np.asarray(scene["future_xy"], dtype=np.float64)[rows].reshape(len(rows), -1, 2),
+            "gt_valid": np.asarray(scene["future_valid"], dtype=bool)[rows].reshape(len(rows), -1)}
+
+
 def map_kind(code: int) -> str:
     """A map type code (docs/contracts.md section 1) -> its MAP_STYLE kind."""
     if ROAD_LINE_BASE <= code < ROAD_EDGE_BASE:
