@@ -55,7 +55,8 @@ optim:
   weight_decay: 0.01
   schedule: cosine
   warmup_steps: 50
-  total_steps: 1500        # cosine length in steps: the demo stops on time (--minutes), not on epochs
+  total_steps: null        # the schedule follows trainer.max_steps (or max_epochs); `python -m flows.demo`, which
+                           # stops on time (--minutes), sets optim.total_steps=1500 itself
   ema_decay: 0.99
 
 trainer:

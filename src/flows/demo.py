@@ -25,6 +25,8 @@ from flows.io.atomic import atomic_write_text
 
 SUMMARY_KEYS = ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "soft_mAP")
 DEMO_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "demo.yaml"
+# the cosine schedule of a demo stopped by --minutes (measured: ~1.5-3.5 steps/s for 10 minutes on 2 busy cores)
+DEMO_SCHEDULE_STEPS = 1500
 
 
 def _env(name: str, default: Any, cast=int) -> Any:
@@ -164,10 +166,12 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = out / "run"
     seconds = int(args.minutes * 60)
     max_time = f"00:{seconds // 3600:02d}:{(seconds % 3600) // 60:02d}:{seconds % 60:02d}"
+    # a run stopped by the clock has no step count for the cosine schedule to follow: its length is given
+    schedule = [f"optim.total_steps={DEMO_SCHEDULE_STEPS}"] if args.max_steps <= 0 else []
     # the demo owns out/run: each demo trains afresh
     _run(["fit", "--overwrite", "--config", args.config, f"data.root={data}", f"run.dir={run_dir}", f"seed={args.seed}",
           f"trainer.max_epochs={args.max_epochs}", f"trainer.max_steps={args.max_steps}",
-          f"trainer.max_time={max_time}", *extra])
+          f"trainer.max_time={max_time}", *schedule, *extra])
 
     from flows.evaluation import eval_loader, evaluate_loader, load_predictor
     from flows.metrics.report import format_table

@@ -21,6 +21,7 @@ import contextlib
 import fcntl
 import os
 import secrets
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +45,11 @@ EXPORT_FINAL = "flows.ckpt"
 EXPORT_BEST = "best.ckpt"
 LOCK_NAME = ".fit.lock"
 WANDB_ID_FILE = "wandb_id.txt"
+# Trainer arguments whose value 1.0 is Lightning's default for "not given"
+LIGHTNING_UNSET = ("limit_train_batches", "limit_val_batches", "val_check_interval")
+# Lightning's warning about modules in eval mode at the start of training: the EMA teacher is kept in
+# eval mode on purpose (it never uses dropout); `check_eval_modules` warns about any other module instead
+EVAL_MODE_WARNING = r"Found \d+ module\(s\) in eval mode at the start of training"
 
 
 class RunError(RuntimeError):
@@ -163,6 +169,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
     from flows.callbacks.export import InferenceExport
     from flows.callbacks.grad_norm import GradNormLogger
     from flows.callbacks.last_checkpoint import FinalStepCheckpoint
+    from flows.callbacks.last_step_log import LastStepLog
     from flows.callbacks.preemption import PreemptionCheckpoint
     from flows.callbacks.run_record import RunRecord
     from flows.callbacks.step_seed import StepSeed
@@ -172,7 +179,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
     from flows.callbacks.finite_loss import FiniteLossGuard
 
     callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed)), FinalStepCheckpoint(paths["last"]),
-                                 FiniteLossGuard(paths["last"])]
+                                 FiniteLossGuard(paths["last"]), LastStepLog()]
     if cb.metrics and with_validation:
         from flows.callbacks.validation_metrics import ValidationMetrics
 
@@ -233,6 +240,10 @@ def build_trainer(cfg: DictConfig, run_dir: Path, callbacks: list[Callback], log
     kwargs.pop("compile")
     if kwargs.get("max_time") is None:
         kwargs.pop("max_time", None)
+    for key in LIGHTNING_UNSET:
+        # Lightning's own default given explicitly: it only prints "Trainer(key=1.0) was configured so ..."
+        if key in kwargs and isinstance(kwargs[key], float) and kwargs[key] == 1.0:
+            kwargs.pop(key)
     strategy = kwargs.get("strategy")
     if strategy == "ddp" and kwargs.get("accelerator") == "cpu":
         from lightning.pytorch.strategies import DDPStrategy
@@ -246,6 +257,9 @@ def build_trainer(cfg: DictConfig, run_dir: Path, callbacks: list[Callback], log
         # no ModelCheckpoint configured -> none at all (Lightning would add a default one under logs/)
         enable_checkpointing=any(isinstance(c, ModelCheckpoint) for c in callbacks),
         enable_progress_bar=bool(cfg.callbacks.progress_bar),
+        # Lightning's summary counts the EMA copy as a second model and prints "0 Total Flops" on CPU:
+        # `parameter_summary` says what is trained instead
+        enable_model_summary=False,
         use_distributed_sampler=False,
         plugins=[*_plugins(), AtomicCheckpointIO()],
     )
@@ -406,8 +420,12 @@ def _fit_locked(cfg: DictConfig, run_dir: Path, ckpt_path: str | None, module: p
     paths = run_paths(run_dir)
     interrupted = False
     signum: int | None = None
+    rank_zero_info(parameter_summary(module))
+    check_eval_modules(module)
     try:
-        trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=EVAL_MODE_WARNING)
+            trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except SIGTERMException:
         import signal
 
@@ -441,3 +459,30 @@ def check_config_for_fit(cfg: DictConfig) -> None:
     if int(read_manifest(train).get("num_scenes", 0)) == 0:
         raise ConfigError(f"data.root={root}: the train split {train / 'manifest.json'} holds 0 scenes "
                           "(every input record was skipped?): nothing to train on")
+
+
+def _count(module: torch.nn.Module | None, trainable: bool = False) -> int:
+    if module is None:
+        return 0
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable)
+
+
+def parameter_summary(module: pl.LightningModule) -> str:
+    """One line: the trained parameters per part of the model, and the EMA copy apart (it is not trained)."""
+    model = getattr(module, "model", module)
+    parts = ", ".join(f"{name} {_count(child):,}" for name, child in model.named_children() if _count(child))
+    line = f"model: {_count(model, trainable=True):,} trainable of {_count(model):,} parameters ({parts})"
+    ema = getattr(module, "ema_model", None)
+    if ema is not None:
+        line += f"; EMA teacher: a copy of {_count(ema):,} (updated by averaging, not by the optimiser)"
+    return line
+
+
+def check_eval_modules(module: pl.LightningModule) -> None:
+    """Warn about modules in eval mode at the start of fit other than the EMA teacher (kept in eval mode on purpose)."""
+    ema = getattr(module, "ema_model", None)
+    skip = {id(m) for m in ema.modules()} if ema is not None else set()
+    stray = [name for name, m in module.named_modules() if not m.training and id(m) not in skip]
+    if stray:
+        warnings.warn(f"{len(stray)} module(s) in eval mode at the start of training (dropout and the like "
+                      f"off while training): {', '.join(stray[:8])}", stacklevel=2)
