@@ -146,20 +146,20 @@ def from_scene_records(records: Sequence[dict]) -> TargetGroundTruth:
     parts: dict[str, list] = {k: [] for k in ("type", "states", "valid", "size", "scene", "row", "id")}
     for i, rec in enumerate(records):
         rows = len(rec["track_ids"])
-        boxes[i, :rows] = torch.as_tensor(np.asarray(rec["box_future"], dtype=np.float64))
-        current_valid = torch.as_tensor(np.asarray(rec["history_valid"])[:, -1])
-        box_valid[i, :rows] = torch.as_tensor(np.asarray(rec["box_future_valid"])) & current_valid[:, None]
-        target = torch.as_tensor(np.asarray(rec["target_index"], dtype=np.int64))
-        history = torch.as_tensor(np.asarray(rec["history"], dtype=np.float64))[target, -1]  # [N, 9]
+        boxes[i, :rows] = torch.as_tensor(np.array(rec["box_future"], dtype=np.float64))
+        current_valid = torch.as_tensor(np.array(rec["history_valid"])[:, -1])
+        box_valid[i, :rows] = torch.as_tensor(np.array(rec["box_future_valid"])) & current_valid[:, None]
+        target = torch.as_tensor(np.array(rec["target_index"], dtype=np.int64))
+        history = torch.as_tensor(np.array(rec["history"], dtype=np.float64))[target, -1]  # [N, 9]
         current = history[:, [0, 1, 6, 7, 8]]
-        future = torch.as_tensor(np.asarray(rec["future"], dtype=np.float64))
+        future = torch.as_tensor(np.array(rec["future"], dtype=np.float64))
         parts["states"].append(torch.cat([current[:, None], future], dim=1))
-        parts["valid"].append(torch.cat([current_valid[target, None], torch.as_tensor(np.asarray(rec["future_valid"]))], 1))
+        parts["valid"].append(torch.cat([current_valid[target, None], torch.as_tensor(np.array(rec["future_valid"]))], 1))
         parts["size"].append(boxes[i, target, :, 2:4])
-        parts["type"].append(torch.as_tensor(np.asarray(rec["object_types"], dtype=np.int64))[target])
+        parts["type"].append(torch.as_tensor(np.array(rec["object_types"], dtype=np.int64))[target])
         parts["scene"].append(torch.full((len(target),), i, dtype=torch.int64))
         parts["row"].append(target)
-        parts["id"].append(torch.as_tensor(np.asarray(rec["track_ids"], dtype=np.int64))[target])
+        parts["id"].append(torch.as_tensor(np.array(rec["track_ids"], dtype=np.int64))[target])
     def cat(name: str, shape: tuple, dtype: torch.dtype) -> torch.Tensor:
         return torch.cat(parts[name]) if parts[name] else torch.zeros(shape, dtype=dtype)
     return TargetGroundTruth(
