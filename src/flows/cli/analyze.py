@@ -21,13 +21,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add the `analyze` subcommand."""
     p = subparsers.add_parser("analyze", help="the paper's tables and figures for a checkpoint on a split",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("kind", choices=KINDS)
+    p.add_argument("kind", choices=KINDS, help="which analysis (see above)")
     p.add_argument("--ckpt", required=True, help="training or exported checkpoint (a single model)")
     from flows.cli._data import add_data_arg
 
     add_data_arg(p, "--data", "--scenarios", required=True, help_suffix="; with ground truth (e.g. data/val)")
     p.add_argument("--out", default="analysis", help="output directory (default: ./analysis)")
-    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the checkpoint config's data.eval_batch_size)")
     p.add_argument("--max-scenes", type=int, default=None, help="analyse only the first N scenes")
     p.add_argument("--seed", type=int, default=0, help="seed of the Gaussian draws and anchor noise (default 0)")
     p.add_argument("--tau", type=float, default=None, help="anchor temperature (default: the checkpoint's inference.tau)")

@@ -14,7 +14,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("plot", help="draw a scenario with its predictions to a PNG", description=__doc__)
     add_data_arg(p, "--scenarios", "--data", required=True)
     p.add_argument("--predictions", required=True, help="predictions npz (global frame)")
-    p.add_argument("--scenario-id", required=True)
+    p.add_argument("--scenario-id", required=True, help="the scenario to draw (its scenario_id)")
     p.add_argument("--out", required=True, help="output PNG")
     p.set_defaults(func=run)
 

@@ -17,8 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--ckpt", required=True, help="training, exported or ensemble checkpoint")
     add_data_arg(p, "--data", "--scenarios", required=True)
     p.add_argument("--out", required=True, help="predictions .npz")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--num-workers", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the checkpoint config's data.eval_batch_size)")
+    p.add_argument("--num-workers", type=int, default=None, help="data loader worker processes (default: the checkpoint config's data.num_workers)")
     device_arg(p)
     p.set_defaults(func=guarded("predict", _run))
 

@@ -19,8 +19,8 @@ def add_eval_args(p: argparse.ArgumentParser, default_split: str) -> None:
     add_data_arg(p, "--data", "--scenarios",
                  help_suffix=f"; default: the run config's data.root/{default_split}, found beside the run if it moved")
     p.add_argument("--json", default=None, help="write the metrics report here (breakdowns, by_object_type, by_horizon, average)")
-    p.add_argument("--batch-size", type=int, default=None)
-    p.add_argument("--num-workers", type=int, default=None)
+    p.add_argument("--batch-size", type=int, default=None, help="scenes per batch (default: the checkpoint config's data.eval_batch_size)")
+    p.add_argument("--num-workers", type=int, default=None, help="data loader worker processes (default: the checkpoint config's data.num_workers)")
     device_arg(p)
 
 
