@@ -16,7 +16,8 @@ from flows.cli import main
 
 MAX_STEPS = 4
 # the framework's own noise in every fit before issue 14
-NOISE = ("was configured so", "Total Flops", "module(s) in eval mode", "modules in eval mode")
+NOISE = ("was configured so", "Total Flops", "module(s) in eval mode", "modules in eval mode",
+         "smaller than the logging interval")
 
 
 @pytest.fixture(scope="module")

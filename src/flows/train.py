@@ -50,6 +50,9 @@ LIGHTNING_UNSET = ("limit_train_batches", "limit_val_batches", "val_check_interv
 # Lightning's warning about modules in eval mode at the start of training: the EMA teacher is kept in
 # eval mode on purpose (it never uses dropout); `check_eval_modules` warns about any other module instead
 EVAL_MODE_WARNING = r"Found \d+ module\(s\) in eval mode at the start of training"
+# Lightning's advice for epochs shorter than log_every_n_steps: LastStepLog logs the final step anyway, and
+# epoch-level values are logged at each epoch's end whatever the interval
+SHORT_EPOCH_WARNING = r"The number of training batches \(\d+\) is smaller than the logging interval"
 
 
 class RunError(RuntimeError):
@@ -425,6 +428,7 @@ def _fit_locked(cfg: DictConfig, run_dir: Path, ckpt_path: str | None, module: p
     try:
         with warnings.catch_warnings():
             warnings.filterwarnings("ignore", message=EVAL_MODE_WARNING)
+            warnings.filterwarnings("ignore", message=SHORT_EPOCH_WARNING)
             trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
     except SIGTERMException:
         import signal
