@@ -20,10 +20,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from flows.cli._common import require_file
+
+    overrides = [*args.overrides, *(["callbacks.progress_bar=false"] if args.no_progress else [])]
+    require_file("--from", args.source, "checkpoint file")
+    if args.config is not None:
+        from flows.config.checks import check_values
+        from flows.config.compose import compose_config, resolve
+
+        # a bad key or value is reported before torch is imported (the stored config needs the checkpoint)
+        check_values(resolve(compose_config(args.config, overrides)))
     from flows.cli.fit import _report
     from flows.finetune import finetune
 
-    overrides = [*args.overrides, *(["callbacks.progress_bar=false"] if args.no_progress else [])]
     result = finetune(args.source, args.config, overrides, overwrite=args.overwrite)
     _report(result)
     return 128 + result.signal if result.interrupted and result.signal else 0
