@@ -46,6 +46,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _run(args: argparse.Namespace) -> int:
     import os
 
+    from flows.cli._common import require_file
+
+    for member in args.members:
+        require_file("member", member, "checkpoint file")  # before torch is imported
     from flows.checkpoint.errors import CheckpointError
     from flows.ensemble.io import build_from_files, save_ensemble
 
