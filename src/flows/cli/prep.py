@@ -28,6 +28,7 @@ Sub-commands:
 
 def _run(args: argparse.Namespace) -> int:
     from data_prep.prep import PrepError, run_prep
+    from flows.cli._progress import progress_enabled
 
     missing = [flag for flag, value in (("--input", args.input), ("--output", args.output),
                                         ("--split", args.split)) if value is None]
@@ -38,7 +39,7 @@ def _run(args: argparse.Namespace) -> int:
         summary = run_prep(
             args.input, args.output, args.split, workers=args.workers, shard_index=args.shard_index,
             num_shards=args.num_shards, on_error=args.on_error, scenes_per_shard=args.scenes_per_shard,
-            max_map_segments=args.max_map_segments, progress=not args.no_progress, overwrite=args.overwrite,
+            max_map_segments=args.max_map_segments, progress=progress_enabled(args), overwrite=args.overwrite,
         )
     except PrepError as exc:
         print(f"flows prep: {exc}", file=sys.stderr)
@@ -84,7 +85,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--input", help="glob of TFRecord files of Scenario protos (quote it)")
     p.add_argument("--output", help="output directory of the split")
-    p.add_argument("--split", choices=["train", "val", "test"])
+    p.add_argument("--split", choices=["train", "val", "test"], help="train / val (with ground truth) / test (history only)")
     p.add_argument("--workers", type=int, default=1, help="processes (one input file each)")
     p.add_argument("--shard-index", type=int, default=0, help="this job's index in [0, --num-shards)")
     p.add_argument("--num-shards", type=int, default=1, help="number of jobs the inputs are split across")
@@ -92,18 +93,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="corrupt record: skip it (logged in the manifest) or stop (default)")
     p.add_argument("--scenes-per-shard", type=int, default=None,
                    help="cut an input file into shards of this many scenes (default: one shard per file)")
-    p.add_argument("--max-map-segments", type=int, default=1024)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--max-map-segments", type=int, default=1024, help="map segments kept per scene, nearest the targets first (default 1024)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (it is off anyway when stdout is not a terminal)")
     p.add_argument("--overwrite", action="store_true",
                    help="prep into a directory that holds files prep did not write (they are left untouched)")
     p.set_defaults(func=_run)
     sub = p.add_subparsers(dest="prep_command", metavar="{dump,merge}")
     d = sub.add_parser("dump", help="one prepared scene back in the global frame, as npz")
     d.add_argument("--data", required=True, help="prepared split directory (with manifest.json)")
-    d.add_argument("--scenario-id", required=True)
+    d.add_argument("--scenario-id", required=True, help="the scene to write (its scenario_id)")
     d.add_argument("--out", required=True, help="output .npz")
     d.set_defaults(func=_dump)
     m = sub.add_parser("merge", help="merge the partial manifests of --num-shards jobs")
     m.add_argument("--output", required=True, help="the split directory the jobs wrote")
-    m.add_argument("--num-shards", type=int, required=True)
+    m.add_argument("--num-shards", type=int, required=True, help="the --num-shards the jobs ran with")
     m.set_defaults(func=_merge)
