@@ -11,7 +11,9 @@ model:
     enabled: false
   field:
     enabled: true
-    # A white-noise N(0, I) start is only cancelled by a per-step output: the smooth spline head
-    # cannot remove it (one-step outputs would stay as rough as the noise), so these fields keep the raw T x 2 output.
-    output_control_points: 0
+    # From a white-noise N(0, I) start the head predicts the path's end (x-prediction) instead of a
+    # displacement that would have to cancel the noise step by step: measured on the bench (seed 0),
+    # one-step minADE 5.24 -> 2.23 m (Gaussian CFM), 5.29 -> 2.34 m (field only) (docs/decisions.md).
+    parametrization: endpoint
+    endpoint_reference: zero
     consistency: false
