@@ -78,13 +78,20 @@ def build_finetune_module(source: str | os.PathLike, cfg: DictConfig):
     return module, src
 
 
+def finetune_run_config(source: str | os.PathLike, config_path: str | None, overrides: list[str]) -> DictConfig:
+    """The finetune's resolved config: `finetune_config`, its source, and this launch's provenance."""
+    from flows.config.provenance import stamp
+
+    cfg = finetune_config(source_predictor(source).config, config_path, overrides)
+    cfg.finetune.source = str(source)
+    return stamp(cfg, config_path, overrides)
+
+
 def finetune(source: str | os.PathLike, config_path: str | None, overrides: list[str], overwrite: bool = False):
     """Run a finetune (new optimizer and schedule) and return the RunResult (`overwrite`: see `flows.train.fit`)."""
     from flows.train import check_config_for_fit, fit
 
-    src_cfg = source_predictor(source).config
-    cfg = finetune_config(src_cfg, config_path, overrides)
-    cfg.finetune.source = str(source)
+    cfg = finetune_run_config(source, config_path, overrides)
     check_config_for_fit(cfg)
     module, _ = build_finetune_module(source, cfg)
     return fit(cfg, module=module, overwrite=overwrite)

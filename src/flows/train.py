@@ -4,7 +4,7 @@ Every run writes into `run.dir`: `config.yaml` (resolved), `checkpoints/last.ckp
 at the end of fit, on SIGTERM/SIGUSR1/SIGINT and at the first non-finite loss),
 `checkpoints/best.ckpt` (on `callbacks.checkpoint.monitor`), `export/flows.ckpt` (inference
 checkpoint, end of fit) and `export/best.ckpt` (on each new best), `plots/`, `logs/` (CSV, one
-`version_i` per launch) and `wandb/`.
+`version_i` per launch), `tensorboard/` (with `logger.tensorboard.enabled`) and `wandb/`.
 
 A run directory is never silently reused: a fit into a `run.dir` that already holds a run (any
 checkpoint or export) needs
@@ -45,6 +45,7 @@ EXPORT_FINAL = "flows.ckpt"
 EXPORT_BEST = "best.ckpt"
 LOCK_NAME = ".fit.lock"
 WANDB_ID_FILE = "wandb_id.txt"
+TENSORBOARD_DIR = "tensorboard"
 
 
 class RunError(RuntimeError):
@@ -62,6 +63,8 @@ class RunResult:
     interrupted: bool
     global_step: int
     signal: int | None = None  # the signal that interrupted the run (SIGTERM, SIGUSR1, SIGINT), if any
+    monitor: str | None = None  # callbacks.checkpoint.monitor, when best.ckpt is kept
+    best_score: float | None = None  # its best value (the one best.ckpt holds)
 
 
 class AtomicCheckpointIO(TorchCheckpointIO):
@@ -122,10 +125,15 @@ def build_module(cfg: DictConfig, normalization: dict | None) -> pl.LightningMod
 
 
 def build_loggers(cfg: DictConfig, run_dir: Path, resume_wandb: bool = False) -> list[Logger]:
-    """CSV (always safe) and wandb (offline unless WANDB_MODE or logger.wandb.mode says otherwise)."""
+    """CSV (always safe), TensorBoard, and wandb (offline unless WANDB_MODE or logger.wandb.mode says otherwise)."""
     loggers: list[Logger] = []
     if cfg.logger.csv.enabled:
         loggers.append(CSVLogger(save_dir=str(run_dir), name="logs"))
+    if cfg.logger.tensorboard.enabled:
+        from lightning.pytorch.loggers import TensorBoardLogger
+
+        # no hp_metric placeholder scalar: the hyperparameters are in config.yaml
+        loggers.append(TensorBoardLogger(save_dir=str(run_dir), name=TENSORBOARD_DIR, default_hp_metric=False))
     if cfg.logger.wandb.enabled:
         loggers.append(_wandb_logger(cfg, run_dir, resume=resume_wandb))
     return loggers
@@ -167,13 +175,14 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
     from flows.callbacks.preemption import PreemptionCheckpoint
     from flows.callbacks.run_record import RunRecord
     from flows.callbacks.step_seed import StepSeed
+    from flows.callbacks.wall_clock import WallClock
 
     cb = cfg.callbacks
     paths = run_paths(run_dir)
     from flows.callbacks.finite_loss import FiniteLossGuard
 
     callbacks: list[Callback] = [RunRecord(to_dict(cfg)), StepSeed(int(cfg.seed)), FinalStepCheckpoint(paths["last"]),
-                                 FiniteLossGuard(paths["last"])]
+                                 FiniteLossGuard(paths["last"]), WallClock()]
     if cb.metrics and with_validation:
         from flows.callbacks.validation_metrics import ValidationMetrics
 
@@ -190,7 +199,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
                                          every_n_epochs=cb.plots.every_n_epochs))
     if cb.grad_norm:
         callbacks.append(GradNormLogger())
-    if cb.lr_monitor and (cfg.logger.csv.enabled or cfg.logger.wandb.enabled):
+    if cb.lr_monitor and (cfg.logger.csv.enabled or cfg.logger.wandb.enabled or cfg.logger.tensorboard.enabled):
         callbacks.append(LearningRateMonitor(logging_interval="step"))
     if cb.progress_bar:
         callbacks.append(TQDMProgressBar(refresh_rate=cb.progress_refresh_rate))
@@ -424,7 +433,10 @@ def _fit_locked(cfg: DictConfig, run_dir: Path, ckpt_path: str | None, module: p
         rank_zero_info(f"pre-empted: checkpoint saved to {paths['last']}; continue with --resume {paths['last']}")
     best = paths["best"] if paths["best"].is_file() else None
     export = paths["export"] if paths["export"].is_file() else None
-    return RunResult(run_dir, paths["last"], best, export, interrupted, int(trainer.global_step), signum)
+    monitored = [c for c in callbacks if isinstance(c, ModelCheckpoint) and c.monitor and c.best_model_score is not None]
+    score = float(monitored[0].best_model_score) if monitored else None
+    return RunResult(run_dir, paths["last"], best, export, interrupted, int(trainer.global_step), signum,
+                     monitor=monitored[0].monitor if monitored else None, best_score=score)
 
 
 def check_config_for_fit(cfg: DictConfig) -> None:

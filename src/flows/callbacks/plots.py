@@ -83,7 +83,21 @@ class PredictionPlots(Callback):
         with atomic_write(self.directory / "val_latest.png") as handle:
             handle.write(path.read_bytes())
         self.saved.append(path)
-        for logger in trainer.loggers:
-            log_image = getattr(logger, "log_image", None)
-            if callable(log_image):
-                log_image(key="val/predictions", images=[str(path)], step=trainer.global_step)
+        log_figure(trainer, path)
+
+
+def log_figure(trainer: pl.Trainer, path: Path, key: str = "val/predictions") -> None:
+    """The PNG at `path` to every logger that takes images (TensorBoard: add_image; wandb: log_image)."""
+    from lightning.pytorch.loggers import TensorBoardLogger
+
+    for logger in trainer.loggers:
+        if isinstance(logger, TensorBoardLogger):
+            import matplotlib.image as mpimg
+
+            image = mpimg.imread(str(path))[..., :3]  # [H, W, 3] floats in [0, 1]
+            logger.experiment.add_image(key, image, global_step=trainer.global_step, dataformats="HWC")
+            logger.experiment.flush()
+            continue
+        log_image = getattr(logger, "log_image", None)
+        if callable(log_image):
+            log_image(key=key, images=[str(path)], step=trainer.global_step)

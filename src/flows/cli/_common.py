@@ -13,6 +13,19 @@ def add_config_args(parser: argparse.ArgumentParser, required: bool = True) -> N
     parser.add_argument("--config", required=required, help="config YAML (e.g. configs/demo.yaml)")
     parser.add_argument("overrides", nargs="*", metavar="KEY=VALUE",
                         help="dotlist overrides (trainer.max_steps=100) or group choices (trainer=cpu)")
+    add_print_config_arg(parser)
+
+
+def add_print_config_arg(parser: argparse.ArgumentParser) -> None:
+    """--print-config: print the resolved config (YAML) and exit."""
+    parser.add_argument("--print-config", action="store_true", help="print the resolved config (YAML) and exit")
+
+
+def print_config(cfg: Any) -> None:
+    """The resolved config as YAML on stdout."""
+    from omegaconf import OmegaConf
+
+    print(OmegaConf.to_yaml(cfg, resolve=True), end="")
 
 
 def expected_errors() -> tuple[type[BaseException], ...]:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from flows.cli._common import guarded
+from flows.cli._common import add_print_config_arg, guarded, print_config
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -16,13 +16,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="dotlist overrides")
     p.add_argument("--overwrite", action="store_true",
                    help="start afresh in a run.dir that already holds a run (its checkpoints, exports and config are deleted)")
+    add_print_config_arg(p)
     p.set_defaults(func=guarded("finetune", _run))
 
 
 def _run(args: argparse.Namespace) -> int:
     from flows.cli.fit import _report
-    from flows.finetune import finetune
+    from flows.finetune import finetune, finetune_run_config
 
+    if args.print_config:
+        print_config(finetune_run_config(args.source, args.config, args.overrides))
+        return 0
     result = finetune(args.source, args.config, args.overrides, overwrite=args.overwrite)
     _report(result)
     return 128 + result.signal if result.interrupted and result.signal else 0

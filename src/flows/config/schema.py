@@ -158,11 +158,19 @@ class CSVConfig:
 
 
 @dataclass
+class TensorBoardConfig:
+    """TensorBoard logger: event files under run.dir/tensorboard/version_i (`tensorboard --logdir run.dir`)."""
+
+    enabled: bool = False
+
+
+@dataclass
 class LoggerConfig:
     """Loggers of a run."""
 
     wandb: WandbConfig = field(default_factory=WandbConfig)
     csv: CSVConfig = field(default_factory=CSVConfig)
+    tensorboard: TensorBoardConfig = field(default_factory=TensorBoardConfig)
 
 
 @dataclass
@@ -171,6 +179,17 @@ class FinetuneConfig:
 
     freeze: list[str] = field(default_factory=list)
     source: str | None = None  # the checkpoint the weights came from (set by `flows finetune --from`)
+
+
+@dataclass
+class ProvenanceConfig:
+    """How the run was launched; stamped by `flows fit` / `flows finetune` (flows.config.provenance), not set by hand."""
+
+    config_file: str | None = None
+    overrides: list[str] = field(default_factory=list)
+    git_commit: str | None = None  # of the checkout holding the flows source (None: an installed package)
+    git_dirty: bool | None = None  # tracked files changed since that commit
+    versions: dict[str, str] = field(default_factory=dict)  # torch, lightning, torchmetrics, numpy
 
 
 @dataclass
@@ -184,6 +203,7 @@ class FlowsConfigBase:
     callbacks: CallbacksConfig = field(default_factory=CallbacksConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     finetune: FinetuneConfig = field(default_factory=FinetuneConfig)
+    provenance: ProvenanceConfig = field(default_factory=ProvenanceConfig)
 
 
 def _annotation_of(value: Any) -> Any:
