@@ -16,6 +16,7 @@ callbacks:
     enabled: true
     num_scenes: 4
     every_n_epochs: 1
+    max_panels: 8
   preemption:
     enabled: true
     signals: [SIGTERM, SIGUSR1]

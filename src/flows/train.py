@@ -196,7 +196,7 @@ def build_callbacks(cfg: DictConfig, run_dir: Path, with_validation: bool = True
         from flows.callbacks.plots import PredictionPlots
 
         callbacks.append(PredictionPlots(paths["plots"], num_scenes=cb.plots.num_scenes,
-                                         every_n_epochs=cb.plots.every_n_epochs))
+                                         every_n_epochs=cb.plots.every_n_epochs, max_panels=cb.plots.max_panels))
     if cb.grad_norm:
         callbacks.append(GradNormLogger())
     if cb.lr_monitor and (cfg.logger.csv.enabled or cfg.logger.wandb.enabled or cfg.logger.tensorboard.enabled):

@@ -1,73 +1,47 @@
-"""PNG grid of fixed validation scenes each validation epoch: map, histories, ground truth, 6 modes.
+"""Panels of fixed validation scenes each validation epoch: one per target, drawn by `flows.plotting.scene`.
 
 The scenes are the first ones of the (in-order) validation loader, so every epoch shows the same
-scenes. Drawn in the scene frame from the batch itself (tokens' poses + local-frame features) by
-`flows.plotting.scene.draw_scene`, the drawer `flows plot` uses.
-Saved as `plots/val_epoch{E:03d}.png` (and `plots/val_latest.png`) and logged to wandb when present.
+scenes. Drawn in each target's frame from the batch itself (tokens' poses + local-frame features)
+by `scene_figure`, the drawer `flows plot` and `flows report` use.
+Saved as `plots/val_epoch{E:03d}.png` (and `plots/val_latest.png`) and logged to TensorBoard / wandb when present.
 """
 
 from __future__ import annotations
 
-import math
+import io
 import os
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
-import numpy as np
 from lightning.pytorch.callbacks import Callback
 
 from flows.io.atomic import atomic_write
-from flows.plotting.scene import batch_arrays, draw_scene
+from flows.plotting.scene import scene_figure, target_panels
+from flows.plotting.view import from_batch
 
 
-def draw_batch_scene(ax: Any, batch: dict, out: dict, b: int) -> None:
-    """Draw scene `b` of `batch` with predictions `out` (model.predict output): flows.plotting.scene.draw_scene."""
-    arrays = batch_arrays(batch, out, b)
-    draw_scene(ax, **arrays, title=str(batch["scenario_id"][b])[:24], colorbar=False)
-    points = [arrays["gt_future"][arrays["gt_valid"]], arrays["modes"].reshape(-1, 2)]
-    xy = np.concatenate(points) if sum(len(p) for p in points) else np.zeros((0, 2))
-    if len(xy):
-        (x0, y0), (x1, y1) = xy.min(0), xy.max(0)
-        half = max(x1 - x0, y1 - y0) / 2 + 10
-        ax.set_xlim((x0 + x1) / 2 - half, (x0 + x1) / 2 + half)
-        ax.set_ylim((y0 + y1) / 2 - half, (y0 + y1) / 2 + half)
-    ax.title.set_fontsize(6)
-    ax.tick_params(labelsize=4)
-
-
-def save_grid(batch: dict, out: dict, path: str | os.PathLike, num_scenes: int, title: str = "") -> Path:
-    """Draw the first `num_scenes` scenes into one PNG at `path` (written atomically)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = min(num_scenes, int(batch["target_mask"].shape[0]))
-    cols = min(n, 4)
-    rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 3 * rows), squeeze=False, dpi=150)
-    for i, ax in enumerate(np.asarray(axes).flatten()):
-        if i < n:
-            draw_batch_scene(ax, batch, out, i)
-        else:
-            ax.axis("off")
-    if title:
-        fig.suptitle(title, fontsize=8)
-    fig.tight_layout()
+def save_grid(batch: dict, out: dict, path: str | os.PathLike, num_scenes: int, title: str = "",
+              max_panels: int = 8) -> Path:
+    """The targets of the first `num_scenes` scenes (at most `max_panels` panels) into one PNG at `path` (atomic)."""
+    views = [from_batch(batch, out, b) for b in range(min(num_scenes, int(batch["target_mask"].shape[0])))]
+    fig = scene_figure(target_panels(views, max_panels), columns=4, title=title or None)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
     path = Path(path)
     with atomic_write(path) as handle:
-        fig.savefig(handle, format="png")
-    plt.close(fig)
+        handle.write(buf.getvalue())
     return path
 
 
 class PredictionPlots(Callback):
     """Plots the first validation batch's first `num_scenes` scenes every `every_n_epochs` epochs (rank 0)."""
 
-    def __init__(self, directory: str | os.PathLike, num_scenes: int = 4, every_n_epochs: int = 1) -> None:
+    def __init__(self, directory: str | os.PathLike, num_scenes: int = 4, every_n_epochs: int = 1,
+                 max_panels: int = 8) -> None:
         self.directory = Path(directory)
         self.num_scenes, self.every_n_epochs = num_scenes, max(1, every_n_epochs)
+        self.max_panels = max_panels
         self.saved: list[Path] = []
 
     def on_validation_batch_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule, outputs: Any,
@@ -79,7 +53,7 @@ class PredictionPlots(Callback):
             return
         epoch = trainer.current_epoch
         path = save_grid(batch, outputs, self.directory / f"val_epoch{epoch:03d}.png", self.num_scenes,
-                         title=f"epoch {epoch}, step {trainer.global_step}")
+                         title=f"validation, epoch {epoch}, step {trainer.global_step}", max_panels=self.max_panels)
         with atomic_write(self.directory / "val_latest.png") as handle:
             handle.write(path.read_bytes())
         self.saved.append(path)

@@ -104,11 +104,12 @@ class ExportConfig:
 
 @dataclass
 class PlotsConfig:
-    """Grid of fixed validation scenes with their predictions, each validation epoch."""
+    """Panels (one per target) of fixed validation scenes with their predictions, each validation epoch."""
 
     enabled: bool = True
     num_scenes: int = 4
     every_n_epochs: int = 1
+    max_panels: int = 8  # targets drawn at most (the first scenes' targets, in order)
 
 
 @dataclass

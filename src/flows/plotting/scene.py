@@ -1,4 +1,11 @@
-"""Draw one scene from plain arrays: map polylines, histories, ground truth, modes coloured by probability."""
+"""The scene drawer: one panel per target, in metres around it (x along its heading), every part labelled.
+
+A panel shows the map by type, every agent's box and history, the target's predicted modes in the
+target's colour with line width and opacity from their probability and `rank probability` at each
+endpoint, and the ground truth dashed on top (drawn last); its title names the scene, the target
+and its minADE / minFDE. `flows plot`, the validation-plots callback and `flows report` all draw
+with `scene_figure`.
+"""
 
 from __future__ import annotations
 
@@ -6,128 +13,187 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
-from data_prep.womd import CROSSWALK, ROAD_EDGE_BASE, ROAD_LINE_BASE, STOP_SIGN
-from flows.model.frames import gather_target_pose, target_to_scene
+from flows.plotting.style import GT_COLOUR, MAP_GROUPS, OTHER_AGENT_COLOUR, map_group, target_colour
+from flows.plotting.view import TYPE_NAMES, SceneView, target_errors
 
-# Line styles per map kind: lane centres light, road edges dark, crosswalks filled.
-MAP_STYLE = {
-    "lane": {"color": "0.75", "lw": 0.6, "ls": "--"},
-    "road_line": {"color": "0.55", "lw": 0.7, "ls": "-"},
-    "road_edge": {"color": "0.15", "lw": 1.0, "ls": "-"},
-    "crosswalk": {"color": "tab:olive", "lw": 0.8, "ls": "-"},
-}
+MIN_HALF_SPAN = 15.0  # metres: a parked car's panel still shows its surroundings
+MARGIN = 8.0
+LABEL_SIZE = 6.5
 
 
-def draw_scene(
-    ax: Any,
-    map_polylines: Sequence[np.ndarray],  # each [P, 2]
-    map_kinds: Sequence[str],  # "lane" | "road_line" | "road_edge" | "crosswalk"
-    history: np.ndarray,  # [A, H, 2]
-    history_valid: np.ndarray,  # [A, H] bool
-    gt_future: np.ndarray,  # [N, T, 2] targets' GT
-    gt_valid: np.ndarray,  # [N, T] bool
-    modes: np.ndarray | None = None,  # [N, K, T', 2]
-    probability: np.ndarray | None = None,  # [N, K]
-    title: str | None = None,
-    colorbar: bool = True,
-) -> None:
-    """Draw a scene on matplotlib axes; every array is in one frame (scene or global)."""
-    import matplotlib
-    import matplotlib.cm as cm
-    import matplotlib.colors as mcolors
+def to_frame(xy: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points [..., 2] into the frame of pose (x, y, heading): origin at (x, y), x axis along the heading."""
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    d = np.asarray(xy, dtype=np.float64) - pose[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
 
-    for pts, kind in zip(map_polylines, map_kinds, strict=True):
-        pts = np.asarray(pts)
-        if len(pts) < 2:
+
+def box_corners(box: np.ndarray) -> np.ndarray:
+    """(x, y, heading, length, width) -> the 4 corners [4, 2]."""
+    x, y, h, length, width = box
+    c, s = np.cos(h), np.sin(h)
+    local = np.array([[1, 1], [1, -1], [-1, -1], [-1, 1]]) * [max(length, 0.5) / 2, max(width, 0.5) / 2]
+    return np.stack([x + c * local[:, 0] - s * local[:, 1], y + s * local[:, 0] + c * local[:, 1]], axis=-1)
+
+
+def _extent(view: SceneView, n: int, pose: np.ndarray) -> tuple[np.ndarray, float]:
+    """Centre and half side of a square view holding the target's history, ground truth and modes."""
+    parts = [to_frame(view.history[view.target_agent[n]][view.history_valid[view.target_agent[n]]], pose),
+             to_frame(view.gt_future[n][view.gt_valid[n]], pose), np.zeros((1, 2))]
+    if view.modes is not None:
+        parts.append(to_frame(view.modes[n].reshape(-1, 2), pose))
+    pts = np.concatenate([p.reshape(-1, 2) for p in parts])
+    lo, hi = pts.min(0), pts.max(0)
+    return (lo + hi) / 2, max(float((hi - lo).max()) / 2 + MARGIN, MIN_HALF_SPAN)
+
+
+def _draw_map(ax: Any, view: SceneView, pose: np.ndarray, centre: np.ndarray, half: float) -> set[str]:
+    used: set[str] = set()
+    reach = half * 1.5
+    for poly, code in zip(view.map_polylines, view.map_types.tolist(), strict=True):
+        if len(poly) == 0:
             continue
-        style = MAP_STYLE.get(kind, MAP_STYLE["lane"])
-        if kind == "crosswalk":
-            ax.fill(pts[:, 0], pts[:, 1], color=style["color"], alpha=0.25, zorder=1)
-        ax.plot(pts[:, 0], pts[:, 1], zorder=1, **style)
-    for a in range(len(history)):
-        pts = history[a][history_valid[a]]
-        if len(pts):
-            ax.plot(pts[:, 0], pts[:, 1], color="tab:blue", lw=1.0, zorder=3)
-            ax.scatter(pts[-1:, 0], pts[-1:, 1], s=6, color="tab:blue", zorder=4)
-    norm = mcolors.Normalize(vmin=0.0, vmax=1.0)
-    cmap = matplotlib.colormaps["plasma"]
-    for n in range(len(gt_future)):
-        pts = gt_future[n][gt_valid[n]]
-        if len(pts):
-            ax.plot(pts[:, 0], pts[:, 1], color="tab:green", lw=2.0, zorder=5, label="ground truth" if n == 0 else None)
-        if modes is None:
+        pts = to_frame(poly, pose)
+        if not (np.abs(pts - centre) <= reach).all(axis=1).any():
+            continue  # nothing of it in view
+        group = map_group(int(code))
+        style = MAP_GROUPS[group]
+        used.add(group)
+        if group == "stop_sign":
+            ax.scatter(pts[:, 0], pts[:, 1], marker="8", s=28, color=style["color"], zorder=2)
             continue
-        prob = probability[n] if probability is not None else np.full(modes.shape[1], 1.0 / modes.shape[1])
-        for k in np.argsort(prob):  # most probable drawn last, on top
-            ax.plot(modes[n, k, :, 0], modes[n, k, :, 1], color=cmap(norm(float(prob[k]))), lw=1.4,
-                    alpha=0.9, zorder=6)
-            ax.scatter(modes[n, k, -1:, 0], modes[n, k, -1:, 1], s=10, color=cmap(norm(float(prob[k]))), zorder=7)
-    if modes is not None and colorbar:
-        ax.figure.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax, fraction=0.04, label="mode probability")
+        if style["fill"] is not None and len(pts) >= 3:
+            ax.fill(pts[:, 0], pts[:, 1], color=style["color"], alpha=style["fill"], lw=0, zorder=1)
+        ax.plot(pts[:, 0], pts[:, 1], color=style["color"], lw=style["lw"], ls=style["ls"], zorder=1.5)
+    return used
+
+
+def _draw_agents(ax: Any, view: SceneView, n: int, pose: np.ndarray) -> None:
+    colour_of = {int(a): target_colour(i) for i, a in enumerate(view.target_agent.tolist())}
+    for a in range(len(view.agent_box)):
+        if not view.agent_box_valid[a]:
+            continue
+        focal = a == view.target_agent[n]
+        colour = colour_of.get(a, OTHER_AGENT_COLOUR)
+        hist = to_frame(view.history[a][view.history_valid[a]], pose)
+        if len(hist) > 1:
+            ax.plot(hist[:, 0], hist[:, 1], color=colour, lw=1.8 if focal else 0.8, alpha=1.0 if focal else 0.7,
+                    zorder=4 if focal else 3, solid_capstyle="round")
+        corners = to_frame(box_corners(view.agent_box[a]), pose)
+        ax.fill(corners[:, 0], corners[:, 1], facecolor=colour if focal else "white", edgecolor=colour,
+                lw=1.4 if a in colour_of else 0.7, alpha=0.9 if focal else 1.0, zorder=7 if focal else 3.5)
+
+
+def _place_labels(ax: Any, anchors: list[tuple[np.ndarray, str, str]], half: float) -> None:
+    """Rank/probability labels beside their endpoints, moved apart vertically so none overlap."""
+    step = half * 0.075  # about one text line of a 4.6-inch panel
+    width = half * 0.32
+    placed: list[np.ndarray] = []
+    for xy, text, colour in anchors:
+        for k in range(12):
+            dy = step * ((k + 1) // 2) * (1 if k % 2 else -1)
+            pos = xy + np.array([step * 0.6, dy])
+            if all(abs(pos[0] - q[0]) > width or abs(pos[1] - q[1]) > step for q in placed):
+                break
+        placed.append(pos)
+        ax.annotate(text, xy=xy, xytext=pos, textcoords="data", fontsize=LABEL_SIZE, color=colour, zorder=8,
+                    va="center", bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
+                    arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.5, "alpha": 0.6} if k else None)
+
+
+def draw_target(ax: Any, view: SceneView, n: int) -> set[str]:
+    """Panel of target `n` of `view` on matplotlib axes; returns the map groups it drew (for the legend)."""
+    pose = view.target_pose(n)
+    colour = target_colour(n)
+    centre, half = _extent(view, n, pose)
+    used = _draw_map(ax, view, pose, centre, half)
+    _draw_agents(ax, view, n, pose)
+    anchors = []
+    if view.modes is not None:
+        prob = view.probability[n] if view.probability is not None else np.full(view.modes.shape[1], 1 / view.modes.shape[1])
+        top = max(float(prob.max()), 1e-9)
+        order = np.argsort(-prob, kind="stable")
+        for rank, k in reversed(list(enumerate(order.tolist(), start=1))):  # most probable drawn last, on top
+            pts = to_frame(view.modes[n, k], pose)
+            p = float(prob[k])
+            ax.plot(pts[:, 0], pts[:, 1], color=colour, lw=0.6 + 3.0 * p, alpha=0.25 + 0.75 * p / top, zorder=5 + p,
+                    solid_capstyle="round")
+            ax.scatter(pts[-1:, 0], pts[-1:, 1], s=8 + 30 * p, color=colour, alpha=0.35 + 0.65 * p / top, zorder=6)
+            anchors.append((pts[-1], f"{rank}: {p:.2f}", colour))
+        _place_labels(ax, anchors[::-1], half)  # rank 1 placed first, nearest its endpoint
+    gt = to_frame(view.gt_future[n], pose)
+    valid = view.gt_valid[n]
+    if valid.any():
+        # ground truth dashed and on top; invalid steps break the line instead of joining across them
+        line = np.where(valid[:, None], gt, np.nan)
+        ax.plot(line[:, 0], line[:, 1], color=GT_COLOUR, lw=1.6, ls=(0, (3, 2)), zorder=9)
+        end = gt[np.nonzero(valid)[0][-1]]
+        ax.scatter([end[0]], [end[1]], marker="X", s=36, color=GT_COLOUR, zorder=9.5)
+    ade, fde = target_errors(view)
+    kind = TYPE_NAMES.get(int(view.agent_type[view.target_agent[n]]), "?")
+    errors = f"minADE {ade[n]:.2f} m   minFDE {fde[n]:.2f} m" if np.isfinite(ade[n]) else "no valid ground truth"
+    ax.set_title(f"{view.scenario_id[:16]}  target {view.target_ids[n]} ({kind.lower()})\n{errors}", fontsize=8,
+                 color=colour)
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
     ax.set_aspect("equal")
+    ax.set_xlabel("x along the target's heading [m]", fontsize=7)
+    ax.set_ylabel("y, left of the target [m]", fontsize=7)
+    ax.tick_params(labelsize=6)
+    ax.grid(alpha=0.15, lw=0.5)
+    return used
+
+
+def legend_handles(groups: set[str], with_modes: bool) -> list[Any]:
+    """Legend entries: ground truth, modes, target / other agents, and the map groups drawn."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    handles = [Line2D([], [], color=GT_COLOUR, lw=1.6, ls=(0, (3, 2)), marker="X", ms=5, label="ground truth")]
+    if with_modes:
+        handles += [Line2D([], [], color=target_colour(0), lw=3.0, label="likely mode (rank: probability)"),
+                    Line2D([], [], color=target_colour(0), lw=0.9, alpha=0.35, label="unlikely mode")]
+    handles += [Patch(facecolor=target_colour(0), edgecolor=target_colour(0), label="target box, history"),
+                Patch(facecolor="white", edgecolor=OTHER_AGENT_COLOUR, label="other agents")]
+    for group in MAP_GROUPS:
+        if group in groups:
+            s = MAP_GROUPS[group]
+            if group == "stop_sign":
+                handles.append(Line2D([], [], color=s["color"], marker="8", lw=0, label=s["label"]))
+            elif s["fill"] is not None:
+                handles.append(Patch(facecolor=s["color"], alpha=max(s["fill"], 0.3), label=s["label"]))
+            else:
+                handles.append(Line2D([], [], color=s["color"], lw=max(s["lw"], 0.9), ls=s["ls"], label=s["label"]))
+    return handles
+
+
+def target_panels(views: Sequence[SceneView], max_panels: int | None = None) -> list[tuple[SceneView, int]]:
+    """(view, target) of every target of `views`, in order, at most `max_panels`."""
+    panels = [(v, n) for v in views for n in range(v.num_targets)]
+    return panels[:max_panels] if max_panels is not None else panels
+
+
+def scene_figure(panels: Sequence[tuple[SceneView, int]], columns: int = 3, title: str | None = None,
+                 panel_inches: float = 4.6):
+    """A pyplot-free Figure with one panel per (view, target) and one legend below them."""
+    from matplotlib.figure import Figure
+
+    if not panels:
+        raise ValueError("scene_figure: no targets to draw")
+    cols = min(columns, len(panels))
+    rows = -(-len(panels) // cols)
+    fig = Figure(figsize=(panel_inches * cols, panel_inches * rows + 0.9), dpi=110, layout="constrained")
+    fig.get_layout_engine().set(h_pad=0.12, hspace=0.06)  # a panel's title clear of the x label above it
+    axes = fig.subplots(rows, cols, squeeze=False).flatten()
+    groups: set[str] = set()
+    for ax, (view, n) in zip(axes, panels, strict=False):
+        groups |= draw_target(ax, view, n)
+    for ax in axes[len(panels):]:
+        ax.axis("off")
+    with_modes = any(v.modes is not None for v, _ in panels)
+    fig.legend(handles=legend_handles(groups, with_modes), loc="outside lower center", ncol=min(6, 3 + len(groups)),
+               fontsize=7, frameon=False)
     if title:
-        ax.set_title(title, fontsize=8)
-
-
-def scenario_arrays(scenario, object_ids: Sequence[int]) -> dict:
-    """Arrays for `draw_scene` from a Scenario proto (global frame), targets in `object_ids` order."""
-    polylines, kinds = [], []
-    for feature in scenario.map_features:
-        kind = feature.WhichOneof("feature_data")
-        if kind in ("lane", "road_line", "road_edge"):
-            poly = getattr(feature, kind).polyline
-            polylines.append(np.array([[p.x, p.y] for p in poly], dtype=np.float64).reshape(-1, 2))
-            kinds.append(kind)
-        elif kind == "crosswalk":
-            poly = feature.crosswalk.polygon
-            pts = np.array([[p.x, p.y] for p in poly], dtype=np.float64).reshape(-1, 2)
-            polylines.append(np.concatenate([pts, pts[:1]]) if len(pts) else pts)
-            kinds.append(kind)
-    current = scenario.current_time_index
-    history = np.array([[[s.center_x, s.center_y] for s in t.states[: current + 1]] for t in scenario.tracks])
-    history_valid = np.array([[s.valid for s in t.states[: current + 1]] for t in scenario.tracks], dtype=bool)
-    by_id = {t.id: t for t in scenario.tracks}
-    missing = [o for o in object_ids if o not in by_id]
-    if missing:
-        raise ValueError(f"scenario {scenario.scenario_id}: no track with object id {missing}")
-    future = np.array([[[s.center_x, s.center_y] for s in by_id[o].states[current + 1 :]] for o in object_ids])
-    future_valid = np.array([[s.valid for s in by_id[o].states[current + 1 :]] for o in object_ids], dtype=bool)
-    return {"map_polylines": polylines, "map_kinds": kinds, "history": history, "history_valid": history_valid,
-            "gt_future": future.reshape(len(object_ids), -1, 2), "gt_valid": future_valid.reshape(len(object_ids), -1)}
-
-
-def map_kind(code: int) -> str:
-    """A map type code (docs/contracts.md section 1) -> its MAP_STYLE kind."""
-    if ROAD_LINE_BASE <= code < ROAD_EDGE_BASE:
-        return "road_line"
-    if ROAD_EDGE_BASE <= code < STOP_SIGN:
-        return "road_edge"
-    return "crosswalk" if code == CROSSWALK else "lane"
-
-
-def _local_to_scene(local_xy: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """local_xy [R, P, 2] in the frames of pose [R, 3] -> scene frame, float64."""
-    return target_to_scene(local_xy[None], pose[None])[0]
-
-
-def batch_arrays(batch: dict, out: dict, b: int) -> dict:
-    """Arrays for `draw_scene` (scene frame) of scene `b` of a batch (contracts §4) and its `predict` output."""
-    cpu = {k: v[b].detach().float().cpu() if torch.is_tensor(v) and v.is_floating_point() else v[b]
-           for k, v in batch.items() if k != "gt" and torch.is_tensor(v)}
-    maps = cpu["map_mask"].cpu().bool()
-    segments = _local_to_scene(cpu["map_features"][..., :2], cpu["map_pose"])  # [M, P, 2]
-    valid_points = cpu["map_point_valid"].cpu().bool()
-    polylines = [segments[m][valid_points[m]].numpy() for m in torch.nonzero(maps).flatten().tolist()]
-    kinds = [map_kind(int(cpu["map_type"][m])) for m in torch.nonzero(maps).flatten().tolist()]
-    agents = cpu["agent_mask"].cpu().bool()
-    history = _local_to_scene(cpu["agent_features"][..., :2], cpu["agent_pose"])[agents]  # [A', 11, 2]
-    targets = cpu["target_mask"].cpu().bool()
-    pose = gather_target_pose(batch["agent_pose"][b : b + 1], batch["target_index"][b : b + 1])[0].float().cpu()
-    gt = target_to_scene(cpu["target_future"][None], pose[None])[0]  # [N, T, 2]
-    modes = target_to_scene(out["trajectory"][b : b + 1].detach().float().cpu(), pose[None])[0]  # [N, 6, T, 2]
-    return {"map_polylines": polylines, "map_kinds": kinds, "history": history.numpy(),
-            "history_valid": cpu["agent_valid"].cpu().bool()[agents].numpy(),
-            "gt_future": gt[targets].numpy(), "gt_valid": cpu["target_future_valid"].cpu().bool()[targets].numpy(),
-            "modes": modes[targets].numpy(), "probability": out["score"][b].detach().float().cpu()[targets].numpy()}
+        fig.suptitle(title, fontsize=9)
+    return fig
