@@ -9,7 +9,7 @@ import json
 import math
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,8 +42,11 @@ class Entry:
 def entry_of(view: SceneView) -> Entry:
     """A scene's gallery entry (its mean minADE / minFDE over targets; NaN when no target has ground truth)."""
     ade, fde = target_errors(view)
-    mean = (lambda v: float(np.nanmean(v)) if np.isfinite(v).any() else math.nan)
-    return Entry(view.scenario_id, view.num_targets, mean(ade), mean(fde), view)
+    return Entry(view.scenario_id, view.num_targets, _mean(ade), _mean(fde), view)
+
+
+def _mean(values: np.ndarray) -> float:
+    return float(np.nanmean(values)) if np.isfinite(values).any() else math.nan
 
 
 class Selection:
@@ -124,13 +127,14 @@ def write_gallery(groups: dict[str, list[Entry]], out_dir: str | os.PathLike, pr
     out.mkdir(parents=True, exist_ok=True)
     listing: dict[str, list[dict]] = {}
     for group, entries in groups.items():
+        rows = []
         for i, entry in enumerate(entries, start=1):
             name = f"{group}_{i:02d}_{entry.scenario_id}.png" if prefix_groups else f"{entry.scenario_id}.png"
             label = f"{group} #{i}: " if group == "worst" else ""
             write_scene_png(entry, out / name, title=f"{label}scenario {entry.scenario_id}: {entry.targets} targets, "
                                                      f"mean minADE {entry.minADE:.2f} m, mean minFDE {entry.minFDE:.2f} m")
-            entry.file = name
-        listing[group] = [e.record() for e in entries]
+            rows.append(replace(entry, file=name).record())  # the entry itself may stand in another group too
+        listing[group] = rows
     atomic_write_text(out / "gallery.json", json.dumps(listing, indent=2) + "\n")
     lines = ["# Scene gallery", ""]
     for group, rows in listing.items():

@@ -87,14 +87,16 @@ def _draw_agents(ax: Any, view: SceneView, n: int, pose: np.ndarray) -> None:
 
 def _place_labels(ax: Any, anchors: list[tuple[np.ndarray, str, str]], half: float) -> None:
     """Rank/probability labels beside their endpoints, moved apart vertically so none overlap."""
-    step = half * 0.075  # about one text line of a 4.6-inch panel
-    width = half * 0.32
+    # a panel's axes are about 3.5 inches (250 pt) for 2 * half metres: a 6.5-pt label with its padding
+    # is some 10 pt high and 30 pt wide; these spacings leave a little air around that
+    step = half * 0.1
+    width = half * 0.3
     placed: list[np.ndarray] = []
     for xy, text, colour in anchors:
-        for k in range(12):
+        for k in range(16):
             dy = step * ((k + 1) // 2) * (1 if k % 2 else -1)
             pos = xy + np.array([step * 0.6, dy])
-            if all(abs(pos[0] - q[0]) > width or abs(pos[1] - q[1]) > step for q in placed):
+            if all(abs(pos[0] - q[0]) >= width or abs(pos[1] - q[1]) >= step * 0.999 for q in placed):
                 break
         placed.append(pos)
         ax.annotate(text, xy=xy, xytext=pos, textcoords="data", fontsize=LABEL_SIZE, color=colour, zorder=8,
@@ -132,7 +134,10 @@ def draw_target(ax: Any, view: SceneView, n: int) -> set[str]:
         ax.scatter([end[0]], [end[1]], marker="X", s=36, color=GT_COLOUR, zorder=9.5)
     ade, fde = target_errors(view)
     kind = TYPE_NAMES.get(int(view.agent_type[view.target_agent[n]]), "?")
-    errors = f"minADE {ade[n]:.2f} m   minFDE {fde[n]:.2f} m" if np.isfinite(ade[n]) else "no valid ground truth"
+    if view.modes is None:
+        errors = "ground truth (no predictions)"
+    else:
+        errors = f"minADE {ade[n]:.2f} m   minFDE {fde[n]:.2f} m" if np.isfinite(ade[n]) else "no valid ground truth"
     ax.set_title(f"{view.scenario_id[:16]}  target {view.target_ids[n]} ({kind.lower()})\n{errors}", fontsize=8,
                  color=colour)
     ax.set_xlim(centre[0] - half, centre[0] + half)

@@ -67,15 +67,25 @@ def target_errors(view: SceneView) -> tuple[np.ndarray, np.ndarray]:
     ade, fde = np.full(n, np.nan), np.full(n, np.nan)
     if view.modes is None:
         return ade, fde
-    steps = min(view.modes.shape[2], view.gt_future.shape[1])
+    gt, gt_valid = aligned_ground_truth(view.gt_future, view.gt_valid, view.modes.shape[2])
     for i in range(n):
-        valid = view.gt_valid[i, :steps]
+        valid = gt_valid[i]
         if not valid.any():
             continue
-        dist = np.linalg.norm(view.modes[i, :, :steps] - view.gt_future[i, None, :steps], axis=-1)  # [K, T]
+        dist = np.linalg.norm(view.modes[i] - gt[i, None], axis=-1)  # [K, T]
         ade[i] = dist[:, valid].mean(axis=1).min()
         fde[i] = dist[:, np.nonzero(valid)[0][-1]].min()
     return ade, fde
+
+
+def aligned_ground_truth(gt: np.ndarray, valid: np.ndarray, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth [N, 80, 2] / [N, 80] at the predictions' `steps` (80 at 10 Hz, or 16 at 2 Hz: steps 15, 20, ..., 90)."""
+    if gt.shape[1] == steps:
+        return gt, valid
+    if steps == 0 or gt.shape[1] % steps:
+        raise ValueError(f"predictions of {steps} steps do not divide a ground truth of {gt.shape[1]} steps")
+    stride = gt.shape[1] // steps
+    return gt[:, stride - 1 :: stride], valid[:, stride - 1 :: stride]
 
 
 def _points(poly) -> np.ndarray:
