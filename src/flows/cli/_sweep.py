@@ -112,7 +112,12 @@ def run_local(sweep: dict[str, Any], args: argparse.Namespace) -> int:
             run["status"] = "running"
             _write(sweep, "local")
             child["proc"] = subprocess.Popen([sys.executable, "-m", "flows", "fit", *fit_argv(sweep, run, args)])
-            code = child["proc"].wait()
+            try:
+                code = child["proc"].wait()
+            except KeyboardInterrupt:
+                # Ctrl-C reached the child too (same process group): it saves last.ckpt and exits; wait for that
+                received.append(signal.SIGINT)
+                code = child["proc"].wait()
             child["proc"] = None
             run["exit_code"] = code
             run["status"] = "done" if code == 0 else ("interrupted" if code > 128 else "failed")
