@@ -46,7 +46,8 @@ class DevTools:
         self._from_chrome, from_chrome_w = os.pipe()
         # the child's ends above 9, so that making them its fds 3 and 4 clobbers neither
         to_chrome_r, from_chrome_w = (_above(fd) for fd in (to_chrome_r, from_chrome_w))
-        flags = ["--headless", "--no-sandbox", "--disable-gpu", "--no-first-run", "--no-default-browser-check",
+        flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--no-first-run",
+                 "--no-default-browser-check",
                  "--remote-debugging-pipe", f"--user-data-dir={profile}", "about:blank"]
         # bash gives Chromium the pipe ends as its fds 3 and 4 (dash takes single-digit fds only)
         self.proc = subprocess.Popen(["bash", "-c", f'exec "$0" "$@" 3<&{to_chrome_r} 4>&{from_chrome_w}', chromium, *flags],
