@@ -56,7 +56,22 @@ for path in [(), *paths]:
             codes.append(e.code)
 with contextlib.redirect_stderr(io.StringIO()) as err:
     rc = main(["fit", "--config", "configs/demo.yaml", "trainer.max_stepz=4"])
+with contextlib.redirect_stderr(io.StringIO()) as sweep_err:
+    sweep_rc = main(["fit", "-m", "--config", "configs/demo.yaml", "optim.lr=1e-3,1e-4", "trainer.max_stepz=4"])
+with contextlib.redirect_stderr(io.StringIO()) as value_err:
+    value_rc = main(["fit", "-m", "--config", "configs/demo.yaml", "trainer.max_steps=4,four"])
+with contextlib.redirect_stdout(io.StringIO()) as printed:
+    print_rc = main(["fit", "--config", "configs/demo.yaml", "trainer.max_steps=7", "--print-config"])
+with contextlib.redirect_stdout(io.StringIO()) as sweep_printed:
+    sweep_print_rc = main(["fit", "-m", "--config", "configs/demo.yaml", "seed=3,4", "--print-config"])
+with contextlib.redirect_stderr(io.StringIO()) as report_err:
+    report_rc = main(["report", "--ckpt", "no-such.ckpt", "--data", "no-such-dir", "--out", "unused"])
 print(json.dumps({"helps": len(codes), "codes": sorted(set(codes)), "rc": rc, "err": err.getvalue(),
+                  "sweep_rc": sweep_rc, "sweep_err": sweep_err.getvalue(), "value_rc": value_rc,
+                  "value_err": value_err.getvalue(),
+                  "print_rc": print_rc, "printed": printed.getvalue(),
+                  "sweep_print_rc": sweep_print_rc, "sweep_printed": sweep_printed.getvalue(),
+                  "report_rc": report_rc, "report_err": report_err.getvalue(),
                   "heavy": [m for m in ("torch", "lightning") if m in sys.modules]}))
 """
 
@@ -68,6 +83,14 @@ def test_help_and_override_errors_need_no_torch():
     assert out["heavy"] == [], out
     assert out["codes"] == [0] and out["helps"] == 1 + len(list(_parsers(build_parser())))
     assert out["rc"] == 2 and "trainer.max_stepz" in out["err"] and "did you mean 'max_steps'" in out["err"]
+    # issue 15's commands keep the rule: a sweep's bad override, --print-config (of a run and of a sweep's runs)
+    # and report's missing inputs
+    assert out["sweep_rc"] == 2 and "trainer.max_stepz" in out["sweep_err"]
+    assert out["value_rc"] == 2 and "sweep run 1 (trainer.max_steps=four)" in out["value_err"], out["value_err"]
+    assert out["print_rc"] == 0 and "max_steps: 7" in out["printed"] and "provenance:" in out["printed"]
+    assert out["sweep_print_rc"] == 0 and out["sweep_printed"].count("# sweep run ") == 2
+    assert [line for line in out["sweep_printed"].splitlines() if line.startswith("seed:")] == ["seed: 3", "seed: 4"]
+    assert out["report_rc"] == 2 and "--ckpt no-such.ckpt" in out["report_err"]
 
 
 def test_every_command_and_option_is_described():
@@ -151,9 +174,10 @@ def tiny(tmp_path_factory):
 
 
 OUT_SUFFIX = {("synth",): "", ("synth", "oracle"): ".npz", ("prep", "dump"): ".npz", ("predict",): ".npz",
-              ("submit",): ".tar.gz", ("plot",): ".png", ("ensemble",): ".ckpt", ("analyze",): ""}
+              ("submit",): ".tar.gz", ("plot",): ".png", ("ensemble",): ".ckpt", ("analyze",): "", ("compare",): "",
+              ("report",): ""}
 COUNTS = {"--num-scenes": "3", "--seed": "1", "--shards": "1", "--samples": "2", "--workers": "1",
-          "--shard-index": "0", "--num-shards": "1"}
+          "--shard-index": "0", "--num-shards": "1", "--worst-k": "2", "--random-k": "1"}
 
 
 def substitute(tokens: list[str], tiny: dict) -> list[str]:
@@ -181,7 +205,7 @@ def substitute(tokens: list[str], tiny: dict) -> list[str]:
                 new = tiny["pred"]
             elif flag == "--scenario-id":
                 new = tiny["scenario_id"]
-            elif flag == "--output":
+            elif flag in ("--output", "--out-dir"):
                 new = fresh()
             elif flag == "--out":
                 new = fresh(OUT_SUFFIX.get(command, ".out"))
@@ -204,6 +228,10 @@ def substitute(tokens: list[str], tiny: dict) -> list[str]:
             continue
         if token.endswith(".ckpt"):
             out.append(next(members))
+        elif token == "RUN_DIR":
+            out.append(str(tiny["run"]))
+        elif token == "SWEEP_DIR":
+            out.append(str(tiny.get("sweep", tiny["root"] / "sweep")))  # run_sweep_once makes it before it is needed
         elif token.startswith("data.root="):
             out.append(f"data.root={tiny['data']}")
         elif token.startswith("run.dir="):
@@ -230,8 +258,21 @@ LINES = [v for line in readme_commands() for v in variants(line)]
 def test_readme_lists_its_commands():
     commands = {tokens[1] for tokens in LINES}
     for name in ("synth", "prep", "fit", "finetune", "validate", "test", "predict", "metrics", "submit", "plot",
-                 "profile", "ensemble", "analyze"):
+                 "profile", "ensemble", "analyze", "compare", "report"):
         assert name in commands, name
+    flags = {t for tokens in LINES for t in tokens if t.startswith("-")}
+    for flag in ("-m", "--launcher", "--print-config", "--out-dir", "--worst-k"):
+        assert flag in flags, flag
+
+
+def run_sweep_once(tiny: dict) -> str:
+    """A tiny two-run sweep (the README's `fit -m` line makes it when it runs first)."""
+    if "sweep" not in tiny:
+        sweep = tiny["root"] / "sweep"
+        assert main(["fit", "-m", "--config", str(DEMO_CONFIG), *tiny_overrides(Path(tiny["data"]), sweep),
+                     "trainer.max_steps=2", "seed=1,2", "--no-progress"]) == 0
+        tiny["sweep"] = str(sweep)
+    return tiny["sweep"]
 
 
 @pytest.mark.parametrize("tokens", LINES, ids=[" ".join(t)[:80] for t in LINES])
@@ -250,14 +291,19 @@ RUNNABLE = [t for t in LINES if feasible(t)]
 
 @pytest.mark.parametrize("tokens", RUNNABLE, ids=[" ".join(t)[:80] for t in RUNNABLE])
 def test_readme_command_runs_on_tiny_data(tokens, tiny):
+    if "SWEEP_DIR" in tokens:
+        run_sweep_once(tiny)
     args = substitute(tokens, tiny)
     if args[0] == "fit":
-        args += [*TINY_MODEL, *TINY_RUN]
+        extra = [*TINY_MODEL, *TINY_RUN, *([] if any(a.startswith("trainer.max_steps=") for a in args)
+                                           else ["trainer.max_steps=2"])]
+        at = args.index("--config") + 2  # beside the line's own overrides: options may follow them
+        args[at:at] = extra
     elif args[0] == "finetune":
         args += ["trainer.max_steps=1", f"run.dir={tiny['root'] / ('finetune' + str(tiny['n']))}"]
     elif args[0] == "test":
         args += ["--data", tiny["split"]]  # the run's own data root has no test split
-    elif args[0] == "analyze":
+    elif args[0] in ("analyze", "report"):
         args += ["--max-scenes", "2"]
     elif args[0] == "profile":
         args += ["--steps", "1", "--batch-sizes", "1", "--latency-scenes", "1", "--repeats", "1", "--warmup", "0",
@@ -267,3 +313,7 @@ def test_readme_command_runs_on_tiny_data(tokens, tiny):
         out = args[args.index("--output") + 1]
         assert main(["prep", "--input", tiny["glob"], "--output", out, "--split", "val"]) == 0
     assert main(args) == 0, f"README line `{' '.join(tokens)}` failed as: flows {' '.join(args)}"
+    if args[:2] == ["fit", "-m"]:
+        sweep = next(a.split("=", 1)[1] for a in args if a.startswith("run.dir="))
+        assert (Path(sweep) / "sweep.json").is_file()
+        tiny.setdefault("sweep", sweep)

@@ -4,6 +4,10 @@ was prepared from, with the same results either way."""
 from __future__ import annotations
 
 import json
+import os
+import re
+import stat
+import sys
 
 import numpy as np
 import pytest
@@ -121,3 +125,60 @@ def test_bad_data_argument_is_named(setup, tmp_path, capsys):
     assert str(empty) in err and "neither a prepared split" in err
     assert main(["metrics", "--scenarios", str(tmp_path / "none-*.tfrecord"), "--predictions", str(empty)]) == 1
     assert "matches no file" in capsys.readouterr().err
+
+
+def _modes(directory) -> set[int]:
+    return {stat.S_IMODE(p.stat().st_mode) for p in directory.rglob("*") if p.is_file()}
+
+
+@pytest.fixture
+def umask_027():
+    old = os.umask(0o027)
+    yield 0o640
+    os.umask(old)
+
+
+def test_plot_gallery_split_and_tfrecords_agree(setup, tmp_path, monkeypatch, capsys, umask_027):
+    """The gallery (issue 15) from the prepared split and from its TFRecords: the same scenes and errors; a bar over
+    the scan and over the drawing; files with the umask's mode."""
+    pred = tmp_path / "p.npz"
+    assert main(["predict", "--ckpt", setup["ckpt"], "--data", setup["split"], "--out", str(pred)]) == 0
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    listings = []
+    for i, data in enumerate((setup["split"], setup["glob"])):
+        out = tmp_path / f"g{i}"
+        assert main(["plot", "--scenarios", data, "--predictions", str(pred), "--all", "--out-dir", str(out)]) == 0
+        err = capsys.readouterr().err
+        assert re.search(rf"plot: reading scenes: 100%.*{NUM_SCENES}/{NUM_SCENES} \[", err), err
+        assert re.search(rf"plot: drawing: 100%.*{NUM_SCENES}/{NUM_SCENES} \[", err), err
+        assert _modes(out) == {umask_027}
+        listings.append(json.loads((out / "gallery.json").read_text())["all"])
+    split, tfr = listings
+    assert sorted(e["scenario_id"] for e in split) == sorted(e["scenario_id"] for e in tfr)
+    by_id = {e["scenario_id"]: e for e in tfr}
+    for e in split:
+        other = by_id[e["scenario_id"]]
+        assert e["targets"] == other["targets"] and e["file"] == other["file"]
+        # the same ground truth to the shards' micrometre (the predictions are float32 global coordinates)
+        assert e["minADE"] == pytest.approx(other["minADE"], abs=1e-4)
+        assert e["minFDE"] == pytest.approx(other["minFDE"], abs=1e-4)
+
+
+def test_report_split_and_tfrecords_identical(setup, tmp_path, monkeypatch, capsys, umask_027):
+    """`flows report` (issue 15) on the split and on its TFRecords (prepared on the fly): the same numbers and gallery;
+    a bar per pass over the scenes; files with the umask's mode."""
+    monkeypatch.setattr(sys.stdout, "isatty", lambda: True)
+    reports = []
+    for i, data in enumerate((setup["split"], setup["glob"])):
+        out = tmp_path / f"r{i}"
+        assert main(["report", "--ckpt", setup["ckpt"], "--data", data, "--out", str(out), "--steps", "1",
+                     "--worst-k", "1", "--random-k", "1", "--timing-repeats", "1"]) == 0
+        err = capsys.readouterr().err
+        assert re.search(rf"report: 100%.*{NUM_SCENES}/{NUM_SCENES} \[", err), err
+        assert re.search(rf"report \(pass 2\): 100%.*{NUM_SCENES}/{NUM_SCENES} \[", err), err  # the step sweep
+        assert re.search(r"report: drawing the gallery: 100%.*2/2 \[", err), err
+        assert _modes(out) == {umask_027}
+        reports.append(json.loads((out / "report.json").read_text()))
+    a, b = reports
+    assert a["metrics"] == b["metrics"] and a["classes"] == b["classes"] and a["gallery"] == b["gallery"]
+    assert [r["mAP"] for r in a["steps"]] == [r["mAP"] for r in b["steps"]]
