@@ -57,7 +57,6 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
     """Text written atomically."""
     with atomic_write(path) as f:
         f.write(text.encode())
-    os.chmod(path, 0o644)  # the temp file is created 0600
     return Path(path)
 
 
@@ -72,7 +71,6 @@ def write_png(path: str | os.PathLike, figure: Any) -> Path:
     figure.savefig(buf, format="png", dpi=120, bbox_inches="tight")
     with atomic_write(path) as f:
         f.write(buf.getvalue())
-    os.chmod(path, 0o644)
     return Path(path)
 
 
