@@ -44,6 +44,16 @@ def tiny_overrides(data_root: Path, run_dir: Path, *extra: str) -> list[str]:
     return [f"data.root={data_root}", f"run.dir={run_dir}", *TINY_MODEL, *TINY_RUN, *extra]
 
 
+def fit_tiny(root: Path, *extra: str, num_train: int = 4, num_val: int = 2) -> tuple[Path, Path]:
+    """A tiny model fitted on a tiny data root under `root` (in-process `flows fit`) -> (data root, exported checkpoint)."""
+    from flows.cli import main
+
+    data = make_data_root(root / "data", num_train=num_train, num_val=num_val)
+    run = root / "run"
+    assert main(["fit", "--config", str(DEMO_CONFIG), *tiny_overrides(data, run, *extra)]) == 0
+    return data, run / "export" / "flows.ckpt"
+
+
 def flows_cli(*args: str, env: dict | None = None, timeout: float = 300, check: bool = True) -> subprocess.CompletedProcess:
     """Run `python -m flows ...` in a fresh process (signals, DDP); one thread per process."""
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "offline", **(env or {})}

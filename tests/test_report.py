@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 from browser import find_chromium, load_page
-from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
+from fit_utils import fit_tiny
 
 from flows.analysis import classes
 from flows.analysis.common import open_inputs
@@ -26,11 +26,8 @@ PAGE_PROBE = """JSON.stringify({
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("report")
-    data = make_data_root(tmp / "data", num_train=4, num_val=3)
-    run = tmp / "run"
-    assert main(["fit", "--config", str(DEMO_CONFIG), *tiny_overrides(data, run), "trainer.max_epochs=1"]) == 0
+    data, ckpt = fit_tiny(tmp, "trainer.max_epochs=1", num_train=4, num_val=3)
     out = tmp / "report"
-    ckpt = run / "export" / "flows.ckpt"
     assert main(["report", "--ckpt", str(ckpt), "--data", str(data / "val"), "--out", str(out), "--steps", "1,2",
                  "--worst-k", "2", "--random-k", "2", "--timing-repeats", "1"]) == 0
     return {"out": out, "ckpt": ckpt, "val": data / "val", "json": json.loads((out / "report.json").read_text())}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from fit_utils import DEMO_CONFIG, make_data_root, tiny_overrides
+from fit_utils import fit_tiny
 
 from flows.cli import main
 from flows.evaluation import load_predictor
@@ -18,10 +18,7 @@ META = ["--account-name", "a@b.c", "--method-name", "flows-t", "--authors", "A",
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("submit_fields")
-    data = make_data_root(root / "data", num_train=4, num_val=2)
-    run = root / "run"
-    assert main(["fit", "--config", str(DEMO_CONFIG), *tiny_overrides(data, run), "trainer.max_steps=2"]) == 0
-    ckpt = run / "export" / "flows.ckpt"
+    data, ckpt = fit_tiny(root, "trainer.max_steps=2")
     # a second member with other weights: the export with one weight changed
     other = root / "other.ckpt"
     payload = torch.load(ckpt, map_location="cpu", weights_only=False)
