@@ -92,6 +92,45 @@ def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
     torch.testing.assert_close(out, ref, atol=1e-10, rtol=1e-10)
 
 
+@pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
+def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, monkeypatch):
+    """The hand-written backward of the attention core (local_attention._NeighbourMix) with a dropout mask."""
+    torch.manual_seed(2)
+    layer = LocalAttentionLayer(16, 4, 24, 0.5, 6, attention_backend="factored").double().train()
+    layer.drop = torch.nn.Identity()
+    layer.ffn[2] = torch.nn.Identity()
+    x0, nbr_index, nbr_valid, pose_feat, token_mask = _inputs(seed=4)
+    B, L, k = nbr_index.shape
+    H = layer.num_heads
+    g = torch.Generator().manual_seed(6)
+    keep = (torch.rand(B, L, H, k, generator=g) > 0.5).double() * 2.0
+    flat_keep = keep.reshape(-1, H, k)
+    calls = []
+
+    def factored_dropout(t, p=0.5, training=True, inplace=False):  # t [c, H, k]: consecutive token chunks
+        if not (training and p > 0):
+            return t
+        start = sum(calls)
+        calls.append(t.shape[0])
+        return t * flat_keep[start : start + t.shape[0]]
+
+    monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", chunk)
+    monkeypatch.setattr(local_attention.F, "dropout", factored_dropout)
+    x = x0.clone().requires_grad_(True)
+    pose = pose_feat.clone().requires_grad_(True)
+    out = layer(x, nbr_index, nbr_valid, pose, token_mask)
+    w = torch.randn_like(out)
+    grads = torch.autograd.grad((out * w).sum(), [x, pose, *layer.parameters()])
+    monkeypatch.setattr(F, "dropout", lambda t, p=0.5, training=True, inplace=False: t * keep if training and p > 0 else t)
+    ref_x = x0.clone().requires_grad_(True)
+    ref_pose = pose_feat.clone().requires_grad_(True)
+    ref = _reference_layer(layer, ref_x, nbr_index, nbr_valid, ref_pose, token_mask)
+    torch.testing.assert_close(out, ref, atol=1e-10, rtol=1e-10)
+    ref_grads = torch.autograd.grad((ref * w).sum(), [ref_x, ref_pose, *layer.parameters()])
+    for a, b in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
+
+
 def test_gather_tokens_matches_indexing():
     g = torch.Generator().manual_seed(0)
     x = torch.randn(3, 7, 5, generator=g)

@@ -33,7 +33,10 @@ class SceneEncoder(nn.Module):
     "math" (materialised, explicit softmax); all three compute the same function;
     `check_inputs` validates shapes, codes and target rows (one host sync per forward);
     `pool_size` P tokens nearest to a point `pool_ahead` metres ahead of each target are handed to
-    the displacement field's path memory (0: none).
+    the displacement field's path memory (0: none); `pack_tokens` runs the polyline encoders and the
+    attention layers on the valid tokens only (packed into one row, padding skipped: batches of
+    unequal scenes cost what their scenes do; one host sync), else on the padded [B, L] grid; both
+    compute the same function.
     """
 
     def __init__(
@@ -58,6 +61,7 @@ class SceneEncoder(nn.Module):
         check_inputs: bool = True,
         pool_size: int = 64,
         pool_ahead: float = 20.0,
+        pack_tokens: bool = True,
     ) -> None:
         super().__init__()
         if num_neighbors < 1 or memory_size < 1:
@@ -71,6 +75,7 @@ class SceneEncoder(nn.Module):
         self.num_map_types = num_map_types
         self.num_agent_types = num_agent_types
         self.check_inputs = check_inputs
+        self.pack_tokens = bool(pack_tokens)
         self.agent_polyline = PolylineEncoder(
             agent_feature_dim, agent_polyline_dim or d_model, d_model, agent_polyline_layers
         )
@@ -133,6 +138,70 @@ class SceneEncoder(nn.Module):
         """Encoders with equal keys can share one geometry: (num_neighbors, memory_size, pool_size, pool_ahead)."""
         return (self.num_neighbors, self.memory_size, self.pool_size, self.pool_ahead)
 
+    def _embedded(self, batch: dict, agent_rows, map_rows) -> tuple[torch.Tensor, torch.Tensor]:
+        """Agent and map tokens of the selected polylines: rows None = all (padded), else flat [B * A] / [B * M] indices."""
+        agent_mask, map_mask = batch["agent_mask"], batch["map_mask"]  # [B, A], [B, M]
+        agent_valid = batch["agent_valid"] & agent_mask[..., None]  # [B, A, 11]
+        map_valid = batch["map_point_valid"] & map_mask[..., None]  # [B, M, P]
+        agent_feat, agent_type = batch["agent_features"], batch["agent_type"].masked_fill(~agent_mask, 0)
+        map_feat, map_type = batch["map_features"], batch["map_type"].masked_fill(~map_mask, 0)
+        if agent_rows is not None:  # [1, n, ...]: one row of packed polylines
+            pick = (lambda x, rows: x.reshape(-1, *x.shape[2:]).index_select(0, rows)[None])
+            agent_feat, agent_valid, agent_type = (pick(x, agent_rows) for x in (agent_feat, agent_valid, agent_type))
+            map_feat, map_valid, map_type = (pick(x, map_rows) for x in (map_feat, map_valid, map_type))
+        agent_tok = self.agent_polyline(agent_feat, agent_valid) + self.agent_type_embedding(agent_type)  # [., A, D]
+        map_tok = self.map_polyline(map_feat, map_valid) + self.map_type_embedding(map_type)  # [., M, D]
+        return agent_tok, map_tok
+
+    def _padded_tokens(self, batch: dict, geometry: SceneGeometry) -> torch.Tensor:
+        """The attention layers over the padded token grid -> tokens [B, L, D] (zeros at padding)."""
+        agent_tok, map_tok = self._embedded(batch, None, None)
+        token_mask = geometry.token_mask  # [B, L]
+        tokens = torch.cat([agent_tok, map_tok], dim=1)  # [B, L, D]
+        tokens = tokens * token_mask[..., None].to(tokens.dtype)
+        pose_feat = self.neighbor_pose(geometry.nbr_rel_pose)  # [B, L, k, H_pose]
+        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
+        for layer in self.layers:
+            tokens = layer(tokens, geometry.nbr_index, geometry.nbr_valid, pose_feat, token_mask, pose_act=pose_act)
+        return self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
+
+    def _packed_tokens(self, batch: dict, geometry: SceneGeometry) -> torch.Tensor:
+        """The attention layers over the valid tokens only, packed scene-major into one row -> tokens [B, L, D].
+
+        Every token reads only its valid neighbours and every op between the layers is per token,
+        so skipping padded tokens changes nothing else; packed rows keep the scene order (the
+        member blocks of a stacked ensemble's folded batch stay contiguous and equal).
+        """
+        token_mask = geometry.token_mask  # [B, L]
+        B, L = token_mask.shape
+        A = batch["agent_mask"].shape[1]
+        rows = token_mask.reshape(-1).nonzero().squeeze(1)  # [n] flat token rows, scene-major (host sync)
+        n = rows.numel()
+        slot = torch.zeros(B * L, dtype=rows.dtype, device=rows.device)  # packed position of each valid flat row
+        slot[rows] = torch.arange(n, dtype=rows.dtype, device=rows.device)
+        scene, pos = rows // L, rows % L
+        is_agent = pos < A
+        agent_rows = scene[is_agent] * A + pos[is_agent]  # into [B * A]
+        map_rows = scene[~is_agent] * (L - A) + (pos[~is_agent] - A)  # into [B * M]
+        agent_tok, map_tok = self._embedded(batch, agent_rows, map_rows)  # [1, n_a, D], [1, n_m, D]
+        # rows are scene-major with each scene's agents first: interleave the two back into that order
+        tokens = agent_tok.new_empty(n, agent_tok.shape[-1])
+        tokens = tokens.index_copy(0, is_agent.nonzero().squeeze(1), agent_tok[0])
+        tokens = tokens.index_copy(0, (~is_agent).nonzero().squeeze(1), map_tok[0])[None]  # [1, n, D]
+        k = geometry.nbr_index.shape[-1]
+        nbr_flat = geometry.nbr_index + (torch.arange(B, device=rows.device) * L)[:, None, None]  # [B, L, k]
+        nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)][None]  # [1, n, k] packed
+        nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)[None]  # [1, n, k]
+        rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)[None]  # [1, n, k, 5]
+        pose_feat = self.neighbor_pose(rel)  # [1, n, k, H_pose]
+        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
+        ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
+        for layer in self.layers:
+            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act)
+        tokens = self.final_norm(tokens[0])  # [n, D]
+        out = tokens.new_zeros(B * L, tokens.shape[-1]).index_copy(0, rows, tokens)
+        return out.reshape(B, L, -1)  # [B, L, D], zeros at padding
+
     def forward(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5).
 
@@ -156,25 +225,11 @@ class SceneEncoder(nn.Module):
                 f"SceneEncoder: geometry is of a batch with tokens {tuple(geometry.token_mask.shape)} and targets "
                 f"{tuple(geometry.target_index.shape)}, this batch has ({B}, {L}) and ({B}, {N})"
             )
-        agent_mask = batch["agent_mask"]  # [B, A]
-        map_mask = batch["map_mask"]  # [B, M]
-        agent_valid = batch["agent_valid"] & agent_mask[..., None]  # [B, A, 11]
-        map_valid = batch["map_point_valid"] & map_mask[..., None]  # [B, M, P]
-
-        agent_tok = self.agent_polyline(batch["agent_features"], agent_valid)  # [B, A, D]
-        agent_tok = agent_tok + self.agent_type_embedding(batch["agent_type"].masked_fill(~agent_mask, 0))
-        map_tok = self.map_polyline(batch["map_features"], map_valid)  # [B, M, D]
-        map_tok = map_tok + self.map_type_embedding(batch["map_type"].masked_fill(~map_mask, 0))
-
-        tokens = torch.cat([agent_tok, map_tok], dim=1)  # [B, L, D]
         token_mask = geometry.token_mask  # [B, L]
-        tokens = tokens * token_mask[..., None].to(tokens.dtype)
-
-        pose_feat = self.neighbor_pose(geometry.nbr_rel_pose)  # [B, L, k, H_pose]
-        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
-        for layer in self.layers:
-            tokens = layer(tokens, geometry.nbr_index, geometry.nbr_valid, pose_feat, token_mask, pose_act=pose_act)
-        tokens = self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
+        if self.pack_tokens:
+            tokens = self._packed_tokens(batch, geometry)
+        else:
+            tokens = self._padded_tokens(batch, geometry)  # [B, L, D]
 
         target_mask = batch["target_mask"]  # [B, N]
         target_context = gather_tokens(tokens, geometry.target_index[..., None])[:, :, 0]  # [B, N, D]

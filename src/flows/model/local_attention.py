@@ -109,6 +109,141 @@ def neighbour_attention(
     return out * any_valid.to(out.dtype)
 
 
+def _chunk_rows(flat: torch.Tensor, heads: int) -> torch.Tensor:
+    """Rows of the (token, key/value, head) kv layout read by a chunk: flat [c, k] -> [2, c, H, k]."""
+    part = torch.arange(2 * heads, device=flat.device, dtype=flat.dtype).reshape(2, 1, heads, 1)
+    return flat[None, :, None, :] * (2 * heads) + part
+
+
+def _chunk_size(k: int, dh: int, heads: int) -> int:
+    return max(1, _GATHER_CHUNK_ELEMENTS // (k * 2 * heads * dh))
+
+
+def _gather_block(kv: torch.Tensor, rows: torch.Tensor, buffer: torch.Tensor | None) -> torch.Tensor:
+    """kv rows [R] -> [R, dh], into `buffer` (reused across chunks) where given."""
+    if buffer is None or torch.compiler.is_compiling():
+        return kv.index_select(0, rows)
+    # A fresh 16 MiB output costs ~2x the copy itself in first-touch page faults; reusing one
+    # buffer across chunks keeps it resident.
+    out = buffer[: rows.numel()]
+    torch.index_select(kv, 0, rows, out=out)
+    return out
+
+
+def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights: bool):
+    """Forward of the attention core chunk by chunk -> (out, mix, weights or None, dropped weights or None)."""
+    n, H, dh = q.shape
+    k = flat.shape[1]
+    chunk = _chunk_size(k, dh, H)
+    buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
+    outs, mixes, weights_all, dropped_all = [], [], [], []
+    for s in range(0, n, chunk):
+        e = min(n, s + chunk)
+        c = e - s
+        kv_nbr = _gather_block(kv, _chunk_rows(flat[s:e], H).reshape(-1), buffer).reshape(2, c * H, k, dh)
+        scores = torch.bmm(q[s:e].reshape(c * H, 1, dh), kv_nbr[0].transpose(1, 2)).reshape(c, H, k)
+        scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
+        scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
+        weights = torch.softmax(scores, dim=-1)
+        dropped = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)  # [c, H, k]
+        outs.append(torch.bmm(dropped.reshape(c * H, 1, k), kv_nbr[1]).reshape(c, H, dh))
+        mix = torch.bmm(dropped, pose[s:e])  # [c, H, P]: sum_j w_j p_j
+        if dropout_p > 0.0:
+            mix = torch.cat([mix, dropped.sum(dim=-1, keepdim=True)], dim=-1)  # with sum_j w_j
+        mixes.append(mix)
+        if keep_weights:
+            weights_all.append(weights)
+            dropped_all.append(dropped)
+    out, mix = _cat(outs), _cat(mixes)
+    if not keep_weights:
+        return out, mix, None, None
+    return out, mix, _cat(weights_all), _cat(dropped_all)
+
+
+def _cat(xs: list[torch.Tensor]) -> torch.Tensor:
+    return xs[0] if len(xs) == 1 else torch.cat(xs, dim=0)
+
+
+class _NeighbourMix(torch.autograd.Function):
+    """The factored attention core, chunked over tokens, with a hand-written backward.
+
+    Autograd through the chunked forward kept every gathered key/value block for the backward
+    and gave each chunk's gather a zero-filled gradient of the whole kv tensor, summed chunk by
+    chunk (a fill, a scatter and an add of B * L * 2D floats per chunk). Here the backward
+    re-gathers each block (nothing of size k * 2D is kept: less activation memory) and scatters
+    all chunks into one gradient buffer, whole token rows at a time; it saves only the [n, H, k]
+    weights.
+    """
+
+    @staticmethod
+    def forward(ctx, q, q_pose, kv, pose, flat, mask, dropout_p: float):  # noqa: D102 (autograd.Function API)
+        out, mix, weights, dropped = _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p, keep_weights=True)
+        ctx.save_for_backward(q, q_pose, kv, pose, flat, weights, dropped)
+        ctx.dropout = dropout_p > 0.0
+        ctx.mark_non_differentiable(flat, mask)
+        return out, mix
+
+    @staticmethod
+    def backward(ctx, grad_out, grad_mix):  # noqa: D102 (autograd.Function API)
+        q, q_pose, kv, pose, flat, weights, dropped = ctx.saved_tensors
+        n, H, dh = q.shape
+        k, P = flat.shape[1], pose.shape[-1]
+        chunk = _chunk_size(k, dh, H)
+        buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
+        grad_q = torch.empty_like(q)
+        grad_q_pose = torch.empty_like(q_pose)
+        grad_pose = torch.empty_like(pose)
+        # kv rows are (token, key/value, head): token-major [n, 2, H, dh], scattered by whole token rows
+        grad_kv = torch.zeros(n, 2, H, dh, dtype=kv.dtype, device=kv.device)
+        grad_nbr = kv.new_empty(min(chunk, n), k, 2, H, dh)
+        grad_out = grad_out.contiguous()
+        grad_mix = grad_mix.contiguous()
+        for s in range(0, n, chunk):
+            e = min(n, s + chunk)
+            c = e - s
+            kv_nbr = _gather_block(kv, _chunk_rows(flat[s:e], H).reshape(-1), buffer).reshape(2, c * H, k, dh)
+            w, wd = weights[s:e], dropped[s:e]  # [c, H, k]
+            g_out = grad_out[s:e]  # [c, H, dh]
+            g_mix = grad_mix[s:e]
+            # d(dropped weights): from out = w' V, mix = w' p (and sum_j w'_j)
+            g_wd = torch.bmm(g_out.reshape(c * H, 1, dh), kv_nbr[1].transpose(1, 2)).reshape(c, H, k)
+            g_wd = torch.baddbmm(g_wd, g_mix[..., :P], pose[s:e].transpose(1, 2))
+            if ctx.dropout:
+                g_wd = g_wd + g_mix[..., P:]
+                # the dropout mask as a factor per weight (0 where dropped; w = 0 gives no gradient anyway)
+                g_w = g_wd * torch.where(w > 0, wd / torch.where(w > 0, w, 1.0), 0.0)
+            else:
+                g_w = g_wd
+            g_s = w * (g_w - (w * g_w).sum(dim=-1, keepdim=True))  # softmax backward [c, H, k]
+            grad_q[s:e] = torch.bmm(g_s.reshape(c * H, 1, k), kv_nbr[0]).reshape(c, H, dh)
+            grad_q_pose[s:e] = torch.bmm(g_s, pose[s:e])
+            # outer products straight into the token-major layout: d key_j = g_s_j q, d value_j = w'_j d out
+            block = grad_nbr[:c]
+            torch.mul(g_s.transpose(1, 2)[..., None], q[s:e, None], out=block[:, :, 0])
+            torch.mul(wd.transpose(1, 2)[..., None], g_out[:, None], out=block[:, :, 1])
+            grad_kv.index_add_(0, flat[s:e].reshape(-1), block.reshape(c * k, 2, H, dh))
+            grad_pose[s:e] = torch.bmm(g_s.transpose(1, 2), q_pose[s:e]) + torch.bmm(wd.transpose(1, 2), g_mix[..., :P])
+        return grad_q, grad_q_pose, grad_kv.reshape(n * 2 * H, dh), grad_pose, None, None, None
+
+
+def neighbour_mix(
+    q: torch.Tensor, q_pose: torch.Tensor, kv: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
+    mask: torch.Tensor, dropout_p: float = 0.0,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The factored attention core: each token's softmax over its k neighbours, chunked over tokens.
+
+    q [n, H, dh] (scaled), q_pose [n, H, P] (W_k^T q), kv [n * 2H, dh] rows (token, key/value,
+    head), pose [n, k, P], flat [n, k] neighbour rows into the n tokens, mask [n, k] (every row
+    with one True) -> (sum_j w_j v_j [n, H, dh], sum_j w_j p_j [n, H, P], with sum_j w_j appended
+    [n, H, P + 1] when dropout_p > 0).
+    """
+    # Token chunks keep each gathered block small (cache-resident, and below the allocator's
+    # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose)):
+        return _NeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
+    return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False)[:2]
+
+
 class PoseProjection(nn.Linear):
     """The relative-pose projection [W_k; W_v] p + [b_k; b_v] added to the keys and values (pose_dim -> 2D),
     with the two products the factored attention takes from it instead of calling it."""
@@ -236,30 +371,9 @@ class LocalAttentionLayer(nn.Module):
         # An all-False row would give NaN; let it see slot 0 (finite) and zero its output below.
         mask = valid.clone()
         mask[:, 0] |= ~any_valid
-        part = torch.arange(2 * H, device=flat.device, dtype=flat.dtype).reshape(2, 1, H, 1)  # key/value, head
         dropout_p = self.dropout if self.training else 0.0
 
-        # Token chunks keep each gathered block small (cache-resident, and below the allocator's
-        # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
-        chunk = max(1, _GATHER_CHUNK_ELEMENTS // (k * 2 * D))
-        outs, mixes = [], []
-        for s in range(0, n, chunk):
-            e = min(n, s + chunk)
-            c = e - s
-            rows = flat[s:e].reshape(1, c, 1, k) * (2 * H) + part  # [2, c, H, k]
-            kv_nbr = kv.index_select(0, rows.reshape(-1)).reshape(2, c * H, k, dh)
-            scores = torch.bmm(q[s:e].reshape(c * H, 1, dh), kv_nbr[0].transpose(1, 2)).reshape(c, H, k)
-            scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
-            scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
-            weights = torch.softmax(scores, dim=-1)
-            weights = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)  # [c, H, k]
-            outs.append(torch.bmm(weights.reshape(c * H, 1, k), kv_nbr[1]).reshape(c, H, dh))
-            mix = torch.bmm(weights, pose[s:e])  # [c, H, P]: sum_j w_j p_j
-            if dropout_p > 0.0:
-                mix = torch.cat([mix, weights.sum(dim=-1, keepdim=True)], dim=-1)  # with sum_j w_j
-            mixes.append(mix)
-        out = outs[0] if len(outs) == 1 else torch.cat(outs, dim=0)  # [n, H, dh]
-        mix = mixes[0] if len(mixes) == 1 else torch.cat(mixes, dim=0)
+        out, mix = neighbour_mix(q, q_pose, kv, pose, flat, mask, dropout_p)  # [n, H, dh], [n, H, P (+1)]
         pose_value = projection.pose_value(mix[..., :P], mix[..., P:] if dropout_p > 0.0 else None)  # [n, H, dh]
         out = (out + pose_value).reshape(B, L, D)
         return out * any_valid.reshape(B, L, 1).to(out.dtype)

@@ -1,0 +1,49 @@
+"""SceneEncoder `pack_tokens`: the packed (valid tokens only) and the padded grid compute the same function."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from batch_factory import random_batch
+
+from flows.model.encoder import SceneEncoder
+
+TINY = dict(d_model=32, num_layers=2, num_heads=4, ffn_dim=48, dropout=0.0, num_neighbors=6, memory_size=8,
+            map_polyline_dim=16, pose_hidden_dim=16, pool_size=5)  # fmt: skip
+
+
+def _padded_batch(seed: int) -> dict:
+    """Three scenes of unequal sizes (padding in every token axis, a scene with one agent), float64."""
+    batch = random_batch(3, 10, 14, 6, 3, seed=seed)
+    batch["agent_mask"][1, 1:] = False
+    batch["map_mask"][0, 9:] = False
+    batch["map_mask"][2, 4:] = False
+    batch["target_mask"][1, 1:] = False
+    batch["target_index"][1, 0] = 0
+    return {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in batch.items()}
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_packed_equals_padded_forward_and_gradient(seed):
+    torch.manual_seed(0)
+    packed = SceneEncoder(**TINY, pack_tokens=True).double().train()
+    padded = SceneEncoder(**TINY, pack_tokens=False).double().train()
+    padded.load_state_dict(packed.state_dict())
+    batch = _padded_batch(seed)
+    a, b = packed(batch), padded(batch)
+    for name in ("tokens", "target_context", "memory", "pool"):
+        torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-12, rtol=1e-12)
+    assert torch.all(a.tokens[~a.token_mask] == 0)
+    g = torch.Generator().manual_seed(seed)
+    weights = [torch.randn(getattr(a, n).shape, generator=g, dtype=torch.float64) for n in ("tokens", "memory", "pool")]
+
+    def loss(ctx):
+        return sum((getattr(ctx, n) * w).sum() for n, w in zip(("tokens", "memory", "pool"), weights, strict=True))
+
+    ga = torch.autograd.grad(loss(a), list(packed.parameters()), allow_unused=True)
+    gb = torch.autograd.grad(loss(b), list(padded.parameters()), allow_unused=True)
+    for (name, _), x, y in zip(packed.named_parameters(), ga, gb, strict=True):
+        if x is None or y is None:
+            assert x is None and y is None, name
+            continue
+        torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10, msg=name)
