@@ -125,3 +125,91 @@ class RealSizeScenes:
     def samples(self, count: int, seed: int = 0) -> list[dict]:
         """`count` real-size variants (see `real_size_samples`)."""
         return real_size_samples(self.sample, count, seed, self.max_agents, self.max_map)
+
+
+# --- shared by the real-size benchmarks (bench/train.py, bench/latency.py) ---
+
+BASELINE_COMMIT = "a95bae9"  # the code before issue 16's speed work
+
+
+def git_head() -> dict:
+    """HEAD commit of this checkout and whether tracked files are unchanged from it."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": "unknown", "clean": False}
+    return {"commit": head, "clean": not dirty}
+
+
+def export_baseline(commit: str, dest: Path) -> dict:
+    """`git archive` of `commit` into dest (no worktree metadata touched) -> {commit (full), pythonpath}."""
+    import subprocess
+
+    full = subprocess.run(["git", "rev-parse", commit], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+    dest.mkdir(parents=True, exist_ok=True)
+    archive = subprocess.run(["git", "archive", full], cwd=ROOT, capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    return {"commit": full, "root": str(dest), "pythonpath": f"{dest / 'src'}{os.pathsep}{dest}"}
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """Achieved GFLOP/s of a plain fp32 n x n matmul on this machine (best of `repeats`)."""
+    import time
+
+    import torch
+
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    for _ in range(2):
+        a @ b
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * n**3 / best / 1e9
+
+
+def op_table(prof, rows: int = 15) -> list[dict]:
+    """The top `rows` ops of a torch.profiler run by self CPU time: name, calls, self ms, share."""
+    events = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    return [{"op": e.key, "calls": int(e.count), "self_cpu_ms": round(e.self_cpu_time_total / 1e3, 2),
+             "share": round(e.self_cpu_time_total / total, 4)} for e in events[:rows]]
+
+
+class SavedActivations:
+    """Bytes of the distinct tensor storages autograd saves for the backward (the activation memory of a step).
+
+    A `torch.autograd.graph.saved_tensors_hooks` context: every tensor packed for the backward is
+    counted once by its storage (views of one buffer share it); parameters are excluded (they are
+    the model's static memory, not activations).
+    """
+
+    def __init__(self, params) -> None:
+        import torch
+
+        self._params = {p.untyped_storage().data_ptr() for p in params}
+        self._seen: dict[int, int] = {}
+        self._hooks = torch.autograd.graph.saved_tensors_hooks(self._pack, lambda x: x)
+
+    def _pack(self, t):
+        ptr = t.untyped_storage().data_ptr()
+        if ptr not in self._params and ptr not in self._seen:
+            self._seen[ptr] = t.untyped_storage().nbytes()
+        return t
+
+    def __enter__(self):
+        self._hooks.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        self._hooks.__exit__(*exc)
+
+    @property
+    def nbytes(self) -> int:
+        """Distinct saved bytes so far."""
+        return sum(self._seen.values())

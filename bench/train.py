@@ -16,6 +16,15 @@ The overhead ratio is median compute time (forward + backward + optimizer) of `f
 Throughput is batch size / median full step time (data included) of the `full` steps.
 The paper config (configs/experiment/flows_womd.yaml, D = 256, 6 encoder layers) keeps its model
 and per-scene sizes (max_agents 128, max_map 768) but its batch is shrunk (default 4) to fit CPU.
+
+`real_size` (issue 16): the same full training step (teacher, optimiser, EMA) on real-size scenes
+(bench/real_size.py: the real WOMD sample varied to 55-116 agents and 590-768 map polylines), A/B
+against the code of `--baseline-commit` (exported by `git archive` and imported in its own child
+processes), children interleaved baseline / this checkout for `--real-rounds` rounds on the same
+batches. Per config: scenes/s of both, FLOPs per scene of one step (torch.utils.flop_counter:
+forward with the teacher's share, and backward), the fraction of the fp32 matmul rate (1024^2,
+measured in each child) achieved, the activation memory of a step per scene (bytes autograd saves
+for the backward, distinct storages) and a torch.profiler op table of one step of this checkout.
 """
 
 from __future__ import annotations
@@ -171,6 +180,188 @@ def run_config(name: str, data_root: str, steps: int, warmup: int, batch_size: i
     }
 
 
+def _full_step(module, batch, opt, sched) -> None:
+    """One training step as FlowsModule.training_step + optimizer_step (teacher, optimiser, LR schedule, EMA)."""
+    from flows.model.ema import ema_update, warmup_decay
+
+    module.ema_model.eval()
+    losses = module.objective(module.model, batch, teacher=module.ema_model, tau=float(module.inference_cfg["tau"]))
+    losses["total"].backward()
+    opt.step()
+    sched.step()
+    opt.zero_grad(set_to_none=True)
+    decay = float(module.optim_cfg["ema_decay"])
+    if module.optim_cfg["ema_warmup"]:
+        decay = warmup_decay(decay, int(module.ema_updates))
+    ema_update(module.ema_model, module.model, decay)
+    module.ema_updates += 1
+    if not torch.isfinite(losses["total"]):
+        raise SystemExit(f"bench/train.py: non-finite loss {losses['total']}")
+
+
+def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int, with_profile: bool) -> dict:
+    """Real-size full steps of one config in this process (whichever `flows` is importable: baseline or this checkout)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from flows.config.compose import load_config
+    from flows.data.collate import collate_scenes
+    from flows.train import build_module
+    from real_size import SavedActivations, matmul_gflops, op_table  # bench/ is the script's directory
+
+    path, extra = CONFIGS[name]
+    cfg = load_config(path, [*extra, "optim.total_steps=100000", "optim.warmup_steps=0"])
+    from real_size import RealSizeScenes
+
+    scenes = RealSizeScenes(int(cfg.data.max_agents), int(cfg.data.max_map))
+    torch.manual_seed(int(cfg.seed))
+    module = build_module(cfg, scenes.normalization)
+    module.train()
+    opt_cfg = module.configure_optimizers()
+    opt, sched = opt_cfg["optimizer"], opt_cfg["lr_scheduler"]["scheduler"]
+    n_batches = warmup + steps
+    samples = scenes.samples(n_batches * batch_size, seed)
+    batches = [collate_scenes(samples[i * batch_size:(i + 1) * batch_size]) for i in range(n_batches)]
+    mm_before = matmul_gflops()
+    wall, cpu = [], []
+    for i, batch in enumerate(batches):
+        torch.manual_seed(seed * 1000 + i)  # the same draws (pairs, dropout) for every checkout at step i
+        w0, c0 = time.perf_counter(), time.thread_time()
+        _full_step(module, batch, opt, sched)
+        if i >= warmup:
+            wall.append(time.perf_counter() - w0)
+            cpu.append(time.thread_time() - c0)
+    mm_after = matmul_gflops()
+    probe = batches[warmup]
+    # FLOPs of one step: forward without and with the teacher (same draws), then backward
+    module.ema_model.eval()
+    tau = float(module.inference_cfg["tau"])
+    torch.manual_seed(seed)
+    with FlopCounterMode(display=False) as fc:
+        module.objective(module.model, probe, teacher=None, tau=tau)
+    flops_student_fwd = fc.get_total_flops()
+    module.model.zero_grad(set_to_none=True)
+    torch.manual_seed(seed)
+    with SavedActivations(module.model.parameters()) as saved, FlopCounterMode(display=False) as fc:
+        losses = module.objective(module.model, probe, teacher=module.ema_model, tau=tau)
+    flops_fwd = fc.get_total_flops()
+    with FlopCounterMode(display=False) as fc:
+        losses["total"].backward()
+    flops_bwd = fc.get_total_flops()
+    module.model.zero_grad(set_to_none=True)
+    del losses
+    B = int(probe["target_mask"].shape[0])
+    out = {
+        "batch_size": batch_size,
+        "per_scene_in_batches": {
+            "agents": round(statistics.mean(float(b["agent_mask"].sum(-1).float().mean()) for b in batches), 1),
+            "map_segments": round(statistics.mean(float(b["map_mask"].sum(-1).float().mean()) for b in batches), 1),
+            "padded_tokens_fraction": round(statistics.mean(
+                1 - float(torch.cat([b["agent_mask"], b["map_mask"]], 1).float().mean()) for b in batches), 3),
+        },
+        "step_s": [round(x, 4) for x in wall],
+        "step_cpu_s": [round(x, 4) for x in cpu],
+        "matmul_gflops_fp32_1024": round(max(mm_before, mm_after), 1),
+        "flops_per_scene": (flops_fwd + flops_bwd) / B,
+        "flops_per_scene_parts": {"forward_student": flops_student_fwd / B, "forward_teacher": (flops_fwd - flops_student_fwd) / B,
+                                  "backward": flops_bwd / B},
+        "activation_bytes_per_scene": saved.nbytes / B,
+        "parameters": sum(p.numel() for p in module.model.parameters()),
+    }
+    if with_profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            _full_step(module, batches[-1], opt, sched)
+        out["profile_table"] = op_table(prof)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25), flush=True)
+    return out
+
+
+def gpu_batch_fit(parameters: int, activation_mb_per_scene: float) -> dict:
+    """Scenes per GPU that fit 24 GB and 80 GB from the measured activations per scene (fp32 training)."""
+    # static: fp32 weights, gradients, Adam's two moments and the EMA copy (5 copies of the parameters)
+    static_mb = 5 * parameters * 4 / 2**20
+    reserve_mb = 1024.0  # CUDA context and kernels
+    usable = 0.85  # allocator fragmentation and the backward's transient buffers
+    fit = {f"{gb}GB": int((gb * 1000**3 / 2**20 * usable - reserve_mb - static_mb) // activation_mb_per_scene)
+           for gb in (24, 80)}
+    return {**fit, "assumptions": f"fp32; static {static_mb:.0f} MB (weights, grads, Adam, EMA) + {reserve_mb:.0f} MB "
+                                  f"context; {usable:.0%} of the card usable; activations scale linearly with the batch"}
+
+
+def real_size_ab(tmp: Path, names: list[str], args) -> dict:
+    """Interleaved A/B of the real-size step: baseline children (its `flows`) and this checkout's."""
+    from real_size import export_baseline, git_head
+
+    base = export_baseline(args.baseline_commit, tmp / "baseline")
+    runs: dict[str, dict[str, list[dict]]] = {}
+    for name in names:
+        batch = args.paper_batch_size if name == "paper" else args.real_demo_batch_size
+        runs[name] = {"baseline": [], "current": []}
+        for r in range(args.real_rounds):
+            for which in ("baseline", "current"):
+                out = tmp / f"real-{name}-{which}-{r}.json"
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--child-real", name, "--child-out", str(out),
+                       "--steps", str(args.real_steps), "--warmup", str(args.real_warmup), "--batch-size", str(batch),
+                       "--threads", str(args.threads), "--seed", str(args.seed)]
+                if which == "current" and r == args.real_rounds - 1:
+                    cmd.append("--profile")
+                env = dict(os.environ)
+                if which == "baseline":
+                    env["PYTHONPATH"] = base["pythonpath"]
+                t0 = time.perf_counter()
+                proc = subprocess.run(cmd, cwd=base["root"] if which == "baseline" else ROOT, env=env,
+                                      capture_output=True, text=True)
+                if proc.returncode != 0:
+                    raise SystemExit(f"bench/train.py: real-size {name} ({which}) failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
+                if "--profile" in cmd:
+                    print(f"== torch.profiler, real-size {name} step (this checkout), top ops by self CPU time", flush=True)
+                    print(proc.stdout, flush=True)
+                res = json.loads(out.read_text())
+                res["wall_s"] = round(time.perf_counter() - t0, 1)
+                runs[name][which].append(res)
+                print(f"real-size {name} {which} round {r}: step median {statistics.median(res['step_s']):.2f} s "
+                      f"(batch {batch})", flush=True)
+    report: dict = {"baseline_commit": base["commit"], "commit": git_head(), "rounds": args.real_rounds,
+                    "steps_per_round": args.real_steps, "warmup_per_round": args.real_warmup, "configs": {}}
+    for name, both in runs.items():
+        cur, bas = both["current"], both["baseline"]
+        batch = cur[0]["batch_size"]
+
+        def rate(rs, key="step_s"):
+            return batch / statistics.median([x for r in rs for x in r[key]])
+
+        flops = cur[0]["flops_per_scene"]
+        mm = max(r["matmul_gflops_fp32_1024"] for r in cur)
+        sps = rate(cur)
+        report["configs"][name] = {
+            "config": str(CONFIGS[name][0].relative_to(ROOT)),
+            "batch_size": batch,
+            "per_scene_in_batches": cur[0]["per_scene_in_batches"],
+            "scenes_per_s": round(sps, 3),
+            "baseline_scenes_per_s": round(rate(bas), 3),
+            "baseline_commit": base["commit"],
+            "speedup": round(sps / rate(bas), 3),
+            "scenes_per_cpu_s": round(rate(cur, "step_cpu_s"), 3),
+            "baseline_scenes_per_cpu_s": round(rate(bas, "step_cpu_s"), 3),
+            "speedup_cpu_time": round(rate(cur, "step_cpu_s") / rate(bas, "step_cpu_s"), 3),
+            "flops_per_scene": flops,
+            "flops_per_scene_parts": cur[0]["flops_per_scene_parts"],
+            "baseline_flops_per_scene": bas[0]["flops_per_scene"],
+            "matmul_gflops_fp32_1024": mm,
+            "achieved_gflops": round(flops * sps / 1e9, 2),
+            "matmul_fraction": round(flops * sps / 1e9 / mm, 4),
+            "baseline_matmul_fraction": round(bas[0]["flops_per_scene"] * rate(bas) / 1e9
+                                              / max(r["matmul_gflops_fp32_1024"] for r in bas), 4),
+            "peak_activation_mb_per_scene": round(cur[0]["activation_bytes_per_scene"] / 2**20, 1),
+            "baseline_peak_activation_mb_per_scene": round(bas[0]["activation_bytes_per_scene"] / 2**20, 1),
+            "parameters": cur[0]["parameters"],
+            "step_s": {"current": [r["step_s"] for r in cur], "baseline": [r["step_s"] for r in bas]},
+            "profile_table": next((r["profile_table"] for r in cur if "profile_table" in r), None),
+        }
+    return report
+
+
 def main() -> int:
     """Prepare data once, measure each config in a child process, write and print the JSON."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -187,8 +378,25 @@ def main() -> int:
     p.add_argument("--data-root", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--real-size", default="demo,paper", help="configs of the real-size A/B ('' skips it)")
+    p.add_argument("--baseline-commit", default=None, help="code compared against (default: real_size.BASELINE_COMMIT)")
+    p.add_argument("--real-rounds", type=int, default=2, help="interleaved baseline/current child pairs per config")
+    p.add_argument("--real-steps", type=int, default=3, help="measured real-size steps per child")
+    p.add_argument("--real-warmup", type=int, default=1, help="untimed real-size steps per child")
+    p.add_argument("--real-demo-batch-size", type=int, default=8, help="the demo config's real-size batch (its own)")
+    p.add_argument("--skip-synthetic", action="store_true", help="only the real-size A/B (keeps the synthetic figures of the previous results file)")
+    p.add_argument("--child-real", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
     torch.set_num_threads(args.threads)
+    if args.child_real:
+        result = run_real_size(args.child_real, args.steps, args.warmup, args.batch_size, args.seed, args.profile)
+        Path(args.child_out).write_text(json.dumps(result))
+        return 0
+    if args.baseline_commit is None:
+        from real_size import BASELINE_COMMIT
+
+        args.baseline_commit = BASELINE_COMMIT
     if args.child:
         result = run_config(args.child, args.data_root, args.steps, args.warmup, args.batch_size)
         Path(args.child_out).write_text(json.dumps(result))
@@ -197,11 +405,17 @@ def main() -> int:
     start = time.time()
     load_start = list(os.getloadavg())
     results: dict = {}
+    prep_s = None
+    previous = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    real: dict | None = None
     with tempfile.TemporaryDirectory(prefix="flows-bench-train-") as tmp:
-        t0 = time.perf_counter()
-        data = prepare_data(Path(tmp), args.num_scenes, args.seed)
-        prep_s = time.perf_counter() - t0
-        for name in args.configs.split(","):
+        if args.skip_synthetic:
+            results = previous.get("configs", {})
+        else:
+            t0 = time.perf_counter()
+            data = prepare_data(Path(tmp), args.num_scenes, args.seed)
+            prep_s = time.perf_counter() - t0
+        for name in ([] if args.skip_synthetic else args.configs.split(",")):
             out = Path(tmp) / f"{name}.json"
             cmd = [sys.executable, str(Path(__file__).resolve()), "--child", name, "--data-root", str(data),
                    "--child-out", str(out), "--steps", str(args.steps), "--warmup", str(args.warmup),
@@ -216,6 +430,14 @@ def main() -> int:
             print(f"{name}: {results[name]['scenes_per_s']} scenes/s, step {results[name]['full_step']['step_ms_median']} ms, "
                   f"EMA+teacher ratio {results[name]['ema_teacher_overhead_ratio']}, loader wait "
                   f"{100 * results[name]['loader_wait_fraction']:.1f} %", flush=True)
+        if args.real_size:
+            real = real_size_ab(Path(tmp), args.real_size.split(","), args)
+            for name, r in real["configs"].items():
+                r["gpu_batch_fit"] = gpu_batch_fit(r["parameters"], r["peak_activation_mb_per_scene"])
+                print(f"real-size {name}: {r['scenes_per_s']} scenes/s vs baseline {r['baseline_scenes_per_s']} "
+                      f"(x{r['speedup']}; CPU time x{r['speedup_cpu_time']}), {r['flops_per_scene'] / 1e9:.1f} GFLOP/scene, "
+                      f"{100 * r['matmul_fraction']:.1f} % of the fp32 matmul rate, "
+                      f"{r['peak_activation_mb_per_scene']} MB activations/scene", flush=True)
     report = {
         "benchmark": "train",
         "machine": {
@@ -224,8 +446,9 @@ def main() -> int:
             "load_average_at_start": load_start, "load_average_at_end": list(os.getloadavg()),
             "note": "2-core machine shared with other jobs: timings are noisy",
         },
-        "data": {"source": "flows synth + flows prep (temporary)", "num_scenes": args.num_scenes, "seed": args.seed,
-                 "prep_wall_s": round(prep_s, 1)},
+        "data": previous.get("data") if args.skip_synthetic else {
+            "source": "flows synth + flows prep (temporary)", "num_scenes": args.num_scenes, "seed": args.seed,
+            "prep_wall_s": round(prep_s, 1)},
         "targets": TARGETS,
         "configs": results,
         "checks": {
@@ -238,6 +461,10 @@ def main() -> int:
         },
         "wall_s": round(time.time() - start, 1),
     }
+    if real is not None:
+        report["real_size"] = real
+    elif "real_size" in previous:
+        report["real_size"] = previous["real_size"]
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS, json.dumps(report, indent=1) + "\n")
     print(json.dumps(report, indent=1))
