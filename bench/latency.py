@@ -3,6 +3,12 @@
 Run: .venv/bin/python bench/latency.py [--repeats N]. Writes bench/results/latency.json and prints it.
 Inputs are synthetic scenes of realistic size (A agents, M map segments of P points, N targets);
 latency does not depend on the values, only on the sizes.
+
+`real_size` (issue 16): end-to-end one-step prediction (`FlowsModel.predict`) on real-size scenes
+(bench/real_size.py: the real WOMD sample varied to 55-116 agents and 590-768 map polylines, so a
+batch pads to its largest scene), at batch 1 (each scene alone) and batch 16, A/B against the code
+of `--baseline-commit` in interleaved child processes; FLOPs per scene (torch.utils.flop_counter),
+the fraction of the fp32 matmul rate measured in the same child, and a torch.profiler op table.
 """
 
 from __future__ import annotations
@@ -138,6 +144,112 @@ def bench_config(name: str, model_cfg: dict, sizes: dict, batches: tuple[int, ..
     return result
 
 
+def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16) -> dict:
+    """Real-size latency of one config in this process (baseline or this checkout: whichever `flows` imports)."""
+    from flows.data.collate import collate_scenes
+    from real_size import RealSizeScenes, matmul_gflops, op_table  # bench/ is the script's directory
+
+    cfg = to_dict(load_config(CONFIGS[name]))
+    scenes = RealSizeScenes(int(cfg["data"]["max_agents"]), int(cfg["data"]["max_map"]))
+    torch.manual_seed(0)
+    model = FlowsModel.build(cfg["model"], scenes.normalization).eval()
+    model.encoder.check_inputs = False  # input validation is a host-side check, not model latency
+    samples = scenes.samples(batch, seed=1)
+    big = collate_scenes(samples)
+    singles = [collate_scenes([s]) for s in samples]
+    mm = matmul_gflops()
+    with torch.no_grad():
+        times = timed_interleaved({"b1": lambda: [model.predict(b) for b in singles], "b16": lambda: model.predict(big)},
+                                  repeats)
+        flops1 = sum(count_flops(lambda b=b: model.predict(b)) for b in singles)
+        flops16 = count_flops(lambda: model.predict(big))
+    mm = max(mm, matmul_gflops())
+    best = {k: min(v) / batch for k, v in times.items()}
+    out = {
+        "batch": batch,
+        "per_scene": {"agents": float(big["agent_mask"].sum(-1).float().mean()),
+                      "map_segments": float(big["map_mask"].sum(-1).float().mean()),
+                      "padded_tokens_fraction_b16": 1 - float(torch.cat([big["agent_mask"], big["map_mask"]], 1).float().mean())},
+        "ms_per_scene_b1": best["b1"], "ms_per_scene_b16": best["b16"],
+        "ms_per_scene_median": {k: statistics.median(v) / batch for k, v in times.items()},
+        "b16_vs_b1": best["b16"] / best["b1"],
+        "gflop_per_scene_b1": flops1 / batch / 1e9, "gflop_per_scene_b16": flops16 / batch / 1e9,
+        "matmul_gflops_fp32_1024": mm,
+        # the useful work is the unpadded (batch-1) FLOPs: padded FLOPs are waste, not throughput
+        "matmul_fraction_b16": flops1 / (best["b16"] * batch * 1e-3) / 1e9 / mm,
+        "matmul_fraction_b1": flops1 / (best["b1"] * batch * 1e-3) / 1e9 / mm,
+    }
+    if with_profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        with torch.no_grad(), profile(activities=[ProfilerActivity.CPU]) as prof:
+            model.predict(big)
+        out["profile_table_b16"] = op_table(prof)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20), flush=True)
+    return out
+
+
+def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: str) -> dict:
+    """Interleaved baseline / this checkout children of `real_size_child` for each config."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from real_size import export_baseline, git_head
+
+    with tempfile.TemporaryDirectory(prefix="flows-bench-latency-") as tmp:
+        base = export_baseline(baseline_commit, Path(tmp) / "baseline")
+        runs: dict = {n: {"baseline": [], "current": []} for n in names}
+        for name in names:
+            for r in range(rounds):
+                for which in ("baseline", "current"):
+                    out = Path(tmp) / f"{name}-{which}-{r}.json"
+                    cmd = [sys.executable, str(Path(__file__).resolve()), "--child-real", name, "--child-out", str(out),
+                           "--repeats", str(repeats), "--threads", str(torch.get_num_threads())]
+                    if which == "current" and r == rounds - 1:
+                        cmd.append("--profile")
+                    env = dict(os.environ)
+                    if which == "baseline":
+                        env["PYTHONPATH"] = base["pythonpath"]
+                    proc = subprocess.run(cmd, cwd=base["root"] if which == "baseline" else ROOT, env=env,
+                                          capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        raise SystemExit(f"bench/latency.py: real-size {name} ({which}) failed:\n{proc.stderr[-4000:]}")
+                    if "--profile" in cmd:
+                        print(f"== torch.profiler, real-size {name} predict at batch 16 (this checkout)", flush=True)
+                        print(proc.stdout, flush=True)
+                    res = json.loads(out.read_text())
+                    runs[name][which].append(res)
+                    print(f"[real-size {name} {which} {r}] b1 {res['ms_per_scene_b1']:.1f} ms/scene, "
+                          f"b16 {res['ms_per_scene_b16']:.1f} ms/scene", flush=True)
+    report: dict = {"baseline_commit": base["commit"], "commit": git_head(), "rounds": rounds, "configs": {}}
+    for name, both in runs.items():
+        cur, bas = both["current"], both["baseline"]
+        best = {w: {k: min(r[k] for r in rs) for k in ("ms_per_scene_b1", "ms_per_scene_b16")} for w, rs in both.items()}
+        mm = max(r["matmul_gflops_fp32_1024"] for r in cur)
+        flops = cur[0]["gflop_per_scene_b1"]
+        report["configs"][name] = {
+            "per_scene": cur[0]["per_scene"],
+            "ms_per_scene_b1": best["current"]["ms_per_scene_b1"],
+            "ms_per_scene_b16": best["current"]["ms_per_scene_b16"],
+            "b16_vs_b1": best["current"]["ms_per_scene_b16"] / best["current"]["ms_per_scene_b1"],
+            "baseline_ms_per_scene_b1": best["baseline"]["ms_per_scene_b1"],
+            "baseline_ms_per_scene_b16": best["baseline"]["ms_per_scene_b16"],
+            "baseline_b16_vs_b1": best["baseline"]["ms_per_scene_b16"] / best["baseline"]["ms_per_scene_b1"],
+            "speedup_b16": best["baseline"]["ms_per_scene_b16"] / best["current"]["ms_per_scene_b16"],
+            "gflop_per_scene": flops,
+            "gflop_per_scene_b16_padded": cur[0]["gflop_per_scene_b16"],
+            "baseline_gflop_per_scene_b16_padded": bas[0]["gflop_per_scene_b16"],
+            "matmul_gflops_fp32_1024": mm,
+            "matmul_fraction_b16": flops / (best["current"]["ms_per_scene_b16"] * 1e-3) / mm,
+            "baseline_matmul_fraction_b16": flops / (best["baseline"]["ms_per_scene_b16"] * 1e-3) / mm,
+            "ms_per_scene_median": {"current": [r["ms_per_scene_median"] for r in cur],
+                                    "baseline": [r["ms_per_scene_median"] for r in bas]},
+            "profile_table_b16": next((r["profile_table_b16"] for r in cur if "profile_table_b16" in r), None),
+        }
+    return report
+
+
 def main() -> int:
     """Runs every configuration and writes bench/results/latency.json."""
     parser = argparse.ArgumentParser(description=__doc__)
@@ -147,7 +259,33 @@ def main() -> int:
     parser.add_argument("--points", type=int, default=20)
     parser.add_argument("--targets", type=int, default=8)
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "latency.json")
+    parser.add_argument("--real-size", default="paper,demo", help="configs of the real-size A/B ('' skips it)")
+    parser.add_argument("--real-rounds", type=int, default=2, help="interleaved baseline/current child pairs per config")
+    parser.add_argument("--real-repeats", type=int, default=2, help="timed passes per child")
+    parser.add_argument("--baseline-commit", default=None, help="code compared against (default: real_size.BASELINE_COMMIT)")
+    parser.add_argument("--skip-synthetic", action="store_true", help="only the real-size A/B (keeps the previous synthetic figures)")
+    # one thread: on the shared 2-core machine two threads spin-wait on each other (bench/train.py)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--child-real", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--child-out", default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.child_real:
+        Path(args.child_out).write_text(json.dumps(real_size_child(args.child_real, args.repeats, args.profile)))
+        return 0
+    from real_size import BASELINE_COMMIT
+
+    previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if args.skip_synthetic:
+        report = {k: v for k, v in previous.items() if k != "real_size"}
+        if args.real_size:
+            report["real_size"] = real_size_ab(args.real_size.split(","), args.real_rounds, args.real_repeats,
+                                               args.baseline_commit or BASELINE_COMMIT)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(args.out, json.dumps(report, indent=2))
+        print(json.dumps(report.get("real_size", {}), indent=2))
+        return 0
     sizes = {"A": args.agents, "M": args.map, "P": args.points, "N": args.targets}
     report = {
         "machine": {"platform": platform.platform(), "torch": torch.__version__, "threads": torch.get_num_threads(),
@@ -178,6 +316,9 @@ def main() -> int:
             "target_ge_0.25": b16["achieved_gflops"] / mm >= 0.25,
         }
     report["summary"] = summary
+    if args.real_size:
+        report["real_size"] = real_size_ab(args.real_size.split(","), args.real_rounds, args.real_repeats,
+                                           args.baseline_commit or BASELINE_COMMIT)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, json.dumps(report, indent=2))
     print(json.dumps(report, indent=2))
