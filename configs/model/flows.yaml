@@ -96,3 +96,4 @@ inference:
   steps: 1
   tau: 0.0                 # anchor temperature, also used to draw the training anchors
   use_ema: true
+  compile: false           # torch.compile (inductor, dynamic shapes) the evaluation model on first use

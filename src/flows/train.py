@@ -253,13 +253,13 @@ def build_trainer(cfg: DictConfig, run_dir: Path, callbacks: list[Callback], log
 
 
 def maybe_compile(module: pl.LightningModule, enabled: bool) -> None:
-    """torch.compile each part of the model in place (state-dict keys unchanged); a no-op when disabled."""
+    """torch.compile (inductor) each part of the model in place (state-dict keys unchanged); a no-op when disabled."""
     if not enabled:
         return
-    for name, child in module.model.named_children():
-        if isinstance(child, torch.nn.Module) and any(True for _ in child.parameters()):
-            rank_zero_info(f"torch.compile: model.{name}")
-            child.compile(dynamic=True)
+    from flows.model.compile import compile_model
+
+    for name in compile_model(module.model):
+        rank_zero_info(f"torch.compile: model.{name}")
 
 
 def resolve_resume(resume: str | None, cfg: DictConfig, per_launch_dir: bool = True) -> str | None:

@@ -226,7 +226,8 @@ class SceneEncoder(nn.Module):
                 f"{tuple(geometry.target_index.shape)}, this batch has ({B}, {L}) and ({B}, {N})"
             )
         token_mask = geometry.token_mask  # [B, L]
-        if self.pack_tokens:
+        # Packing needs a data-dependent token count (nonzero): compiled graphs keep the padded grid.
+        if self.pack_tokens and not torch.compiler.is_compiling():
             tokens = self._packed_tokens(batch, geometry)
         else:
             tokens = self._padded_tokens(batch, geometry)  # [B, L, D]

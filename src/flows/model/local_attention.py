@@ -130,11 +130,11 @@ def _gather_block(kv: torch.Tensor, rows: torch.Tensor, buffer: torch.Tensor | N
     return out
 
 
-def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights: bool):
+def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights: bool, chunk: int | None = None):
     """Forward of the attention core chunk by chunk -> (out, mix, weights or None, dropped weights or None)."""
     n, H, dh = q.shape
     k = flat.shape[1]
-    chunk = _chunk_size(k, dh, H)
+    chunk = _chunk_size(k, dh, H) if chunk is None else chunk
     buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
     outs, mixes, weights_all, dropped_all = [], [], [], []
     for s in range(0, n, chunk):
@@ -239,6 +239,9 @@ def neighbour_mix(
     """
     # Token chunks keep each gathered block small (cache-resident, and below the allocator's
     # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
+    if torch.compiler.is_compiling():
+        # one block, autograd through plain ops: the compiler fuses and plans memory itself
+        return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False, chunk=q.shape[0])[:2]
     if torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose)):
         return _NeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
     return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False)[:2]
