@@ -1,72 +1,104 @@
-"""torch.compile with the inductor backend on CPU (`trainer.compile`, `inference.compile`): compiled equals eager.
+"""torch.compile with the inductor backend on CPU: compiled equals eager for one training step and one prediction.
 
-One tiny model (D = 32, one encoder layer), one training step (loss and every gradient) and one
-prediction, compiled with inductor and dynamic shapes (flows.model.compile.compile_model) against
-the same weights run eagerly. Tolerance 1e-4 (absolute and relative, float32): the compiled graphs
-fuse and reorder float operations, nothing else differs.
+One tiny model (D = 32, one encoder layer, encoder dropout 0.1 so the compiled dropout path runs)
+with its scene encoder compiled by inductor with dynamic shapes (what `trainer.compile` /
+`inference.compile` apply to every part, flows.model.compile.compile_model; the encoder is the part
+with compile-specific paths: padded grid, one attention block), against the same weights eagerly.
+Tolerance 1e-4 (absolute and relative, float32): compiled graphs fuse and reorder float operations.
+The prediction runs with gradients enabled (`candidates` + `select`, what `predict` computes) so
+that the training graph serves it: a second inductor build would double the test's minutes.
+`inference.compile` reaching `compile_model` is checked with the eager backend (fast).
 """
 
 from __future__ import annotations
 
 import copy
 
-import pytest
 import torch
 from batch_factory import random_batch
 from tiny_model import activate_field, tiny_config
 
-from flows.model.compile import compile_model, is_compiled
+from flows.model.compile import is_compiled
 from flows.module import FlowsModule
 
 TOL = dict(atol=1e-4, rtol=1e-4)
 
 
-@pytest.fixture(scope="module")
-def modules():
-    cfg = tiny_config()
+def _module(compile_inference: bool = False) -> FlowsModule:
+    cfg = tiny_config(encoder={"dropout": 0.1, "agent_polyline_layers": 1, "map_polyline_layers": 1})  # fewer kernels to build
     torch.manual_seed(0)
-    eager = FlowsModule(cfg["model"], cfg["loss"], cfg["optim"], {**cfg["inference"], "compile": True}, None)
-    activate_field(eager.model)
-    eager.ema_model.load_state_dict(eager.model.state_dict())
-    compiled = copy.deepcopy(eager)
-    eager.inference_cfg["compile"] = False
-    return eager, compiled
+    module = FlowsModule(cfg["model"], cfg["loss"], cfg["optim"], {**cfg["inference"], "compile": compile_inference}, None)
+    activate_field(module.model)
+    module.model.encoder.check_inputs = False  # its host syncs would split the graph
+    return module
 
 
-def test_training_step_and_prediction_compiled_equal_eager(modules):
-    eager, compiled = modules
-    torch._dynamo.reset()
-    assert compile_model(compiled.model) == ["encoder", "prior", "field", "scoring"]
-    assert is_compiled(compiled.model) and not is_compiled(eager.model)
+def _batch() -> dict:
     batch = random_batch(2, 10, 14, 6, 3, seed=3)
     batch["agent_mask"][1, 7:] = False  # padding, as real batches have
     batch["map_mask"][1, 9:] = False
+    return batch
+
+
+def test_training_step_and_prediction_compiled_equal_eager():
+    eager = _module()
+    compiled = copy.deepcopy(eager)
+    # the compiled encoder runs the padded grid; eager packs valid tokens unless told not to, which draws a
+    # different number of dropout numbers (tests/test_encoder_packing.py: the two are equal without dropout)
+    eager.model.encoder.pack_tokens = False
+    torch._dynamo.reset()
+    compiled.model.encoder.compile(backend="inductor", dynamic=True)
+    batch = _batch()
     results = []
-    with torch._inductor.config.patch(fallback_random=True):  # eager's RNG stream inside compiled graphs
-        for module in (eager, compiled):
-            module.train()
-            module.ema_model.eval()
-            torch.manual_seed(11)
-            losses = module.objective(module.model, batch, teacher=module.ema_model, tau=0.0)
-            grads = torch.autograd.grad(losses["total"], [p for p in module.model.parameters() if p.requires_grad],
-                                        allow_unused=True)
-            results.append((losses, grads))
-        (le, ge), (lc, gc) = results
-        for name in le:
-            torch.testing.assert_close(lc[name], le[name], **TOL, msg=name)
-        assert sum(g is not None for g in ge) > 0
-        for a, b in zip(gc, ge, strict=True):
-            assert (a is None) == (b is None)
-            if a is not None:
-                torch.testing.assert_close(a, b, **TOL)
-        # prediction: inference.compile compiles the evaluation (EMA) model on first use
-        eager.eval()
-        compiled.eval()
-        assert not is_compiled(compiled.ema_model)
-        model_c = compiled.eval_model()
-        assert is_compiled(model_c) and not is_compiled(eager.eval_model())
-        pe = eager.eval_model().predict(batch)
-        pc = model_c.predict(batch)
+    try:
+        with torch._inductor.config.patch(fallback_random=True):  # eager's RNG stream (dropout) inside the graphs
+            for module in (eager, compiled):
+                module.train()
+                module.ema_model.eval()
+                torch.manual_seed(11)
+                losses = module.objective(module.model, batch, teacher=module.ema_model, tau=0.0)
+                params = [p for p in module.model.parameters() if p.requires_grad]
+                grads = torch.autograd.grad(losses["total"], params, allow_unused=True)
+                module.model.eval()
+                cand, conf, selection = module.model.candidates(batch)
+                pred = module.model.select(cand, conf, selection)
+                results.append((losses, grads, {"candidates": cand, **pred}))
+    finally:
+        torch._dynamo.reset()
+    (le, ge, pe), (lc, gc, pc) = results
+    assert le["total"] > 0 and torch.isfinite(le["total"])
+    for name in le:
+        torch.testing.assert_close(lc[name], le[name], **TOL, msg=name)
+    encoder_grads = [g for (n, _), g in zip(eager.model.named_parameters(), ge, strict=True) if n.startswith("encoder.")]
+    assert any(g is not None and g.abs().sum() > 0 for g in encoder_grads)
+    for a, b in zip(gc, ge, strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, **TOL)
     for key in ("trajectory", "score", "candidates"):
         torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)
+
+
+def test_inference_compile_switch_compiles_the_evaluation_model_once(monkeypatch):
+    """`inference.compile` compiles the EMA (evaluation) model's parts on first use, once; off by default."""
+    real_compile = torch.compile
+    calls = []
+
+    def eager_compile(fn, *args, **kwargs):
+        calls.append(kwargs)
+        kwargs["backend"] = "eager"
+        return real_compile(fn, *args, **kwargs)
+
+    monkeypatch.setattr(torch, "compile", eager_compile)
+    assert not is_compiled(_module().eval_model()) and not calls
+    module = _module(compile_inference=True).eval()
     torch._dynamo.reset()
+    try:
+        model = module.eval_model()
+        assert model is module.ema_model and is_compiled(model) and not is_compiled(module.model)
+        assert len(calls) == 4 and all(c.get("dynamic") is True for c in calls)
+        assert module.eval_model() is model and len(calls) == 4  # not twice
+        out = model.predict(_batch())
+        assert torch.isfinite(out["trajectory"]).all()
+    finally:
+        torch._dynamo.reset()

@@ -130,11 +130,13 @@ def _gather_block(kv: torch.Tensor, rows: torch.Tensor, buffer: torch.Tensor | N
     return out
 
 
-def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights: bool, chunk: int | None = None):
+def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights: bool, chunk: int | None = None,
+                 train: bool | None = None):
     """Forward of the attention core chunk by chunk -> (out, mix, weights or None, dropped weights or None)."""
     n, H, dh = q.shape
     k = flat.shape[1]
     chunk = _chunk_size(k, dh, H) if chunk is None else chunk
+    train = dropout_p > 0.0 if train is None else train  # a bool given by compiled callers (never symbolic)
     buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
     outs, mixes, weights_all, dropped_all = [], [], [], []
     for s in range(0, n, chunk):
@@ -145,10 +147,10 @@ def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights
         scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
         scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
         weights = torch.softmax(scores, dim=-1)
-        dropped = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)  # [c, H, k]
+        dropped = F.dropout(weights, p=dropout_p, training=train)  # [c, H, k]
         outs.append(torch.bmm(dropped.reshape(c * H, 1, k), kv_nbr[1]).reshape(c, H, dh))
         mix = torch.bmm(dropped, pose[s:e])  # [c, H, P]: sum_j w_j p_j
-        if dropout_p > 0.0:
+        if train:
             mix = torch.cat([mix, dropped.sum(dim=-1, keepdim=True)], dim=-1)  # with sum_j w_j
         mixes.append(mix)
         if keep_weights:
@@ -228,7 +230,7 @@ class _NeighbourMix(torch.autograd.Function):
 
 def neighbour_mix(
     q: torch.Tensor, q_pose: torch.Tensor, kv: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
-    mask: torch.Tensor, dropout_p: float = 0.0,
+    mask: torch.Tensor, dropout_p: float = 0.0, train: bool | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The factored attention core: each token's softmax over its k neighbours, chunked over tokens.
 
@@ -241,7 +243,7 @@ def neighbour_mix(
     # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
     if torch.compiler.is_compiling():
         # one block, autograd through plain ops: the compiler fuses and plans memory itself
-        return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False, chunk=q.shape[0])[:2]
+        return _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p, keep_weights=False, chunk=q.shape[0], train=train)[:2]
     if torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose)):
         return _NeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
     return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False)[:2]
@@ -290,6 +292,8 @@ class LocalAttentionLayer(nn.Module):
             raise ValueError(f"LocalAttentionLayer: attention_backend must be one of {ATTENTION_BACKENDS}")
         self.num_heads = num_heads
         self.dropout = dropout
+        # a bool fixed here: torch.compile(dynamic=True) traces float attributes symbolically, bools as constants
+        self.has_dropout = dropout > 0.0
         self.attention_backend = attention_backend
         self.norm_attn = nn.LayerNorm(d_model)
         self.q_proj = nn.Linear(d_model, d_model)
@@ -374,9 +378,9 @@ class LocalAttentionLayer(nn.Module):
         # An all-False row would give NaN; let it see slot 0 (finite) and zero its output below.
         mask = valid.clone()
         mask[:, 0] |= ~any_valid
-        dropout_p = self.dropout if self.training else 0.0
-
-        out, mix = neighbour_mix(q, q_pose, kv, pose, flat, mask, dropout_p)  # [n, H, dh], [n, H, P (+1)]
-        pose_value = projection.pose_value(mix[..., :P], mix[..., P:] if dropout_p > 0.0 else None)  # [n, H, dh]
+        train = self.training and self.has_dropout
+        dropout_p = self.dropout if train else 0.0
+        out, mix = neighbour_mix(q, q_pose, kv, pose, flat, mask, dropout_p, train)  # [n, H, dh], [n, H, P (+1)]
+        pose_value = projection.pose_value(mix[..., :P], mix[..., P:] if train else None)  # [n, H, dh]
         out = (out + pose_value).reshape(B, L, D)
         return out * any_valid.reshape(B, L, 1).to(out.dtype)
