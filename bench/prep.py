@@ -29,7 +29,7 @@ SAMPLE = (Path(os.environ.get("FLOWS_SHARED_DIR", REPO.parent / "shared")) / "wo
           / "motion_data_one_scenario.tfrecord")
 RESULTS = REPO / "bench" / "results" / "prep.json"
 TARGETS = {"prep_ms_per_real_scene_max": 15.0, "bytes_per_real_scene_max": 300_000,
-           "direction_ratio_to_parse": 2.0}
+           "direction_ratio_to_parse": 2.0, "ratio_to_parse_max": 3.0}
 MTR_REFERENCE = {
     "note": "reference figures for the MTR pipeline on the same real scenarios and machine kind "
             "(protobuf upb backend), quoted from issue 2; not measured here",
@@ -112,7 +112,7 @@ def main() -> int:
     """Run the benchmark and write bench/results/prep.json."""
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=50, help="times the real sample is parsed")
-    parser.add_argument("--synth-scenes", type=int, default=20)
+    parser.add_argument("--synth-scenes", type=int, default=20, help="synthetic scenes timed (0: none)")
     args = parser.parse_args()
     result: dict = {"benchmark": "prep", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "load_average_at_start": list(os.getloadavg()),
@@ -130,17 +130,24 @@ def main() -> int:
                                        <= TARGETS["prep_ms_per_real_scene_max"])
         real["meets_target_bytes"] = real["bytes_per_scene_on_disk"] <= TARGETS["bytes_per_real_scene_max"]
         real["within_direction_ratio"] = real["ratio_total_to_parse_median"] <= TARGETS["direction_ratio_to_parse"]
+        # issue 16: `flows prep` per real scene against the bare proto parse of it (target: within 3x)
+        real["ratio_to_parse"] = real["ratio_total_to_parse_median"]
+        real["within_ratio_to_parse_target"] = real["ratio_to_parse"] <= TARGETS["ratio_to_parse_max"]
         result["real_sample"] = real
         try:
             from data_prep.synth.generate import generate_scenario_bytes
         except ImportError as exc:
             result["synthetic"] = {"skipped": f"data_prep.synth is not available ({exc})"}
         else:
-            synth = list(generate_scenario_bytes(args.synth_scenes, 0))
-            s = measure(synth, "val", work, "synth")
-            s["source"] = f"data_prep.synth, {args.synth_scenes} scenes, seed 0 (val split)"
-            s["end_to_end_run_prep"] = end_to_end(synth, "val", work, "synth")
-            result["synthetic"] = s
+            if args.synth_scenes < 1:  # nothing to time (statistics of no scenes are undefined)
+                result["synthetic"] = {"skipped": f"--synth-scenes {args.synth_scenes}"}
+            else:
+                synth = list(generate_scenario_bytes(args.synth_scenes, 0))
+                s = measure(synth, "val", work, "synth")
+                s["source"] = f"data_prep.synth, {args.synth_scenes} scenes, seed 0 (val split)"
+                s["end_to_end_run_prep"] = end_to_end(synth, "val", work, "synth")
+                s["ratio_to_parse"] = s["ratio_total_to_parse_median"]
+                result["synthetic"] = s
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(RESULTS, json.dumps(result, indent=1) + "\n")
