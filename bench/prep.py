@@ -42,6 +42,19 @@ MTR_REFERENCE = {
 }
 
 
+def _git_head() -> dict:
+    """HEAD commit and whether tracked files are unchanged from it."""
+    import subprocess
+
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": "unknown", "clean": False}
+    return {"commit": head, "clean": not dirty}
+
+
 def _stats(values_s: list[float]) -> dict[str, float]:
     ms = [v * 1e3 for v in values_s]
     return {"mean": statistics.fmean(ms), "median": statistics.median(ms), "min": min(ms)}
@@ -117,7 +130,7 @@ def main() -> int:
     result: dict = {"benchmark": "prep", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "load_average_at_start": list(os.getloadavg()),
                     "note": "2-core machine shared with other jobs: timings are noisy"},
-                    "targets": TARGETS, "mtr_reference": MTR_REFERENCE}
+                    "targets": TARGETS, "mtr_reference": MTR_REFERENCE, "commit": _git_head()}
     with tempfile.TemporaryDirectory(prefix="flows_bench_prep_") as tmp:
         work = Path(tmp)
         payload = next(iter_records(SAMPLE)).data

@@ -132,6 +132,13 @@ class RealSizeScenes:
 BASELINE_COMMIT = "a95bae9"  # the code before issue 16's speed work
 
 
+def checkout_path(path: Path) -> Path:
+    """`path` (inside this checkout) in the checkout whose `flows` is imported: a baseline child reads its own configs."""
+    import flows
+
+    return Path(flows.__file__).resolve().parents[2] / Path(path).resolve().relative_to(ROOT)
+
+
 def git_head() -> dict:
     """HEAD commit of this checkout and whether tracked files are unchanged from it."""
     import subprocess

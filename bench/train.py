@@ -208,9 +208,10 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     from flows.train import build_module
     from real_size import SavedActivations, matmul_gflops, op_table  # bench/ is the script's directory
 
+    from real_size import RealSizeScenes, checkout_path
+
     path, extra = CONFIGS[name]
-    cfg = load_config(path, [*extra, "optim.total_steps=100000", "optim.warmup_steps=0"])
-    from real_size import RealSizeScenes
+    cfg = load_config(checkout_path(path), [*extra, "optim.total_steps=100000", "optim.warmup_steps=0"])
 
     scenes = RealSizeScenes(int(cfg.data.max_agents), int(cfg.data.max_map))
     torch.manual_seed(int(cfg.seed))
