@@ -43,12 +43,12 @@ MTR_REFERENCE = {
 
 
 def _git_head() -> dict:
-    """HEAD commit and whether tracked files are unchanged from it."""
+    """HEAD commit and whether tracked files (results files aside) are unchanged from it."""
     import subprocess
 
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)bench/results"], cwd=REPO, capture_output=True,
                                text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return {"commit": "unknown", "clean": False}

@@ -140,12 +140,12 @@ def checkout_path(path: Path) -> Path:
 
 
 def git_head() -> dict:
-    """HEAD commit of this checkout and whether tracked files are unchanged from it."""
+    """HEAD commit of this checkout and whether tracked files (results files aside) are unchanged from it."""
     import subprocess
 
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True,
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)bench/results"], cwd=ROOT, capture_output=True,
                                text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return {"commit": "unknown", "clean": False}

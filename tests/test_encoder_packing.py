@@ -47,3 +47,22 @@ def test_packed_equals_padded_forward_and_gradient(seed):
             assert x is None and y is None, name
             continue
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10, msg=name)
+
+
+def test_inference_blocks_equal_one_pass(monkeypatch):
+    """Without autograd the encoder runs FFNs, polylines and kNN distances in row blocks: the same values as one pass."""
+    from flows.model import encoder as encoder_module
+    from flows.model import local_attention
+
+    torch.manual_seed(0)
+    enc = SceneEncoder(**TINY).double().eval()
+    batch = _padded_batch(2)
+    with torch.enable_grad():  # autograd on: one pass everywhere
+        ref = enc(batch)
+    monkeypatch.setattr(local_attention, "_ROW_BLOCK", 5)
+    monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 3 * 24 * 4)  # kNN in blocks of 4 queries
+    monkeypatch.setattr(encoder_module, "_POLYLINE_BLOCK", 3)
+    with torch.no_grad():
+        out = enc(batch)
+    for name in ("tokens", "target_context", "memory", "pool", "pool_mask", "memory_mask"):
+        torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=1e-12, rtol=1e-12)

@@ -16,6 +16,18 @@ from flows.model.scene_geometry import SceneGeometry, scene_geometry
 NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
 
 
+_POLYLINE_BLOCK = 256  # polylines per block of inference: 256 x 20 points x 64 channels is 1.3 MiB
+
+
+def polyline_blocks(encoder: PolylineEncoder, features: torch.Tensor, valid: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+    """encoder(features [1, S, P, F], valid [1, S, P]) -> [1, S, D], in blocks of `rows` polylines without autograd (same values)."""
+    rows = _POLYLINE_BLOCK if rows is None else rows
+    S = features.shape[1]
+    if torch.is_grad_enabled() or S <= rows or torch.compiler.is_compiling():
+        return encoder(features, valid)
+    return torch.cat([encoder(features[:, s:s + rows], valid[:, s:s + rows]) for s in range(0, S, rows)], dim=1)
+
+
 class SceneEncoder(nn.Module):
     """Polyline tokens for agents and map segments, then local attention over relative poses.
 
@@ -149,8 +161,13 @@ class SceneEncoder(nn.Module):
             pick = (lambda x, rows: x.reshape(-1, *x.shape[2:]).index_select(0, rows)[None])
             agent_feat, agent_valid, agent_type = (pick(x, agent_rows) for x in (agent_feat, agent_valid, agent_type))
             map_feat, map_valid, map_type = (pick(x, map_rows) for x in (map_feat, map_valid, map_type))
-        agent_tok = self.agent_polyline(agent_feat, agent_valid) + self.agent_type_embedding(agent_type)  # [., A, D]
-        map_tok = self.map_polyline(map_feat, map_valid) + self.map_type_embedding(map_type)  # [., M, D]
+        if agent_rows is not None:  # packed polylines: blocks of rows when nothing records a gradient (row_blocks)
+            agent_tok = polyline_blocks(self.agent_polyline, agent_feat, agent_valid)
+            map_tok = polyline_blocks(self.map_polyline, map_feat, map_valid)
+        else:
+            agent_tok, map_tok = self.agent_polyline(agent_feat, agent_valid), self.map_polyline(map_feat, map_valid)
+        agent_tok = agent_tok + self.agent_type_embedding(agent_type)  # [., A, D]
+        map_tok = map_tok + self.map_type_embedding(map_type)  # [., M, D]
         return agent_tok, map_tok
 
     def _padded_tokens(self, batch: dict, geometry: SceneGeometry) -> torch.Tensor:

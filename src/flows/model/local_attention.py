@@ -16,6 +16,22 @@ _SDPA_MAX_BATCH = 32768
 # Elements of one gathered key/value block of the factored attention (16 MiB of float32: under
 # glibc's largest mmap threshold, 32 MiB, and few chunks, so few small ops on many-thread machines).
 _GATHER_CHUNK_ELEMENTS = 1 << 22
+# Rows of the per-token blocks of inference (row_blocks): the paper config's FFN hidden of 2048 rows is 8 MiB.
+_ROW_BLOCK = 2048
+
+
+def row_blocks(fn, x: torch.Tensor, rows: int | None = None) -> torch.Tensor:
+    """fn(x) for a per-row fn of x [..., R, C], in blocks of `rows` rows when no gradient is recorded (same values).
+
+    Without autograd nothing keeps the intermediates, so blocks keep them small: a fresh tensor
+    above glibc's mmap threshold (at most 32 MiB) costs a page fault per 4 KiB on first touch,
+    which made batches of real-size scenes cost more per scene than one scene alone.
+    """
+    rows = _ROW_BLOCK if rows is None else rows
+    n = x.shape[-2]
+    if torch.is_grad_enabled() or n <= rows or torch.compiler.is_compiling():
+        return fn(x)
+    return torch.cat([fn(x[..., s:s + rows, :]) for s in range(0, n, rows)], dim=-2)
 
 
 def nearest_valid(
@@ -29,6 +45,11 @@ def nearest_valid(
     """
     if k < 1:
         raise ValueError(f"nearest_valid: k must be >= 1, got {k}")
+    B, Lq, Lk = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
+    block = max(1, _GATHER_CHUNK_ELEMENTS // max(1, B * Lk))  # queries per block: [B, block, Lk] distances of <= 16 MiB
+    if Lq > block and not torch.compiler.is_compiling():
+        parts = [nearest_valid(query_xy[:, s:s + block], key_xy, key_mask, k) for s in range(0, Lq, block)]
+        return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
     dx = query_xy[:, :, None, 0] - key_xy[:, None, :, 0]  # [B, Lq, Lk]
     dy = query_xy[:, :, None, 1] - key_xy[:, None, :, 1]
     d2 = dx * dx + dy * dy
@@ -328,7 +349,7 @@ class LocalAttentionLayer(nn.Module):
         else:
             attn = self._materialised_attention(h, nbr_index, nbr_valid, pose_feat)
         x = x + self.drop(self.out_proj(attn))
-        x = x + self.drop(self.ffn(self.norm_ffn(x)))
+        x = x + self.drop(row_blocks(lambda t: self.ffn(self.norm_ffn(t)), x))
         # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
         return x * token_mask[..., None].to(x.dtype)
 
