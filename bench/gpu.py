@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import copy
 import json
-import os
 import platform
 import statistics
 import tempfile
@@ -210,11 +209,10 @@ def ensembles(model, device, batch: dict, members: list[int], repeats: int, warm
                     p.add_(torch.randn_like(p) * 1e-3)  # distinct members
             models.append(m.eval())
         stacked = StackedMembers(models).to(device).eval()
-        seq = timed_ms(lambda: [member_candidates(m, batch) for m in models], device, repeats, warmup)
-        st = timed_ms(lambda: stacked(batch), device, repeats, warmup)
+        seq = timed_ms(lambda models=models: [member_candidates(m, batch) for m in models], device, repeats, warmup)
+        st = timed_ms(lambda stacked=stacked: stacked(batch), device, repeats, warmup)
         out[str(M)] = {"sequential_ms_per_scene": seq / B, "stacked_ms_per_scene": st / B, "stacked_vs_sequential": st / seq}
         print(f"ensemble M={M}: sequential {seq / B:.3f}, stacked {st / B:.3f} ms/scene", flush=True)
-        del stacked, models
     return {"batch_size": B, "members": out}
 
 
@@ -244,10 +242,11 @@ def main() -> int:
     if device.type == "cuda":
         torch.backends.cuda.matmul.allow_tf32 = False  # fp32 means fp32
         torch.backends.cudnn.allow_tf32 = False
+    from real_size import git_head
+
     from flows.config.compose import load_config
     from flows.data.dataset import SceneDataset
     from flows.train import build_module
-    from real_size import git_head
 
     cfg = load_config(args.config, args.override)
     sizes = [int(x) for x in args.batch_sizes.split(",")]

@@ -146,8 +146,14 @@ def bench_config(name: str, model_cfg: dict, sizes: dict, batches: tuple[int, ..
 
 def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16) -> dict:
     """Real-size latency of one config in this process (baseline or this checkout: whichever `flows` imports)."""
+    from real_size import (  # bench/ is the script's directory
+        RealSizeScenes,
+        checkout_path,
+        matmul_gflops,
+        op_table,
+    )
+
     from flows.data.collate import collate_scenes
-    from real_size import RealSizeScenes, checkout_path, matmul_gflops, op_table  # bench/ is the script's directory
 
     cfg = to_dict(load_config(checkout_path(CONFIGS[name])))
     scenes = RealSizeScenes(int(cfg["data"]["max_agents"]), int(cfg["data"]["max_map"]))

@@ -201,14 +201,18 @@ def _full_step(module, batch, opt, sched) -> None:
 
 def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int, with_profile: bool) -> dict:
     """Real-size full steps of one config in this process (whichever `flows` is importable: baseline or this checkout)."""
+    from real_size import (  # bench/ is the script's directory
+        RealSizeScenes,
+        SavedActivations,
+        checkout_path,
+        matmul_gflops,
+        op_table,
+    )
     from torch.utils.flop_counter import FlopCounterMode
 
     from flows.config.compose import load_config
     from flows.data.collate import collate_scenes
     from flows.train import build_module
-    from real_size import SavedActivations, matmul_gflops, op_table  # bench/ is the script's directory
-
-    from real_size import RealSizeScenes, checkout_path
 
     path, extra = CONFIGS[name]
     cfg = load_config(checkout_path(path), [*extra, "optim.total_steps=100000", "optim.warmup_steps=0"])
@@ -329,7 +333,7 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
         cur, bas = both["current"], both["baseline"]
         batch = cur[0]["batch_size"]
 
-        def rate(rs, key="step_s"):
+        def rate(rs, key="step_s", batch=batch):
             return batch / statistics.median([x for r in rs for x in r[key]])
 
         flops = cur[0]["flops_per_scene"]

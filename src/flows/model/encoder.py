@@ -158,7 +158,9 @@ class SceneEncoder(nn.Module):
         agent_feat, agent_type = batch["agent_features"], batch["agent_type"].masked_fill(~agent_mask, 0)
         map_feat, map_type = batch["map_features"], batch["map_type"].masked_fill(~map_mask, 0)
         if agent_rows is not None:  # [1, n, ...]: one row of packed polylines
-            pick = (lambda x, rows: x.reshape(-1, *x.shape[2:]).index_select(0, rows)[None])
+            def pick(x: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+                return x.reshape(-1, *x.shape[2:]).index_select(0, rows)[None]
+
             agent_feat, agent_valid, agent_type = (pick(x, agent_rows) for x in (agent_feat, agent_valid, agent_type))
             map_feat, map_valid, map_type = (pick(x, map_rows) for x in (map_feat, map_valid, map_type))
         if agent_rows is not None:  # packed polylines: blocks of rows when nothing records a gradient (row_blocks)
