@@ -15,7 +15,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import tempfile
 import time
 from pathlib import Path
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from flows.config.provenance import bench_code_state
 from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -34,14 +34,8 @@ TYPE_NAMES = {1: "VEHICLE", 2: "PEDESTRIAN", 3: "CYCLIST"}
 
 
 def git_commit() -> dict[str, Any]:
-    """HEAD commit and whether tracked files are unchanged from it."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
-                               text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": "unknown", "clean": False}
-    return {"commit": head, "clean": not dirty}
+    """HEAD commit and whether tracked files (results files aside) are unchanged from it."""
+    return bench_code_state()
 
 
 def horizon_rows(files: list[str], pred: dict) -> list[dict[str, Any]]:

@@ -34,6 +34,7 @@ import torch
 from flows.analysis import classes, density, horizon, scale, smoothness, steps, transport
 from flows.analysis.common import open_inputs
 from flows.analysis.report import fmt, markdown_table, write_json, write_png, write_text
+from flows.config.provenance import bench_code_state
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results"
@@ -96,13 +97,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def git_state() -> str:
     """HEAD commit, with ' (dirty)' when tracked files differ from it (the bench's code provenance)."""
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
-                               capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return head + (" (dirty)" if dirty else "")
+    state = bench_code_state()
+    return state["commit"] + ("" if state["clean"] or state["commit"] == "unknown" else " (dirty)")
 
 
 def sizes(scale_: float) -> dict[str, int]:

@@ -44,15 +44,9 @@ MTR_REFERENCE = {
 
 def _git_head() -> dict:
     """HEAD commit and whether tracked files (results files aside) are unchanged from it."""
-    import subprocess
+    from flows.config.provenance import bench_code_state
 
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)bench/results"], cwd=REPO, capture_output=True,
-                               text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": "unknown", "clean": False}
-    return {"commit": head, "clean": not dirty}
+    return bench_code_state()
 
 
 def _stats(values_s: list[float]) -> dict[str, float]:

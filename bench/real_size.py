@@ -141,15 +141,9 @@ def checkout_path(path: Path) -> Path:
 
 def git_head() -> dict:
     """HEAD commit of this checkout and whether tracked files (results files aside) are unchanged from it."""
-    import subprocess
+    from flows.config.provenance import bench_code_state
 
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)bench/results"], cwd=ROOT, capture_output=True,
-                               text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": "unknown", "clean": False}
-    return {"commit": head, "clean": not dirty}
+    return bench_code_state()
 
 
 def export_baseline(commit: str, dest: Path) -> dict:

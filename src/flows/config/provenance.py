@@ -26,14 +26,24 @@ def _git(*args: str) -> str | None:
     return proc.stdout.strip() if proc.returncode == 0 else None
 
 
-def git_state() -> tuple[str | None, bool | None]:
-    """(commit, dirty) of the git checkout holding the flows source; (None, None) for an installed package."""
+def git_state(ignore: Sequence[str] = ()) -> tuple[str | None, bool | None]:
+    """(commit, dirty) of the git checkout holding the flows source; (None, None) for an installed package.
+
+    `ignore`: paths from the checkout's root whose changes do not count (e.g. a benchmark's results files).
+    """
     commit = _git("rev-parse", "HEAD")
     if commit is None:
         return None, None
     # tracked files only: run outputs and scratch files beside the checkout say nothing about the code
-    status = _git("status", "--porcelain", "--untracked-files=no")
+    spec = ["--", ":(top)", *(f":(top,exclude){p}" for p in ignore)] if ignore else []
+    status = _git("status", "--porcelain", "--untracked-files=no", *spec)
     return commit, None if status is None else bool(status)
+
+
+def bench_code_state() -> dict[str, Any]:
+    """{"commit", "clean"} of the code a benchmark runs (its own results files aside), for bench/results files."""
+    commit, dirty = git_state(ignore=("bench/results",))
+    return {"commit": commit or "unknown", "clean": dirty is False}
 
 
 def package_versions(names: Sequence[str] = PACKAGES) -> dict[str, str]:
