@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+from flows.config.provenance import bench_code_state
 from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -80,6 +81,7 @@ def main() -> int:
         "python": platform.python_version(),
         "cpus": os.cpu_count(),
         "load_average": [round(x, 2) for x in os.getloadavg()],
+        "git": bench_code_state(),
     }
     text = json.dumps(result, indent=2)
     print(text)
