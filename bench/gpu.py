@@ -165,6 +165,10 @@ def training(cfg, normalization, device, dataset, batch_size: int, steps: int, w
     from flows.model.ema import ema_update
     from flows.train import build_module
 
+    from omegaconf import OmegaConf
+
+    if cfg.optim.get("total_steps") is None:  # no Trainer to take the schedule's length from: the timed steps'
+        cfg = OmegaConf.merge(cfg, {"optim": {"total_steps": warmup + steps}})
     torch.manual_seed(0)
     module = build_module(cfg, normalization).to(device)
     module.train()
