@@ -99,10 +99,25 @@ def batches_of(dataset, size: int, count: int, device: torch.device) -> list[dic
     return [to_device(collate_scenes([dataset[(j * size + i) % n] for i in range(size)]), device) for j in range(count)]
 
 
-def inference(model, device, batches: dict[int, dict], dtypes, modes, repeats: int, warmup: int, budget: Budget) -> dict:
-    """ms/scene of predict per dtype, mode and batch size."""
+def in_mode(model, mode: str):
+    """The model as `mode` runs it: itself ('eager'), or a compiled copy ('compiled': dynamic shapes;
+    'cudagraphs': static shapes, one graph and one CUDA graph per batch size)."""
     from flows.model.compile import compile_model
 
+    if mode == "eager":
+        return model
+    m = copy.deepcopy(model)
+    torch._dynamo.reset()
+    if mode == "compiled":
+        compile_model(m)
+    else:
+        m.encoder.pack_tokens = False
+        compile_model(m, dynamic=False, mode="reduce-overhead")
+    return m
+
+
+def inference(model, device, batches: dict[int, dict], dtypes, modes, repeats: int, warmup: int, budget: Budget) -> dict:
+    """ms/scene of predict per dtype, mode and batch size."""
     out: dict = {}
     for mode in modes:
         if mode == "cudagraphs" and device.type != "cuda":
@@ -110,15 +125,7 @@ def inference(model, device, batches: dict[int, dict], dtypes, modes, repeats: i
             continue
         if budget.skip(out, mode, 30.0):
             continue
-        m = model
-        if mode != "eager":
-            m = copy.deepcopy(model)
-            torch._dynamo.reset()
-            if mode == "compiled":
-                compile_model(m)
-            else:  # static shapes: one graph (and one CUDA graph) per batch size
-                m.encoder.pack_tokens = False
-                compile_model(m, dynamic=False, mode="reduce-overhead")
+        m = in_mode(model, mode)
         res: dict = {}
         for dtype in dtypes:
             res[dtype] = {}
@@ -162,10 +169,10 @@ def protocol(model, device, dataset, batch_size: int, num_workers: int, dtype: s
 
 def training(cfg, normalization, device, dataset, batch_size: int, steps: int, warmup: int) -> dict:
     """Full training steps/s under bf16-mixed autocast (fp32 weights, as Lightning's bf16-mixed)."""
+    from omegaconf import OmegaConf
+
     from flows.model.ema import ema_update
     from flows.train import build_module
-
-    from omegaconf import OmegaConf
 
     if cfg.optim.get("total_steps") is None:  # no Trainer to take the schedule's length from: the timed steps'
         cfg = OmegaConf.merge(cfg, {"optim": {"total_steps": warmup + steps}})
@@ -281,17 +288,7 @@ def main() -> int:
         for label, (mode, dtype) in (("fp32_eager", ("eager", "fp32")), ("fastest", best)):
             if budget.skip(report["protocol"], label, 20.0):
                 continue
-            m = model
-            if mode != "eager":
-                m = copy.deepcopy(model)
-                from flows.model.compile import compile_model
-
-                torch._dynamo.reset()
-                if mode == "compiled":
-                    compile_model(m)
-                else:
-                    m.encoder.pack_tokens = False
-                    compile_model(m, dynamic=False, mode="reduce-overhead")
+            m = in_mode(model, mode)
             report["protocol"][label] = {"mode": mode, **protocol(m, device, dataset, args.protocol_batch_size,
                                                                    args.num_workers, dtype)}
             print(f"protocol {label} ({mode}, {dtype}): {report['protocol'][label]['ms_per_scene']:.3f} ms/scene", flush=True)
