@@ -227,14 +227,16 @@ def compose_config(config_path: str | os.PathLike, overrides: Sequence[str] = ()
         )
     schema = build_schema(_reference_model(root, used))
     cfg = OmegaConf.structured(schema)
+    # merged in place: OmegaConf.merge deep-copies the whole config per source, which was most of the
+    # time a config error takes to report (a failed merge raises; the config is not used after it)
     for src in sources:
         try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.create(src.content))
+            cfg.merge_with(OmegaConf.create(src.content))
         except OmegaConfBaseException as e:
             raise explain_error(e, cfg, src.name) from e
     for item in dotlist:
         try:
-            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist([item]))
+            cfg.merge_with(OmegaConf.from_dotlist([item]))
         except OmegaConfBaseException as e:
             raise explain_error(e, cfg, f"override '{item}'") from e
     return cfg
