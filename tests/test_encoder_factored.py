@@ -69,17 +69,24 @@ def test_layer_matches_reference_forward_and_gradient(backend, chunk, monkeypatc
         torch.testing.assert_close(a, b, atol=1e-9, rtol=1e-9)
 
 
-def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
-    # A fixed multiplicative mask in place of dropout makes sum_j w_j != 1, exercising the b_v term.
-    torch.manual_seed(1)
+def _layer_under_fixed_mask(weight_seed: int, input_seed: int, mask_seed: int):
+    """A factored layer with only the attention dropout left (the others off), its inputs, and a fixed
+    keep mask [B, L, H, k] (scaled by 1 / (1 - p)) to stand in for that dropout."""
+    torch.manual_seed(weight_seed)
     layer = LocalAttentionLayer(16, 4, 24, 0.5, 6, attention_backend="factored").double().train()
     layer.drop = torch.nn.Identity()
     layer.ffn[2] = torch.nn.Identity()
-    x, nbr_index, nbr_valid, pose_feat, token_mask = _inputs(seed=3)
-    B, L, k = nbr_index.shape
-    H = layer.num_heads
-    g = torch.Generator().manual_seed(5)
-    keep = (torch.rand(B, L, H, k, generator=g) > 0.5).double() * 2.0
+    inputs = _inputs(seed=input_seed)
+    B, L, k = inputs[1].shape
+    g = torch.Generator().manual_seed(mask_seed)
+    keep = (torch.rand(B, L, layer.num_heads, k, generator=g) > 0.5).double() * 2.0
+    return layer, inputs, keep
+
+
+def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
+    # A fixed multiplicative mask in place of dropout makes sum_j w_j != 1, exercising the b_v term.
+    layer, (x, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(1, 3, 5)
+    H, k = keep.shape[2:]
 
     def factored_dropout(t, p=0.5, training=True, inplace=False):  # t [c, H, k] token-major
         return t * keep.reshape(-1, H, k)[: t.shape[0]] if training and p > 0 else t
@@ -95,15 +102,8 @@ def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
 def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, monkeypatch):
     """The hand-written backward of the attention core (local_attention._NeighbourMix) with a dropout mask."""
-    torch.manual_seed(2)
-    layer = LocalAttentionLayer(16, 4, 24, 0.5, 6, attention_backend="factored").double().train()
-    layer.drop = torch.nn.Identity()
-    layer.ffn[2] = torch.nn.Identity()
-    x0, nbr_index, nbr_valid, pose_feat, token_mask = _inputs(seed=4)
-    B, L, k = nbr_index.shape
-    H = layer.num_heads
-    g = torch.Generator().manual_seed(6)
-    keep = (torch.rand(B, L, H, k, generator=g) > 0.5).double() * 2.0
+    layer, (x0, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(2, 4, 6)
+    H, k = keep.shape[2:]
     flat_keep = keep.reshape(-1, H, k)
     calls = []
 
