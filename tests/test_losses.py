@@ -13,6 +13,7 @@ from flows.losses.flow_matching import consistency_target, interpolant, sample_s
 from flows.losses.objective import LOSS_NAMES, FlowsObjective
 from flows.losses.prior_losses import (
     diversity_hinge,
+    mean_roughness,
     mixture_kl,
     mode_nll,
     negative_entropy,
@@ -20,6 +21,7 @@ from flows.losses.prior_losses import (
 )
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
 from flows.model.flows_model import FlowsModel
+from flows.model.trajectory_basis import basis_projection, bspline_basis
 
 torch.set_default_dtype(torch.float32)
 
@@ -265,3 +267,44 @@ def test_consistency_target_token_override():
     x_mid = x + d[:, None, None] * s1
     s2 = (1 + 3 * tok + t + d)[:, None, None] * x_mid
     assert torch.allclose(consistency_target(f, x, t, d, tok), 0.5 * (s1 + s2))
+
+
+def test_mean_roughness_known_curves():
+    t = torch.arange(10, dtype=torch.float64)
+    mu = torch.zeros(1, 2, 2, 10, 2, dtype=torch.float64)
+    mu[0, 0, 0, :, 0] = 3.0 * t + 1.0  # a straight line: no second difference
+    mu[0, 0, 1, :, 0] = 0.5 * t**2  # second difference 1 at every step
+    mu[0, 0, 1, :, 1] = torch.cos(math.pi * t)  # alternating +-1: second difference +-4
+    mu[0, 1] = 7.0  # a padded target (mask False) contributes 0
+    mask = torch.tensor([[True, False]])
+    got = mean_roughness(mu, mask, power=1)
+    expected_mode_1 = math.sqrt(1.0 + 16.0)
+    assert torch.allclose(got, torch.tensor([[expected_mode_1 / 2, 0.0]], dtype=torch.float64), atol=1e-6)
+    squared = mean_roughness(mu, mask, power=2)
+    assert torch.allclose(squared, torch.tensor([[17.0 / 2, 0.0]], dtype=torch.float64), atol=1e-9)
+
+
+def test_anchor_tau_moves_paired_starts_by_smooth_scaled_noise():
+    from flows.model.flows_model import BaseSample
+    from flows.model.prior import PriorOutput
+
+    base, nll, dist = _pairing_case()
+    K, T = 3, 40
+    a = base.anchors[..., :1, :].expand(-1, -1, -1, T, -1).clone()
+    log_sigma = torch.linspace(-1.0, 0.5, K)[None, None, :, None, None].expand(1, 1, K, T, 2).clone()
+    prior = PriorOutput(torch.zeros(1, 1, K, T, 2), log_sigma, torch.zeros(1, 1, K))
+    base = BaseSample(a, base.mode, base.slot, base.init_logit, prior)
+    model = FlowsModel.build(tiny_config()["model"])
+    pa0, pm0, ps0 = FlowsObjective(pairing="wta")._pair(model, base, nll, dist, None, None)
+    obj = FlowsObjective(pairing="wta", anchor_tau=2.0, anchor_noise_control_points=8)
+    pa, pm, ps = obj._pair(model, base, nll, dist, None, torch.Generator().manual_seed(0))
+    assert torch.equal(pm, pm0) and torch.equal(ps, ps0)  # the noise changes the start, not the pairing
+    eps = (pa - pa0) / (2.0 * math.exp(log_sigma[0, 0, 1, 0, 0].item()))  # winner mode 1's sigma
+    assert eps.abs().max() > 0.1
+    # eps * (the basis' per-step norm) is a cubic B-spline with 8 control points: its own projection.
+    b = bspline_basis(8, T)
+    curve = (eps * b.pow(2).sum(0).sqrt()[:, None])[0, 0, 0].T  # [2, T]
+    torch.testing.assert_close(curve @ basis_projection(b), curve, atol=1e-4, rtol=0)
+    white = FlowsObjective(pairing="uniform", anchor_tau=1.0, anchor_noise_control_points=0)
+    pa_w, _, _ = white._pair(model, base, nll, dist, None, torch.Generator().manual_seed(0))
+    assert pa_w.shape == base.anchors.shape and not torch.equal(pa_w, base.anchors)

@@ -99,3 +99,38 @@ def test_smoothed_normalizer_is_a_spline_projection():
     traj = torch.randn(1, 3, 80, 2, generator=g)
     types = torch.tensor([[1, 2, 3]])
     assert torch.allclose(noisy.denormalize(noisy.normalize(traj, types), types), traj, atol=1e-5)
+
+
+def test_smooth_noise_has_unit_variance_per_step_and_is_seeded():
+    from flows.model.prior import smooth_noise
+
+    eps = smooth_noise(torch.Size([20000, 30, 2]), 6, torch.Generator().manual_seed(1))
+    var = eps.var(0)  # [30, 2]
+    assert torch.allclose(var, torch.ones_like(var), atol=0.05)
+    again = smooth_noise(torch.Size([20000, 30, 2]), 6, torch.Generator().manual_seed(1))
+    assert torch.equal(eps, again)
+    # smooth in time: neighbouring steps are strongly correlated, unlike white noise
+    corr = (eps[:, 1:] * eps[:, :-1]).mean()
+    assert corr > 0.8
+
+
+def test_replicate_padding_keeps_a_constant_curve_constant_to_the_ends():
+    from flows.model.prior import TemporalRefiner
+
+    torch.manual_seed(0)
+    coarse = torch.full((3, 20, 2), 1.5)  # a constant curve, e.g. a target standing still in normalised space
+    z = torch.randn(3, 8)
+    outs = {}
+    for mode in ("zeros", "replicate"):
+        torch.manual_seed(1)
+        refiner = TemporalRefiner(8, 6, padding_mode=mode)
+        torch.nn.init.normal_(refiner.conv_out.weight)  # a trained-like (non-zero) output layer
+        outs[mode] = refiner(coarse, z)
+    # every step of a replicated constant sees the same neighbourhood: the output is constant in time
+    rep = outs["replicate"]
+    assert torch.allclose(rep, rep[:, :1].expand_as(rep), atol=1e-5)
+    # zero padding makes the ends differ from the interior (the kink the switch removes)
+    zer = outs["zeros"]
+    assert (zer[:, 0] - zer[:, 10]).abs().max() > 1e-2 and torch.allclose(zer[:, 6:14], rep[:, 6:14], atol=1e-5)  # 3 convs of width 5 reach 6 steps
+    with pytest.raises(ValueError, match="refiner_padding"):
+        TemporalRefiner(8, 6, padding_mode="reflect")

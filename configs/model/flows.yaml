@@ -34,6 +34,7 @@ model:
     log_sigma_rise: 0.5    # ... rising linearly by this much to the last step
     sigma_min: 0.0
     waypoint_basis: linear # linear | bspline: the waypoints as control points of a cubic B-spline (smooth means)
+    refiner_padding: zeros # zeros | replicate: how the temporal decoder's convolutions pad the curve's ends
   field:
     enabled: true          # false: "prior only" (anchors are the predictions)
     consistency: true      # false: no L_cons
@@ -68,6 +69,8 @@ loss:
   lambda_mix: 1.0
   lambda_ent: 0.01
   lambda_div: 0.1
+  lambda_smooth: 0.0        # weight of L_smooth, the prior means' mean |second difference|^smooth_power in metres
+  smooth_power: 2           # 2: squared (flattens kinks, spares gentle turns); 1: the roughness measure itself
   lambda_flow: 1.0
   lambda_cons: 1.0
   lambda_jump: 0.0         # weight of the jumps' direct regression on the conditional displacement Y - A (L_jump)
@@ -75,6 +78,8 @@ loss:
   lambda_conf: 1.0
   tau_mix: 1.0
   div_margin: 3.0          # metres (paper: m in [3, 6])
+  anchor_tau: 0.0          # training only: the field's paired starts are A + anchor_tau sigma eps (eq. 7), off the prior mean
+  anchor_noise_control_points: 8  # eps as a cubic B-spline in time with this many control points (0: white, eq. 7 as written)
   consistency_fraction: 0.25
   consistency_levels: 5    # teacher half-steps d in {1/2, ..., 1/32}: the student learns jumps 1, 1/2, ..., 1/16 (inference.steps 1-16)
   consistency_base: velocity  # velocity: teacher at the smallest d uses the d = 0 token (grounded); field: eq. 17 literally

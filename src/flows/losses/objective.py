@@ -15,6 +15,7 @@ from flows.losses.flow_matching import (
 from flows.losses.masking import ade, masked_mean, per_step_mean
 from flows.losses.prior_losses import (
     diversity_hinge,
+    mean_roughness,
     mixture_kl,
     mode_nll,
     negative_entropy,
@@ -23,10 +24,11 @@ from flows.losses.prior_losses import (
 from flows.losses.ranking import confidence_loss, plackett_luce_nll
 from flows.model.context import SceneContext
 from flows.model.flows_model import OBJECTIVE_FIELD_KEYS, FlowsModel
+from flows.model.prior import smooth_noise
 from flows.model.scene_geometry import SceneGeometry
 
 PAIRINGS = ("wta", "posterior", "uniform")
-LOSS_NAMES = ("nll", "mix", "ent", "div", "flow", "cons", "jump", "rank", "conf")
+LOSS_NAMES = ("nll", "mix", "ent", "div", "smooth", "flow", "cons", "jump", "rank", "conf")
 
 
 def _detached(ctx: SceneContext) -> SceneContext:
@@ -42,6 +44,8 @@ class FlowsObjective:
         lambda_mix: float = 1.0,
         lambda_ent: float = 0.01,
         lambda_div: float = 0.1,
+        lambda_smooth: float = 0.0,
+        smooth_power: int = 2,
         lambda_flow: float = 1.0,
         lambda_cons: float = 1.0,
         lambda_jump: float = 0.0,
@@ -58,6 +62,8 @@ class FlowsObjective:
         consistency: bool = True,
         pairing: str = "posterior",
         tau_pair: float = 1.0,
+        anchor_tau: float = 0.0,
+        anchor_noise_control_points: int = 8,
     ) -> None:
         if consistency_base not in ("velocity", "field"):
             raise ValueError(f"loss.consistency_base: expected 'velocity' or 'field', got {consistency_base!r}")
@@ -70,8 +76,17 @@ class FlowsObjective:
         self.consistency, self.pairing, self.tau_pair = bool(consistency), pairing, float(tau_pair)
         if tau_mix <= 0 or div_margin <= 0:
             raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
+        if anchor_tau < 0 or (anchor_tau > 0 and 0 < anchor_noise_control_points < 4):
+            raise ValueError(f"loss: anchor_tau must be >= 0 (got {anchor_tau}) and anchor_noise_control_points 0 "
+                             f"(white noise) or >= 4 (cubic B-spline), got {anchor_noise_control_points}")
+        # Training-only temperature of the paired starts: the field learns from starts off the prior's
+        # mean (smooth in time with num_control > 0), while candidates and scorer see inference's tau.
+        if smooth_power not in (1, 2):
+            raise ValueError(f"loss.smooth_power: expected 1 or 2, got {smooth_power}")
+        self.smooth_power = int(smooth_power)
+        self.anchor_tau, self.anchor_noise_control_points = float(anchor_tau), int(anchor_noise_control_points)
         self.weights = {
-            "nll": lambda_nll, "mix": lambda_mix, "ent": lambda_ent, "div": lambda_div,
+            "nll": lambda_nll, "mix": lambda_mix, "ent": lambda_ent, "div": lambda_div, "smooth": lambda_smooth,
             "flow": lambda_flow, "cons": lambda_cons, "jump": lambda_jump, "rank": lambda_rank, "conf": lambda_conf,
         }
         self.tau_mix, self.div_margin = tau_mix, div_margin
@@ -108,7 +123,7 @@ class FlowsObjective:
             # multi-shot decoders assign queries), so slots specialise and one step gives Q hypotheses.
             idx = cand_dist_m.argmin(-1, keepdim=True)  # [B, N, 1]
         elif self.pairing == "uniform":
-            return a, mode, slot
+            idx = None
         elif self.pairing == "wta":
             # Winner mode by NLL, then its sample nearest the ground truth.
             k_star = nll.argmin(-1)  # [B, N]
@@ -117,8 +132,20 @@ class FlowsObjective:
         else:  # posterior: anchor drawn with probability softmax(-dist / tau_pair)
             probs = torch.softmax(-dist_m / self.tau_pair, -1).reshape(B * N, Q)
             idx = torch.multinomial(probs, 1, generator=generator).reshape(B, N, 1)
-        pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
-        return pa, torch.gather(mode, 2, idx), torch.gather(slot, 2, idx)
+        if idx is None:
+            pa, pmode, pslot = a, mode, slot
+        else:
+            pa = torch.gather(a, 2, idx[..., None, None].expand(-1, -1, -1, T, 2))
+            pmode, pslot = torch.gather(mode, 2, idx), torch.gather(slot, 2, idx)
+        if self.anchor_tau > 0 and base.prior is not None:
+            gather = pmode[..., None, None].expand(-1, -1, -1, T, 2)
+            sigma = torch.gather(base.prior.log_sigma.detach().exp(), 2, gather)  # [B, N, P, T, 2]
+            if self.anchor_noise_control_points > 0:
+                eps = smooth_noise(pa.shape, self.anchor_noise_control_points, generator, pa.device, pa.dtype)
+            else:
+                eps = torch.randn(pa.shape, generator=generator, device=pa.device, dtype=pa.dtype)
+            pa = pa + self.anchor_tau * sigma * eps
+        return pa, pmode, pslot
 
     @torch.no_grad()
     def consistency_target(
@@ -210,6 +237,7 @@ class FlowsObjective:
             losses["ent"] = masked_mean(negative_entropy(p.log_sigma, valid, responsibilities(nll, self.tau_mix)), sup)
             mu_m = model.normalizer.denormalize(p.mu, target_type)
             losses["div"] = masked_mean(diversity_hinge(mu_m, self.div_margin), batch["target_mask"])
+            losses["smooth"] = masked_mean(mean_roughness(mu_m, batch["target_mask"], self.smooth_power), batch["target_mask"])
 
         # The candidates exactly as one-step inference builds them (d = 1, no gradient): they train
         # the scorer below and pick the trained slot of a Gaussian base.

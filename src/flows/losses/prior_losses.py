@@ -57,3 +57,15 @@ def diversity_hinge(mu_metres: torch.Tensor, margin: float) -> torch.Tensor:
     hinge = torch.relu(margin - dist) / margin
     off_diag = ~torch.eye(K, dtype=torch.bool, device=mu_metres.device)
     return (hinge * off_diag).sum((-1, -2)) / (K * (K - 1))
+
+
+def mean_roughness(mu_metres: torch.Tensor, mask: torch.Tensor, power: int = 1) -> torch.Tensor:
+    """Mean |second difference|^power of the mode means (power 1: `flows analyze smoothness`'s m per step^2). [B, N].
+
+    mu_metres [B, N, K, T, 2], mask [B, N]; padded targets give 0. Power 2 weighs a kink by its
+    size: it flattens the sharp corners far more than the gentle curvature of a real turn.
+    """
+    second = mu_metres[..., 2:, :] - 2 * mu_metres[..., 1:-1, :] + mu_metres[..., :-2, :]  # [B, N, K, T-2, 2]
+    sq = second.pow(2).sum(-1)
+    rough = (sq + 1e-12).sqrt() if power == 1 else sq
+    return rough.mean((-1, -2)) * mask.to(rough.dtype)

@@ -26,13 +26,18 @@ class PriorOutput:
 class TemporalRefiner(nn.Module):
     """Small 1D temporal conv decoder refining interpolated coarse waypoints over the T steps."""
 
-    def __init__(self, cond_dim: int, channels: int, kernel_size: int = 5) -> None:
+    def __init__(self, cond_dim: int, channels: int, kernel_size: int = 5, padding_mode: str = "zeros") -> None:
         super().__init__()
+        if padding_mode not in ("zeros", "replicate"):
+            raise ValueError(f"prior.refiner_padding: expected 'zeros' or 'replicate', got {padding_mode!r}")
         pad = kernel_size // 2
         self.cond = nn.Linear(cond_dim, channels)
-        self.conv_in = nn.Conv1d(2 + channels, channels, kernel_size, padding=pad)
-        self.conv_mid = nn.Conv1d(channels, channels, kernel_size, padding=pad)
-        self.conv_out = nn.Conv1d(channels, 2, kernel_size, padding=pad)
+        # 'zeros' pads the curve with 0 beyond both ends: a step at the horizon's end that the
+        # convolutions turn into a kink there (docs/decisions.md, smoothness); 'replicate' repeats the ends.
+        conv = dict(padding=pad, padding_mode=padding_mode)
+        self.conv_in = nn.Conv1d(2 + channels, channels, kernel_size, **conv)
+        self.conv_mid = nn.Conv1d(channels, channels, kernel_size, **conv)
+        self.conv_out = nn.Conv1d(channels, 2, kernel_size, **conv)
         # Zero-initialised output: at the start the refiner passes the waypoint curve through.
         nn.init.zeros_(self.conv_out.weight)
         nn.init.zeros_(self.conv_out.bias)
@@ -64,6 +69,7 @@ class LearnedPrior(nn.Module):
         log_sigma_rise: float = 0.5,
         sigma_min: float = 0.0,
         waypoint_basis: str = "linear",
+        refiner_padding: str = "zeros",
     ) -> None:
         super().__init__()
         if num_waypoints < 2 or num_waypoints > future_steps:
@@ -83,7 +89,7 @@ class LearnedPrior(nn.Module):
         self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
         self.film = ModeFiLM(hidden_dim, 2 * hidden_dim)
         self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
-        self.refiner = TemporalRefiner(hidden_dim, decoder_channels) if decoder_channels > 0 else None
+        self.refiner = TemporalRefiner(hidden_dim, decoder_channels, padding_mode=refiner_padding) if decoder_channels > 0 else None
         self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
         self.logit_head = nn.Linear(hidden_dim, 1)
         # sigma starts at exp(init_log_sigma) at the first step rising linearly by log_sigma_rise.
@@ -129,3 +135,17 @@ def anchors(
         a = mu_s
     mode = torch.arange(K, device=mu.device).repeat_interleave(samples).expand(B, N, K * samples)
     return a.reshape(B, N, K * samples, T, 2), mode
+
+
+def smooth_noise(shape: torch.Size, num_control: int, generator: torch.Generator | None = None,
+                 device: torch.device | None = None, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """N(0, 1)-per-step noise [..., T, 2] that is a cubic B-spline in time (num_control control points).
+
+    Unit variance at every step: the spline of i.i.d. N(0, 1) control points divided by the basis'
+    per-step norm, so `tau sigma eps` keeps eq. 7's per-step scale while being smooth in time.
+    """
+    *lead, steps, coords = shape
+    basis = bspline_basis(num_control, steps).to(device=device, dtype=dtype)  # [C, T]
+    z = torch.randn((*lead, num_control, coords), generator=generator, device=device, dtype=dtype)
+    eps = torch.einsum("...cj,ct->...tj", z, basis)
+    return eps / basis.pow(2).sum(0).sqrt()[:, None]
