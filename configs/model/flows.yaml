@@ -33,8 +33,8 @@ model:
     init_log_sigma: -0.5   # log sigma at the first step at initialisation
     log_sigma_rise: 0.5    # ... rising linearly by this much to the last step
     sigma_min: 0.0
-    waypoint_basis: linear # linear | bspline: the waypoints as control points of a cubic B-spline (smooth means)
-    refiner_padding: zeros # zeros | replicate: how the temporal decoder's convolutions pad the curve's ends
+    waypoint_basis: bspline  # linear | bspline: the waypoints as control points of a cubic B-spline (smooth means; docs/decisions.md)
+    refiner_padding: replicate  # zeros | replicate: how the temporal decoder's convolutions pad the curve's ends
   field:
     enabled: true          # false: "prior only" (anchors are the predictions)
     consistency: true      # false: no L_cons
@@ -69,7 +69,7 @@ loss:
   lambda_mix: 1.0
   lambda_ent: 0.01
   lambda_div: 0.1
-  lambda_smooth: 0.0        # weight of L_smooth, the prior means' mean |second difference|^smooth_power in metres
+  lambda_smooth: 0.3        # weight of L_smooth, the prior means' mean |second difference|^smooth_power in metres
   smooth_power: 2           # 2: squared (flattens kinks, spares gentle turns); 1: the roughness measure itself
   lambda_flow: 1.0
   lambda_cons: 1.0
