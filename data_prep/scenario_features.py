@@ -32,6 +32,7 @@ import numpy as np
 
 from data_prep import shards, wire
 from data_prep.proto import scenario_pb2
+from data_prep.wire_scenario import WireScenario, decode_scenario
 from data_prep.womd import (  # noqa: F401  (NUM_STEPS, HISTORY_STEPS, NUM_MAP_TYPES: read here by callers)
     CROSSWALK,
     CURRENT_INDEX,
@@ -347,21 +348,26 @@ def segment_map(
 
 def _check_scenario(scenario: scenario_pb2.Scenario, split: str) -> int:
     """Steps per track; ValueError for an unknown split, SceneError for a scenario of the wrong shape."""
+    tracks = scenario.tracks
+    return _check_shape(scenario, split, [t.id for t in tracks], [len(t.states) for t in tracks])
+
+
+def _check_shape(scenario: scenario_pb2.Scenario, split: str, track_ids: list, num_states: list) -> int:
+    """`_check_scenario` on tracks given by their ids and states counts (the scenario's tracks may be absent)."""
     sid = scenario.scenario_id
     if split not in ("train", "val", "test"):
         raise ValueError(f"split must be train, val or test, got {split!r}")
     cur = scenario.current_time_index
     if cur != CURRENT_INDEX:
         raise SceneError(f"scenario {sid!r}: current_time_index {cur}, expected {CURRENT_INDEX}")
-    tracks = scenario.tracks
-    if not len(tracks):
+    if not len(num_states):
         raise SceneError(f"scenario {sid!r}: no tracks")
-    num_steps = len(tracks[0].states)
+    num_steps = num_states[0]
     need = HISTORY_STEPS if split == "test" else NUM_STEPS
-    for i, t in enumerate(tracks):
-        if len(t.states) != num_steps or num_steps < need:
+    for i, (tid, n) in enumerate(zip(track_ids, num_states, strict=True)):
+        if n != num_steps or num_steps < need:
             raise SceneError(
-                f"scenario {sid!r}: track {i} (id {t.id}) has {len(t.states)} states; every track needs "
+                f"scenario {sid!r}: track {i} (id {tid}) has {n} states; every track needs "
                 f"the same number, at least {need} for the {split} split"
             )
     return num_steps
@@ -411,14 +417,14 @@ class _SceneFrame:
 def _sdc_frame(scenario: scenario_pb2.Scenario, states: np.ndarray, valid_all: np.ndarray) -> _SceneFrame:
     """The frame of the SDC's current state (SceneError when the SDC is not a track valid now)."""
     sdc, cur = scenario.sdc_track_index, scenario.current_time_index
-    if not 0 <= sdc < len(scenario.tracks) or not valid_all[sdc, cur]:
+    if not 0 <= sdc < len(states) or not valid_all[sdc, cur]:
         raise SceneError(f"scenario {scenario.scenario_id!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
     return _SceneFrame(states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6]))
 
 
 def _select_tracks(scenario: scenario_pb2.Scenario, valid_all: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Targets' track indices, the kept tracks (valid in the history, or a target), each track's kept row (-1: dropped)."""
-    sid, n_tracks = scenario.scenario_id, len(scenario.tracks)
+    sid, n_tracks = scenario.scenario_id, len(valid_all)
     track_index = np.array([p.track_index for p in scenario.tracks_to_predict], dtype=np.int64)
     if len(track_index) and (track_index.min() < 0 or track_index.max() >= n_tracks):
         raise SceneError(f"scenario {sid!r}: tracks_to_predict index out of range ({track_index.tolist()})")
@@ -498,11 +504,11 @@ def _nearest_segments(seg_xy: np.ndarray, seg_valid: np.ndarray, anchors: np.nda
 
 
 def _map_segments(
-    scenario: scenario_pb2.Scenario, raw: bytes | None, map_ranges: list | None, frame: _SceneFrame,
-    spacing_m: float, gap_m: float,
+    geometry: tuple, frame: _SceneFrame, spacing_m: float, gap_m: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All map segments: points [M, P, 3], valid, feature row, scene-frame x, y (invalid: 0); feature types, ids."""
-    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features, raw, map_ranges)
+    """All map segments of `map_geometry`'s arrays: points [M, P, 3], valid, feature row, scene-frame x, y
+    (invalid: 0); feature types, ids."""
+    xyz, counts, types, ids, is_poly = geometry
     seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
     seg_xy = frame.xy(seg_pts[..., :2])
     seg_xy[~seg_valid] = 0.0
@@ -545,15 +551,53 @@ def extract_scene(
     `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
     directly (faster; the result is the same)."""
     num_steps = _check_scenario(scenario, split)
-    sid, tracks = scenario.scenario_id, scenario.tracks
+    tracks = scenario.tracks
     states, raw, map_ranges = _decode_states(scenario, num_steps, raw)
+    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
+    object_types = np.array([t.object_type for t in tracks], dtype=np.int8)
+    geometry = map_geometry(scenario.map_features, raw, map_ranges)
+    return _scene(scenario, split, states, track_ids, object_types, geometry, max_map_segments, spacing_m, gap_m)
+
+
+def extract_wire_scene(
+    decoded: WireScenario,
+    split: str,
+    max_map_segments: int = 1024,
+    spacing_m: float = 1.0,
+    gap_m: float = 5.0,
+) -> dict:
+    """`extract_scene` of a scenario decoded by `wire_scenario.decode_scenario` (the same record)."""
+    light, states = decoded.light, decoded.states
+    _check_shape(light, split, decoded.track_ids.tolist(), [states.shape[1]] * len(states))
+    geometry = (decoded.map_xyz, decoded.map_counts, decoded.map_types, decoded.map_ids, decoded.map_is_polyline)
+    return _scene(light, split, states, decoded.track_ids, decoded.object_types.astype(np.int8), geometry,
+                  max_map_segments, spacing_m, gap_m)
+
+
+def scene_from_bytes(
+    raw: bytes, split: str, max_map_segments: int = 1024, spacing_m: float = 1.0, gap_m: float = 5.0
+) -> dict:
+    """`extract_scene` of the Scenario serialized in `raw`, without building its tracks and map as messages
+    where the bytes allow (`wire_scenario`); DecodeError when they are not a Scenario."""
+    decoded = decode_scenario(raw)
+    if decoded is None:
+        return extract_scene(scenario_pb2.Scenario.FromString(raw), split, max_map_segments, spacing_m, gap_m, raw)
+    return extract_wire_scene(decoded, split, max_map_segments, spacing_m, gap_m)
+
+
+def _scene(
+    scenario: scenario_pb2.Scenario, split: str, states: np.ndarray, track_ids: np.ndarray, object_types: np.ndarray,
+    geometry: tuple, max_map_segments: int, spacing_m: float, gap_m: float,
+) -> dict:
+    """The scene record from global track states [T, S, 10] and map geometry (`map_geometry`'s five arrays);
+    `scenario` gives the other fields (its tracks and map features are not read)."""
+    sid = scenario.scenario_id
     valid_all = states[..., 9] > 0.5
     frame = _sdc_frame(scenario, states, valid_all)
     track_index, kept, row_of = _select_tracks(scenario, valid_all)
-    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
     hist, history, hist_valid, hist_um = _history(frame, states, valid_all, kept, sid)
     fut = _futures(frame, states, valid_all, kept, track_index, split, sid)
-    seg_pts, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(scenario, raw, map_ranges, frame, spacing_m, gap_m)
+    seg_pts, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(geometry, frame, spacing_m, gap_m)
     if len(seg_feat) > max_map_segments:
         anchors = _target_anchors(hist, hist_valid, row_of[track_index])
         sel = _nearest_segments(seg_xy, seg_valid, anchors, max_map_segments)
@@ -564,7 +608,7 @@ def extract_scene(
         "scenario_id": sid,
         "origin": np.array([frame.x0, frame.y0, frame.h0], dtype=np.float64),
         "track_ids": track_ids[kept],
-        "object_types": np.array([t.object_type for t in tracks], dtype=np.int8)[kept],
+        "object_types": object_types[kept],
         "is_sdc": kept == scenario.sdc_track_index,
         "is_interest": np.array([int(track_ids[k]) in interest for k in kept], dtype=bool),
         "history": history,

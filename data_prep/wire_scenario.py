@@ -1,0 +1,352 @@
+"""A serialized WOMD Scenario decoded without building its tracks and map features as messages.
+
+The full `Scenario.FromString` of a real scene costs ~1.2 ms, most of it creating 7,500
+`ObjectState` and 20,000 `MapPoint` messages that prep only reads back into arrays. Here the
+top-level fields are walked once in Python; the light ones (id, timestamps, traffic lights, targets:
+~40 KB) are parsed by protobuf as a Scenario without tracks and map features; track states and map
+points are decoded from the bytes with numpy (`data_prep.wire`), feature headers all at once.
+
+Only the layout protobuf writers produce is accepted (one-byte tags, fields in number order,
+29-byte map points, enum values inside their enums); `decode_scenario` returns None for anything
+else (and for corrupt bytes), and the caller parses the whole message instead, so the arrays are
+exactly those the message accessors give.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from google.protobuf.message import DecodeError
+
+from data_prep import wire
+from data_prep.proto import scenario_pb2
+from data_prep.womd import CROSSWALK, DRIVEWAY, ROAD_EDGE_BASE, ROAD_LINE_BASE, SPEED_BUMP, STOP_SIGN
+
+# MapFeature oneof tag byte -> (kind code, tag of its point records)
+_LANE, _ROAD_LINE, _ROAD_EDGE, _STOP_SIGN, _POLYGON = 1, 2, 3, 4, 5
+_KIND_OF_TAG = np.zeros(256, dtype=np.int8)
+_KIND_OF_TAG[[0x1A, 0x22, 0x2A, 0x3A, 0x42, 0x4A, 0x52]] = [_LANE, _ROAD_LINE, _ROAD_EDGE, _STOP_SIGN,
+                                                            _POLYGON, _POLYGON, _POLYGON]
+_POLYGON_CODE = {0x42: CROSSWALK, 0x4A: SPEED_BUMP, 0x52: DRIVEWAY}
+# LaneCenter fields after the polyline (9..14, all length-delimited)
+_LANE_TAIL_TAGS = np.zeros(256, dtype=bool)
+_LANE_TAIL_TAGS[[0x4A, 0x52, 0x5A, 0x62, 0x6A, 0x72]] = True
+_NUM_LANE_TYPES, _NUM_ROAD_LINE_TYPES, _NUM_ROAD_EDGE_TYPES, _NUM_OBJECT_TYPES = 4, 9, 3, 5
+_POINT_BYTES = 29  # tag, length 27, then x, y, z doubles with their one-byte tags
+
+
+@dataclasses.dataclass
+class WireScenario:
+    """A Scenario's light fields as a message and its tracks and map as arrays."""
+
+    light: scenario_pb2.Scenario  # every field but tracks and map_features
+    track_ids: np.ndarray  # [T] int64
+    object_types: np.ndarray  # [T] int64
+    states: np.ndarray  # [T, S, 10] float64, columns of scenario_features.track_states
+    map_xyz: np.ndarray  # [n, 3] float64, every feature's points concatenated
+    map_counts: np.ndarray  # [F] int64 points per feature
+    map_types: np.ndarray  # [F] int64 type code (-1: no geometry)
+    map_ids: np.ndarray  # [F] int64
+    map_is_polyline: np.ndarray  # [F] bool
+
+
+def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
+    """Payload ranges of the tracks and map features, and the other fields' bytes (None: not the simple layout)."""
+    n, pos = len(buf), 0
+    tracks, features, light = [], [], []
+    try:
+        while pos < n:
+            start, key = pos, buf[pos]
+            if key & 0x80:
+                return None
+            wire_type, pos = key & 7, pos + 1
+            if wire_type == 2:
+                length = buf[pos]
+                if length & 0x80:
+                    length, pos = wire._varint(buf, pos)
+                else:
+                    pos += 1
+                end = pos + length
+                if key == 0x12:
+                    tracks.append((pos, end))
+                elif key == 0x42:
+                    features.append((pos, end))
+                else:
+                    light.append((start, end))
+                pos = end
+                continue
+            if wire_type == 0:
+                while buf[pos] & 0x80:
+                    pos += 1
+                pos += 1
+            elif wire_type == 1:
+                pos += 8
+            elif wire_type == 5:
+                pos += 4
+            else:
+                return None
+            if light and light[-1][1] == start:
+                light[-1] = (light[-1][0], pos)
+            else:
+                light.append((start, pos))
+    except IndexError:
+        return None
+    if pos != n:
+        return None
+    return tracks, features, b"".join(buf[a:b] for a, b in light)
+
+
+def _int32(value: int) -> int:
+    """A varint read as protobuf reads an int32 field (low 32 bits, two's complement)."""
+    value &= 0xFFFFFFFF
+    return value - (1 << 32) if value >> 31 else value
+
+
+def _track_headers(buf: bytes, tracks: list) -> tuple[list, list, list] | None:
+    """Per track: id, object type and the offset of its first state record (None: another layout)."""
+    ids, types, firsts = [], [], []
+    for start, end in tracks:
+        pos, tid, otype = start, 0, 0
+        while pos < end and buf[pos] != 0x1A:
+            key = buf[pos]
+            if key not in (0x08, 0x10):
+                return None
+            value, pos = wire._varint(buf, pos + 1)
+            if key == 0x08:
+                tid = _int32(value)
+            else:
+                otype = value
+        if pos >= end or otype >= _NUM_OBJECT_TYPES:
+            return None
+        ids.append(tid)
+        types.append(otype)
+        firsts.append(pos)
+    return ids, types, firsts
+
+
+def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> tuple | None:
+    """Track ids [T], object types [T], states [T, S, 10] when every track holds exactly `num_steps` states."""
+    headers = _track_headers(buf, tracks)
+    if headers is None or not tracks or num_steps < 1:
+        return None
+    ids, types, firsts = headers
+    first = np.array(firsts, dtype=np.int64)
+    bounds = wire.record_bounds(u8, first, np.full(len(first), num_steps), 0x1A)
+    if bounds is None:
+        return None
+    # the last state must end its track: no more states, no fields after them
+    if not (bounds[1][num_steps - 1 :: num_steps] == np.array([e for _, e in tracks], dtype=np.int64)).all():
+        return None
+    values = wire.decode_records(u8, bounds[0], bounds[1], wire.STATE_FIELDS, wire._STATE_TABLES)
+    if values is None:
+        return None
+    return (np.array(ids, dtype=np.int64), np.array(types, dtype=np.int64),
+            values.reshape(len(first), num_steps, 10))
+
+
+def _varints(u8: np.ndarray, pos: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """Varints starting at `pos` (at most `width` bytes): uint64 values and byte lengths (None: longer)."""
+    idx = np.minimum(pos[:, None] + np.arange(width), len(u8) - 1)
+    w = u8[idx]
+    stop = w < 0x80
+    if not stop.any(axis=1).all():
+        return None
+    length = stop.argmax(axis=1) + 1
+    digits = np.where(np.arange(width) < length[:, None], w & 0x7F, 0).astype(np.uint64)
+    values = (digits << (np.uint64(7) * np.arange(width, dtype=np.uint64))).sum(axis=1, dtype=np.uint64)
+    return values, length
+
+
+def _small_field(u8: np.ndarray, cur: np.ndarray, end: np.ndarray, tag: int, skip: int | None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Where u8[cur] is `tag` (and cur < end): a one-byte varint value (skip None) or `skip` payload bytes; cursors after it."""
+    at = (cur < end) & (u8[np.minimum(cur, len(u8) - 1)] == tag)
+    value = np.zeros(len(cur), dtype=np.int64)
+    if not at.any():
+        return value, cur
+    if skip is None:
+        v = u8[cur[at] + 1]
+        if (v & 0x80).any():
+            return None  # enums and bools here are one byte
+        value[at] = v
+        return value, np.where(at, cur + 2, cur)
+    return value, np.where(at, cur + 1 + skip, cur)
+
+
+def _lane_runs(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Number of consecutive 29-byte polyline records (tag 0x42) from each cursor before its end."""
+    cap = (end - cur) // _POINT_BYTES
+    total = int(cap.sum())
+    if total == 0:
+        return cap
+    rank = np.arange(total) - np.repeat(np.cumsum(cap) - cap, cap)
+    pos = np.repeat(cur, cap) + _POINT_BYTES * rank
+    ok = (u8[pos] == 0x42) & (u8[pos + 1] == 27) & (u8[pos + 2] == 0x09)
+    # first record that is not a point, per lane (cap when all are)
+    first_bad = np.where(ok, np.iinfo(np.int64).max, rank)
+    starts = np.cumsum(cap) - cap
+    has = cap > 0
+    runs = cap.copy()
+    runs[has] = np.minimum(np.minimum.reduceat(first_bad, starts[has]), cap[has])
+    return runs
+
+
+def _lane_tails_ok(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> bool:
+    """True when the bytes from each cursor to its end are length-delimited LaneCenter fields 9..14 only."""
+    last = len(u8) - 1
+    while True:
+        live = cur < end
+        if not live.any():
+            return bool((cur == end).all())
+        c, e = cur[live], end[live]
+        if not _LANE_TAIL_TAGS[u8[c]].all():
+            return False
+        # lengths of one or two varint bytes (a field under 16 KB)
+        l1 = u8[np.minimum(c + 1, last)].astype(np.int64)
+        two = l1 >= 0x80
+        l2 = u8[np.minimum(c + 2, last)].astype(np.int64)
+        if (two & (l2 >= 0x80)).any():
+            return False
+        nxt = c + 2 + two + np.where(two, (l1 & 0x7F) | (l2 << 7), l1)
+        if (nxt > e).any():
+            return False
+        cur = cur.copy()
+        cur[live] = nxt
+
+
+def _stop_sign_points(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> np.ndarray | None:
+    """Offsets of each stop sign's position record (after its lane ids), or None for another layout."""
+    out = []
+    for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
+        pos = start
+        while pos < end and buf[pos] in (0x08, 0x0A):  # lane ids: unpacked varints or packed runs
+            key = buf[pos]
+            value, pos = wire._varint(buf, pos + 1)
+            if key == 0x0A:
+                pos += value
+        if end - pos != _POINT_BYTES:
+            return None  # no position, or fields after it
+        out.append(pos)
+    return np.array(out, dtype=np.int64)
+
+
+def _map_arrays(buf: bytes, u8: np.ndarray, features: list) -> tuple | None:
+    """Points [n, 3], counts [F], type codes [F], ids [F], is-polyline [F] of the map features (None: another layout)."""
+    nf = len(features)
+    if nf == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return np.zeros((0, 3)), z, z.copy(), z.copy(), np.zeros(0, dtype=bool)
+    fr = np.array(features, dtype=np.int64)
+    s, e = fr[:, 0], fr[:, 1]
+    size = len(u8)
+    if not ((s < e) & (u8[np.minimum(s, size - 1)] == 0x08)).all():
+        return None  # every feature starts with its id
+    iv = _varints(u8, s + 1, 10)
+    if iv is None:
+        return None
+    ids = iv[0].view(np.int64)
+    c = s + 1 + iv[1]
+    has = c < e  # False: a feature without geometry
+    tag = u8[np.minimum(c, size - 1)]
+    kind = np.where(has, _KIND_OF_TAG[tag], 0)
+    if (has & (kind == 0)).any():
+        return None
+    lv = _varints(u8, np.minimum(c + 1, size - 1), 5)
+    if lv is None:
+        return None
+    ss = c + 1 + lv[1]
+    se = ss + lv[0].astype(np.int64)
+    if not (se[has] == e[has]).all():
+        return None  # the oneof must be the feature's last field
+    types = np.full(nf, -1, dtype=np.int64)
+    counts = np.zeros(nf, dtype=np.int64)
+    first = np.zeros(nf, dtype=np.int64)
+    rec_tag = np.zeros(nf, dtype=np.uint8)
+    # road lines and edges: optional type (field 1), then polyline records (field 2) to the end
+    for k, base, ntypes in ((_ROAD_LINE, ROAD_LINE_BASE, _NUM_ROAD_LINE_TYPES),
+                            (_ROAD_EDGE, ROAD_EDGE_BASE, _NUM_ROAD_EDGE_TYPES)):
+        sel = np.flatnonzero(kind == k)
+        if not len(sel):
+            continue
+        tv = _small_field(u8, ss[sel], se[sel], 0x08, None)
+        if tv is None or (tv[0] >= ntypes).any():
+            return None
+        types[sel], first[sel], rec_tag[sel] = base + tv[0], tv[1], 0x12
+        counts[sel] = (se[sel] - tv[1]) // _POINT_BYTES
+        if ((se[sel] - tv[1]) % _POINT_BYTES).any():
+            return None
+    # polygons: polygon records (field 1) only
+    sel = np.flatnonzero(kind == _POLYGON)
+    if len(sel):
+        if ((se[sel] - ss[sel]) % _POINT_BYTES).any():
+            return None
+        types[sel] = [_POLYGON_CODE[int(t)] for t in tag[sel]]
+        first[sel], rec_tag[sel], counts[sel] = ss[sel], 0x0A, (se[sel] - ss[sel]) // _POINT_BYTES
+    # stop signs: lane ids (field 1), then the position (field 2)
+    sel = np.flatnonzero(kind == _STOP_SIGN)
+    if len(sel):
+        pos = _stop_sign_points(buf, ss[sel], se[sel])
+        if pos is None:
+            return None
+        types[sel], first[sel], rec_tag[sel], counts[sel] = STOP_SIGN, pos, 0x12, 1
+    # lanes: speed limit (1), type (2), interpolating (3), polyline (8), then fields 9..14
+    sel = np.flatnonzero(kind == _LANE)
+    if len(sel):
+        cur, end = ss[sel], se[sel]
+        cur = np.where((cur < end) & (u8[np.minimum(cur, size - 1)] == 0x09), cur + 9, cur)
+        tv = _small_field(u8, cur, end, 0x10, None)
+        if tv is None or (tv[0] >= _NUM_LANE_TYPES).any():
+            return None
+        bv = _small_field(u8, tv[1], end, 0x18, None)
+        if bv is None:
+            return None
+        cur = bv[1]
+        if (cur > end).any():
+            return None
+        runs = _lane_runs(u8, cur, end)
+        if not _lane_tails_ok(u8, cur + _POINT_BYTES * runs, end):
+            return None
+        types[sel], first[sel], rec_tag[sel], counts[sel] = tv[0], cur, 0x42, runs
+    xyz = _points(buf, first, counts, rec_tag)
+    if xyz is None:
+        return None
+    return xyz, counts, types, ids, (kind >= _LANE) & (kind <= _ROAD_EDGE)
+
+
+def _points(buf: bytes, first: np.ndarray, counts: np.ndarray, rec_tag: np.ndarray) -> np.ndarray | None:
+    """x, y, z [sum(counts), 3] of the runs of 29-byte point records from `first` (None: a record of another form)."""
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros((0, 3))
+    if int((first + _POINT_BYTES * counts).max()) > len(buf):
+        return None
+    # one slice per feature: the runs are contiguous, so joining them is one pass over the bytes
+    runs = b"".join(buf[f : f + _POINT_BYTES * c] for f, c in zip(first.tolist(), counts.tolist(), strict=True))
+    rec = np.frombuffer(runs, dtype=wire._POINT_RECORD)
+    if not ((rec["len"] == 27).all() and (rec["tx"] == 0x09).all() and (rec["ty"] == 0x11).all()
+            and (rec["tz"] == 0x19).all() and (rec["tag"] == np.repeat(rec_tag, counts)).all()):
+        return None
+    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+
+
+def decode_scenario(raw: bytes) -> WireScenario | None:
+    """The scenario in `raw`, its tracks and map as arrays (None: a layout or value this reader leaves to protobuf)."""
+    top = _top_fields(raw)
+    if top is None:
+        return None
+    tracks, features, light_bytes = top
+    try:
+        light = scenario_pb2.Scenario.FromString(light_bytes)
+    except DecodeError:
+        return None  # the full parse reports it
+    u8 = np.frombuffer(raw, dtype=np.uint8)
+    try:
+        track = _track_arrays(raw, u8, tracks, len(light.timestamps_seconds))
+        if track is None:
+            return None
+        geometry = _map_arrays(raw, u8, features)
+    except IndexError:
+        return None  # truncated bytes
+    if geometry is None:
+        return None
+    return WireScenario(light, *track, *geometry)
