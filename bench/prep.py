@@ -1,5 +1,6 @@
-"""Prep benchmark: ms per scene split into proto parse / feature extraction / shard write, bytes per
-scene on disk, peak RSS, ratio to the bare parse; on the real WOMD sample (parsed repeatedly) and
+"""Prep benchmark: ms per scene split into decode / feature extraction / shard write, beside the bare
+proto parse (`Scenario.FromString`, the reference: prep decodes tracks and map from the bytes instead,
+`data_prep.wire_scenario`), bytes per scene on disk, peak RSS, ratio of prep to the bare parse; on the real WOMD sample (parsed repeatedly) and
 on synthetic scenes (`data_prep.synth`, skipped when absent). Also times the whole `run_prep` job
 (TFRecord read with CRC checks + normalisation + manifest). Single process.
 Writes bench/results/prep.json and prints it.
@@ -19,9 +20,10 @@ from pathlib import Path
 
 from data_prep.prep import run_prep
 from data_prep.proto import scenario_pb2
-from data_prep.scenario_features import extract_scene
+from data_prep.scenario_features import extract_scene, extract_wire_scene
 from data_prep.shards import ShardWriter
 from data_prep.tfrecord import iter_records, write_records
+from data_prep.wire_scenario import decode_scenario
 from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -55,24 +57,33 @@ def _stats(values_s: list[float]) -> dict[str, float]:
 
 
 def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict:
-    """Per-stage wall and CPU (this thread) timings over `payloads` (one shard holds them all)."""
-    wall = {"parse": [], "extract": [], "write": []}
-    cpu = {"parse": [], "extract": [], "write": []}
+    """Per-stage wall and CPU (this thread) timings over `payloads` (one shard holds them all).
+
+    `parse` is the bare full proto parse, timed as the reference only; prep's own stages are `decode`
+    (bytes -> light Scenario + track and map arrays; the full parse where the bytes do not allow),
+    `extract` (-> scene record) and `write`, as `data_prep.prep` runs them; `total` is their sum."""
+    stages = ("parse", "decode", "extract", "write")
+    wall: dict = {k: [] for k in stages}
+    cpu: dict = {k: [] for k in stages}
     shard = workdir / f"{name}.shard"
     writer = ShardWriter(shard)
+    wire_decoded = 0
     for k, data in enumerate(payloads):
         w0, c0 = time.perf_counter(), time.thread_time()
-        scenario = scenario_pb2.Scenario.FromString(data)
+        scenario_pb2.Scenario.FromString(data)
         w1, c1 = time.perf_counter(), time.thread_time()
-        scene = extract_scene(scenario, split, raw=data)
+        decoded = decode_scenario(data)
+        scenario = scenario_pb2.Scenario.FromString(data) if decoded is None else None
         w2, c2 = time.perf_counter(), time.thread_time()
+        scene = extract_wire_scene(decoded, split) if decoded is not None else extract_scene(scenario, split, raw=data)
+        w3, c3 = time.perf_counter(), time.thread_time()
         scene["scenario_id"] = f"{scene['scenario_id']}-{k}"
         writer.add(scene)
-        w3, c3 = time.perf_counter(), time.thread_time()
-        for clock, (a, b, c, d) in ((wall, (w0, w1, w2, w3)), (cpu, (c0, c1, c2, c3))):
-            clock["parse"].append(b - a)
-            clock["extract"].append(c - b)
-            clock["write"].append(d - c)
+        w4, c4 = time.perf_counter(), time.thread_time()
+        wire_decoded += decoded is not None
+        for clock, marks in ((wall, (w0, w1, w2, w3, w4)), (cpu, (c0, c1, c2, c3, c4))):
+            for stage, a, b in zip(stages, marks[:-1], marks[1:], strict=True):
+                clock[stage].append(b - a)
     w, c = time.perf_counter(), time.thread_time()
     _, nbytes = writer.close()
     close_wall, close_cpu = time.perf_counter() - w, time.thread_time() - c
@@ -80,9 +91,11 @@ def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict
     # the footer + fsync are shared by the shard's scenes
     wall["write"] = [x + close_wall / n for x in wall["write"]]
     cpu["write"] = [x + close_cpu / n for x in cpu["write"]]
-    out: dict = {"scenes": n}
+    out: dict = {"scenes": n, "scenes_decoded_from_wire": wire_decoded,
+                 "stages": "parse: bare Scenario.FromString (reference, not part of prep); "
+                           "total = decode + extract + write (what prep spends per scene)"}
     for label, clock in (("ms_per_scene", wall), ("cpu_ms_per_scene", cpu)):
-        clock["total"] = [a + b + c for a, b, c in zip(clock["parse"], clock["extract"], clock["write"], strict=True)]
+        clock["total"] = [a + b + c for a, b, c in zip(clock["decode"], clock["extract"], clock["write"], strict=True)]
         out[label] = {k: _stats(v) for k, v in clock.items()}
     t, p = out["ms_per_scene"]["total"]["median"], out["ms_per_scene"]["parse"]["median"]
     ct, cp = out["cpu_ms_per_scene"]["total"]["median"], out["cpu_ms_per_scene"]["parse"]["median"]

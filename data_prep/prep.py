@@ -57,9 +57,10 @@ from typing import Any
 
 from data_prep import shards as shards_mod
 from data_prep.normalization import NormalizationAccumulator
-from data_prep.scenario_features import SceneError, extract_scene
-from data_prep.scenarios import SPLITS, parse_scenario
+from data_prep.scenario_features import SceneError, extract_scene, extract_wire_scene
+from data_prep.scenarios import SPLITS, check_scenario, parse_scenario
 from data_prep.tfrecord import Record, TFRecordError, describe_bad_start, masked_crc32c
+from data_prep.wire_scenario import decode_scenario
 
 STATE_DIR = ".prep"
 JOB_PATTERN = "job-{job:03d}-of-{num:03d}.json"
@@ -205,10 +206,18 @@ def _read_scene(path: str, item: Record | TFRecordError, split: str, max_map_seg
     if isinstance(item, TFRecordError):
         raise item
     t0 = time.perf_counter()
-    scenario = parse_scenario(path, item, split)
+    # tracks and map straight from the bytes where they allow; else the whole message (same record)
+    decoded = decode_scenario(item.data)
+    if decoded is None:
+        scenario = parse_scenario(path, item, split)
+    else:
+        check_scenario(path, item, decoded.light, split, num_tracks=len(decoded.track_ids))
     t1 = time.perf_counter()
     try:
-        scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
+        if decoded is None:
+            scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
+        else:
+            scene = extract_wire_scene(decoded, split, max_map_segments=max_map_segments)
     except (SceneError, ValueError, IndexError) as exc:
         # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
         raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc

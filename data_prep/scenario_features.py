@@ -256,6 +256,11 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
     return np.split(xyz, np.cumsum(counts)[:-1]), types, ids, is_polyline
 
 
+def _rows24(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous float64 [n, 3] array as [n] 24-byte items (a view: row scatters then copy whole rows)."""
+    return a.view(np.dtype((np.void, 24))).reshape(-1)
+
+
 def segment_map(
     points: list[np.ndarray] | tuple[np.ndarray, np.ndarray],
     types: np.ndarray,
@@ -279,16 +284,21 @@ def segment_map(
     # close polygons: repeat each polygon's first point after its last
     closing = ~is_polyline & (lens > 2)
     if closing.any():
-        # scatter instead of np.insert: each point moves by the closing points inserted before it
-        shift = np.repeat(np.cumsum(closing) - closing, lens)
-        new_lens = lens + closing
+        # few polygons: copy the runs between the inserted closing points (slices, no fancy indexing)
+        ends = np.cumsum(lens)
         closed = np.empty((len(xyz) + int(closing.sum()), 3))
-        closed[np.arange(len(xyz)) + shift] = xyz
-        closed[np.cumsum(new_lens)[closing] - 1] = xyz[(np.cumsum(lens) - lens)[closing]]
-        xyz, lens = closed, new_lens
+        src = dst = 0
+        for f in np.flatnonzero(closing).tolist():
+            e = int(ends[f])
+            closed[dst : dst + e - src] = xyz[src:e]
+            dst += e - src
+            closed[dst] = xyz[e - lens[f]]
+            dst, src = dst + 1, e
+        closed[dst:] = xyz[src:]
+        xyz, lens = closed, lens + closing
     keep_feat = (lens > 0) & (types >= 0)
     if not keep_feat.all():
-        xyz = xyz[np.repeat(keep_feat, lens)]
+        xyz = np.compress(np.repeat(keep_feat, lens), xyz, axis=0)
         lens = np.where(keep_feat, lens, 0)
     if lens.sum() == 0:
         return np.zeros((0, P, 3)), np.zeros((0, P), dtype=bool), np.zeros(0, dtype=np.int64)
@@ -312,7 +322,8 @@ def segment_map(
     new_bin = np.ones(n, dtype=bool)
     new_bin[1:] = bins[1:] != bins[:-1]
     keep = ~poly | start | last | new_bin
-    xyz, piece = xyz[keep], piece[keep]
+    # np.compress / take / void-row scatters: several times faster than boolean or fancy row indexing
+    xyz, piece = np.compress(keep, xyz, axis=0), piece[keep]
     # rank of each kept point inside its piece
     m = len(xyz)
     pstart = np.ones(m, dtype=bool)
@@ -332,14 +343,14 @@ def segment_map(
     out = np.zeros((M, P, 3))
     valid = np.zeros((M, P), dtype=bool)
     flat = (seg_base[pid] + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
-    out_flat, valid_flat = out.reshape(-1, 3), valid.reshape(-1)
-    out_flat[flat] = xyz
+    out_rows, valid_flat = _rows24(out.reshape(-1, 3)), valid.reshape(-1)
+    out_rows[flat] = _rows24(xyz)
     valid_flat[flat] = True
     dup = (rank > 0) & (rank % stride == 0) & ~is_last  # also the last point of the previous segment
     dup_flat = flat[dup] - P + stride
-    out_flat[dup_flat] = xyz[dup]
+    out_rows[dup_flat] = _rows24(np.compress(dup, xyz, axis=0))
     valid_flat[dup_flat] = True
-    feat_of_piece = feat[keep][first_idx]
+    feat_of_piece = feat[np.flatnonzero(keep)[first_idx]]
     return out, valid, np.repeat(feat_of_piece, nseg)
 
 

@@ -19,14 +19,25 @@ def parse_scenario(path: str | os.PathLike, record: Record, split: str | None = 
         scenario = scenario_pb2.Scenario.FromString(record.data)
     except DecodeError as exc:
         raise TFRecordError(path, record.index, record.offset, f"payload is not a Scenario proto: {exc}") from exc
+    check_scenario(path, record, scenario, split)
+    return scenario
+
+
+def check_scenario(
+    path: str | os.PathLike, record: Record, scenario: scenario_pb2.Scenario, split: str | None,
+    num_tracks: int | None = None,
+) -> None:
+    """TFRecordError unless a parsed payload is a Scenario that suits `split`; `num_tracks` stands for
+    len(scenario.tracks) when its tracks were decoded apart (`data_prep.wire_scenario`)."""
+    has_tracks = bool(scenario.tracks) if num_tracks is None else num_tracks > 0
     # a payload of another message type may still decode (unknown fields are kept); these
     # are the fields every WOMD scenario has
-    if not scenario.scenario_id or not scenario.tracks or not scenario.timestamps_seconds:
+    if not scenario.scenario_id or not has_tracks or not scenario.timestamps_seconds:
         missing = [
             name
             for name, present in (
                 ("scenario_id", bool(scenario.scenario_id)),
-                ("tracks", bool(scenario.tracks)),
+                ("tracks", has_tracks),
                 ("timestamps_seconds", bool(scenario.timestamps_seconds)),
             )
             if not present
@@ -43,7 +54,6 @@ def parse_scenario(path: str | os.PathLike, record: Record, split: str | None = 
                 path, record.index, record.offset,
                 f"scenario {scenario.scenario_id!r} has no tracks_to_predict (required for the {split} split)",
             )
-    return scenario
 
 
 def iter_scenarios(

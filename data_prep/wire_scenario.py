@@ -271,10 +271,10 @@ def _map_arrays(buf: bytes, u8: np.ndarray, features: list) -> tuple | None:
         tv = _small_field(u8, ss[sel], se[sel], 0x08, None)
         if tv is None or (tv[0] >= ntypes).any():
             return None
-        types[sel], first[sel], rec_tag[sel] = base + tv[0], tv[1], 0x12
-        counts[sel] = (se[sel] - tv[1]) // _POINT_BYTES
-        if ((se[sel] - tv[1]) % _POINT_BYTES).any():
+        rest = se[sel] - tv[1]
+        if (rest < 0).any() or (rest % _POINT_BYTES).any():
             return None
+        types[sel], first[sel], rec_tag[sel], counts[sel] = base + tv[0], tv[1], 0x12, rest // _POINT_BYTES
     # polygons: polygon records (field 1) only
     sel = np.flatnonzero(kind == _POLYGON)
     if len(sel):
@@ -345,8 +345,8 @@ def decode_scenario(raw: bytes) -> WireScenario | None:
         if track is None:
             return None
         geometry = _map_arrays(raw, u8, features)
-    except IndexError:
-        return None  # truncated bytes
+    except (IndexError, ValueError):
+        return None  # truncated or inconsistent bytes (a read past the end, a negative count)
     if geometry is None:
         return None
     return WireScenario(light, *track, *geometry)
