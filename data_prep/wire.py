@@ -162,15 +162,16 @@ def _bounds_stepwise(u8, first, count, tag, total):
     size = len(u8)
     steps = int(count.max())
     pos = np.empty((steps, len(first)), dtype=np.int64)
-    cur = first.copy()
+    at_len = first + 1  # each record's length byte
     last = size - 2
     for k in range(steps):
-        pos[k] = cur
+        pos[k] = at_len
         # clipped reads keep indexes in range; the checks below reject anything that needed clipping
-        cur = cur + 2 + u8[np.minimum(cur, last) + 1]
+        at_len += u8.take(at_len, mode="clip")
+        at_len += 2
     # record k of group g exists when k < count[g]; group-major order like the other paths
     live = (np.arange(steps)[:, None] < count[None, :]).T
-    starts = pos.T[live]
+    starts = pos.T[live] - 1
     if starts.max() > last or (u8[starts] != tag).any() or (u8[starts + 1] & 0x80).any():
         return None
     ends = starts + 2 + u8[starts + 1].astype(np.int64)
@@ -199,43 +200,45 @@ def decode_records(
 
     Records are grouped by length; each group must share the field layout of its first record
     (checked on every record's tag bytes), which is how protobuf writers lay out these messages.
+    The result is column-major (each field's column contiguous).
     """
     width, column = tables
-    out = np.zeros((len(starts), len(fields)), dtype=np.float64)
+    out = np.zeros((len(fields), len(starts)), dtype=np.float64).T
     if len(starts) == 0:
         return out
     lengths = ends - starts
     buf = u8.base if isinstance(u8.base, bytes) else u8.tobytes()  # np.frombuffer(bytes) keeps its bytes
-    windows = None
-    for length in np.flatnonzero(np.bincount(lengths)).tolist():
-        rows = np.flatnonzero(lengths == length)
-        first = int(starts[rows[0]])
+    longest = int(lengths.max())
+    if longest == 0:
+        return None if _template(buf, 0, 0, width, column) is None else out
+    # every record's bytes padded to the longest: one gather, then one pass per field and layout
+    # (values of another layout's rows are read and masked out, never scattered row by row)
+    block = np.ascontiguousarray(_rows(u8, np.lib.stride_tricks.sliding_window_view(u8, longest), starts, longest))
+    groups = np.flatnonzero(np.bincount(lengths)).tolist()
+    for length in groups:
+        rows = None if len(groups) == 1 else lengths == length
+        first = int(starts[np.argmax(lengths == length)])
         layout = _template(buf, first, first + length, width, column)
         if layout is None:
             return None
         if length == 0:
             continue
-        if windows is None:
-            windows = np.lib.stride_tricks.sliding_window_view(u8, int(lengths.max()))
-        # [R_g, length] bytes of this group (row copies out of a strided view of the buffer)
-        block = np.ascontiguousarray(_rows(u8, windows, starts[rows], length))
         tag_off = np.array([t[0] for t in layout], dtype=np.int64)
         tags = np.array([t[1] for t in layout], dtype=np.uint8)
-        if not (block[:, tag_off] == tags).all():
+        tags_ok = (block[:, tag_off] == tags).all(axis=1)
+        if not (tags_ok.all() if rows is None else tags_ok[rows].all()):
             return None
         names = [f"f{k}" for k in range(len(layout))]
         view = np.ndarray(
-            shape=(len(rows),), buffer=block,
+            shape=(len(starts),), buffer=block,
             dtype=np.dtype({"names": names, "formats": [fields[t[2]][3] for t in layout],
-                            "offsets": [t[0] + 1 for t in layout], "itemsize": length}),
+                            "offsets": [t[0] + 1 for t in layout], "itemsize": longest}),
         )
-        group = np.zeros((len(rows), len(fields)), dtype=np.float64)
         for name, (_, _, col, _) in zip(names, layout, strict=True):
             values = view[name]
-            if fields[col][3] == "u1" and (values > 1).any():
+            if fields[col][3] == "u1" and (values > 1 if rows is None else (values > 1) & rows).any():
                 return None  # a bool varint is one byte 0/1
-            group[:, col] = values
-        out[rows] = group
+            np.copyto(out[:, col], values, where=True if rows is None else rows)
     return out
 
 
@@ -244,7 +247,9 @@ def _rows(u8: np.ndarray, windows: np.ndarray, starts: np.ndarray, length: int) 
     safe = starts <= len(u8) - windows.shape[1]
     if safe.all():
         return windows[starts, :length]
-    return u8[starts[:, None] + np.arange(length)]
+    # rows running past the end of the buffer: their bytes there repeat the last one (callers read
+    # only each record's own length)
+    return u8[np.minimum(starts[:, None] + np.arange(length), len(u8) - 1)]
 
 
 _POINT_RECORD = np.dtype({
