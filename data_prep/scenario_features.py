@@ -258,7 +258,98 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
 
 def _rows24(a: np.ndarray) -> np.ndarray:
     """A C-contiguous float64 [n, 3] array as [n] 24-byte items (a view: row scatters then copy whole rows)."""
-    return a.view(np.dtype((np.void, 24))).reshape(-1)
+    return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).reshape(-1)
+
+
+class _Layout:
+    """Where `segment_map` puts each kept point: input row, flat (segment, slot) index, and the
+    kept points that also end the previous segment."""
+
+    def __init__(self, rows: np.ndarray, flat: np.ndarray, dup: np.ndarray, dup_flat: np.ndarray,
+                 num_segments: int, seg_feat: np.ndarray) -> None:
+        """rows [m] into the input points, flat [m] into [M * P], dup [d] into rows, dup_flat [d], M, seg_feat [M]."""
+        self.rows, self.flat, self.dup, self.dup_flat = rows, flat, dup, dup_flat
+        self.num_segments, self.seg_feat = num_segments, seg_feat
+
+    def scatter(self, values: np.ndarray, points_per_segment: int) -> np.ndarray:
+        """Per kept point values [m, k] (float64, C-contiguous) -> [M, P, k] (zeros where no point)."""
+        k = values.shape[1]
+        out = np.zeros((self.num_segments, points_per_segment, k))
+        rows = _rows24(out.reshape(-1, k))
+        rows[self.flat] = _rows24(values)
+        rows[self.dup_flat] = _rows24(np.take(values, self.dup, axis=0))
+        return out
+
+    def valid(self, points_per_segment: int) -> np.ndarray:
+        """[M, P] bool: where a point is."""
+        valid = np.zeros(self.num_segments * points_per_segment, dtype=bool)
+        valid[self.flat] = True
+        valid[self.dup_flat] = True
+        return valid.reshape(self.num_segments, points_per_segment)
+
+
+def _layout(
+    x: np.ndarray, y: np.ndarray, lens: np.ndarray, types: np.ndarray, is_polyline: np.ndarray,
+    spacing_m: float, gap_m: float, P: int,
+) -> _Layout:
+    """The segmentation of `segment_map` (its docstring and the module's) as indices only."""
+    lens = np.asarray(lens, dtype=np.int64)
+    src = None  # input row of each point once polygons are closed (None: the identity)
+    # close polygons: repeat each polygon's first point after its last
+    closing = ~is_polyline & (lens > 2)
+    if closing.any():
+        ends = np.cumsum(lens)
+        src = np.insert(np.arange(len(x)), ends[closing], (ends - lens)[closing])
+        lens = lens + closing
+    keep_feat = (lens > 0) & (types >= 0)
+    if not keep_feat.all():
+        src = np.compress(np.repeat(keep_feat, lens), np.arange(len(x)) if src is None else src)
+        lens = np.where(keep_feat, lens, 0)
+    if lens.sum() == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return _Layout(z, z, z, z, 0, z)
+    if src is not None:
+        x, y = np.take(x, src), np.take(y, src)
+    n = len(x)
+    row0 = np.cumsum(lens) - lens
+    first_of_feat = np.zeros(n, dtype=bool)
+    first_of_feat[row0[lens > 0]] = True
+    poly = np.repeat(is_polyline, lens)
+    step = np.zeros(n)
+    step[1:] = np.hypot(np.diff(x), np.diff(y))
+    start = first_of_feat | (poly & (step > gap_m))
+    step[start] = 0.0
+    # arc length inside each piece (cumsum over all points, as the docstring's rule is defined)
+    cum = np.cumsum(step)
+    start_idx = np.flatnonzero(start)
+    piece_len = np.diff(np.append(start_idx, n))
+    arc = cum - np.repeat(cum[start_idx], piece_len)
+    last = np.ones(n, dtype=bool)
+    last[:-1] = start[1:]
+    bins = np.floor(arc / spacing_m)
+    new_bin = np.ones(n, dtype=bool)
+    new_bin[1:] = bins[1:] != bins[:-1]
+    kept = np.flatnonzero(~poly | start | last | new_bin)
+    # rank of each kept point inside its piece (every piece's first point is kept)
+    m = len(kept)
+    pstart = start[kept]
+    first_idx = np.flatnonzero(pstart)
+    plen = np.diff(np.append(first_idx, m))
+    rank = np.arange(m) - np.repeat(first_idx, plen)
+    stride = P - 1
+    nseg = np.maximum(1, -(-(plen - 1) // stride))
+    seg_base = np.cumsum(nseg) - nseg
+    is_last = rank == np.repeat(plen, plen) - 1
+    on_edge = (rank > 0) & (rank % stride == 0)
+    primary = ~(is_last & on_edge)
+    seg = np.where(primary, rank // stride, rank // stride - 1)
+    slot = np.where(primary, rank % stride, stride)
+    flat = (np.repeat(seg_base, plen) + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
+    dup = np.flatnonzero(on_edge & ~is_last)  # also the last point of the previous segment
+    dup_flat = flat[dup] - P + stride
+    piece_of_point = np.repeat(np.arange(len(lens)), lens)[kept[first_idx]]  # feature of each piece
+    rows = kept if src is None else src[kept]
+    return _Layout(rows, flat, dup, dup_flat, int(nseg.sum()), np.repeat(piece_of_point, nseg))
 
 
 def segment_map(
@@ -280,78 +371,9 @@ def segment_map(
     else:
         lens = np.array([len(p) for p in points], dtype=np.int64)
         xyz = np.concatenate(points) if len(points) else np.zeros((0, 3))
-    lens = np.asarray(lens, dtype=np.int64)
-    # close polygons: repeat each polygon's first point after its last
-    closing = ~is_polyline & (lens > 2)
-    if closing.any():
-        # few polygons: copy the runs between the inserted closing points (slices, no fancy indexing)
-        ends = np.cumsum(lens)
-        closed = np.empty((len(xyz) + int(closing.sum()), 3))
-        src = dst = 0
-        for f in np.flatnonzero(closing).tolist():
-            e = int(ends[f])
-            closed[dst : dst + e - src] = xyz[src:e]
-            dst += e - src
-            closed[dst] = xyz[e - lens[f]]
-            dst, src = dst + 1, e
-        closed[dst:] = xyz[src:]
-        xyz, lens = closed, lens + closing
-    keep_feat = (lens > 0) & (types >= 0)
-    if not keep_feat.all():
-        xyz = np.compress(np.repeat(keep_feat, lens), xyz, axis=0)
-        lens = np.where(keep_feat, lens, 0)
-    if lens.sum() == 0:
-        return np.zeros((0, P, 3)), np.zeros((0, P), dtype=bool), np.zeros(0, dtype=np.int64)
-    feat = np.repeat(np.arange(len(lens)), lens)
-    n = len(xyz)
-    first_of_feat = np.ones(n, dtype=bool)
-    first_of_feat[1:] = feat[1:] != feat[:-1]
-    poly = is_polyline[feat]
-    step = np.zeros(n)
-    step[1:] = np.hypot(np.diff(xyz[:, 0]), np.diff(xyz[:, 1]))
-    step[first_of_feat] = 0.0
-    start = first_of_feat | (poly & (step > gap_m))
-    step[start] = 0.0
-    # arc length inside each piece
-    cum = np.cumsum(step)
-    piece = np.cumsum(start) - 1
-    arc = cum - cum[np.nonzero(start)[0]][piece]
-    last = np.ones(n, dtype=bool)
-    last[:-1] = start[1:]
-    bins = np.floor(arc / spacing_m)
-    new_bin = np.ones(n, dtype=bool)
-    new_bin[1:] = bins[1:] != bins[:-1]
-    keep = ~poly | start | last | new_bin
-    # np.compress / take / void-row scatters: several times faster than boolean or fancy row indexing
-    xyz, piece = np.compress(keep, xyz, axis=0), piece[keep]
-    # rank of each kept point inside its piece
-    m = len(xyz)
-    pstart = np.ones(m, dtype=bool)
-    pstart[1:] = piece[1:] != piece[:-1]
-    first_idx = np.nonzero(pstart)[0]
-    pid = np.cumsum(pstart) - 1
-    rank = np.arange(m) - first_idx[pid]
-    plen = np.diff(np.append(first_idx, m))
-    stride = P - 1
-    nseg = np.maximum(1, -(-(plen - 1) // stride))
-    seg_base = np.concatenate([[0], np.cumsum(nseg)[:-1]])
-    is_last = rank == plen[pid] - 1
-    primary = ~(is_last & (rank > 0) & (rank % stride == 0))
-    seg = np.where(primary, rank // stride, rank // stride - 1)
-    slot = np.where(primary, rank % stride, stride)
-    M = int(nseg.sum())
-    out = np.zeros((M, P, 3))
-    valid = np.zeros((M, P), dtype=bool)
-    flat = (seg_base[pid] + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
-    out_rows, valid_flat = _rows24(out.reshape(-1, 3)), valid.reshape(-1)
-    out_rows[flat] = _rows24(xyz)
-    valid_flat[flat] = True
-    dup = (rank > 0) & (rank % stride == 0) & ~is_last  # also the last point of the previous segment
-    dup_flat = flat[dup] - P + stride
-    out_rows[dup_flat] = _rows24(np.compress(dup, xyz, axis=0))
-    valid_flat[dup_flat] = True
-    feat_of_piece = feat[np.flatnonzero(keep)[first_idx]]
-    return out, valid, np.repeat(feat_of_piece, nseg)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+    lay = _layout(xyz[:, 0], xyz[:, 1], lens, types, is_polyline, spacing_m, gap_m, P)
+    return lay.scatter(np.take(xyz, lay.rows, axis=0), P), lay.valid(P), lay.seg_feat
 
 
 # ---------------------------------------------------------------- scene
@@ -517,21 +539,23 @@ def _nearest_segments(seg_xy: np.ndarray, seg_valid: np.ndarray, anchors: np.nda
 def _map_segments(
     geometry: tuple, frame: _SceneFrame, spacing_m: float, gap_m: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All map segments of `map_geometry`'s arrays: points [M, P, 3], valid, feature row, scene-frame x, y
-    (invalid: 0); feature types, ids."""
+    """All map segments of `map_geometry`'s arrays: z [M, P] (invalid: 0), valid, feature row,
+    scene-frame x, y [M, P, 2] (invalid: 0); feature types, ids."""
     xyz, counts, types, ids, is_poly = geometry
-    seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
-    seg_xy = frame.xy(seg_pts[..., :2])
-    seg_xy[~seg_valid] = 0.0
-    return seg_pts, seg_valid, seg_feat, seg_xy, types, ids
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+    lay = _layout(xyz[:, 0], xyz[:, 1], counts, types, is_poly, spacing_m, gap_m, POINTS_PER_SEGMENT)
+    # the kept points only, rotated before the scatter (the same values frame.xy gives on the grid)
+    kept = np.take(xyz, lay.rows, axis=0)
+    seg = lay.scatter(np.concatenate([frame.xy(kept[:, :2]), kept[:, 2:]], axis=1), POINTS_PER_SEGMENT)
+    return seg[..., 2], lay.valid(POINTS_PER_SEGMENT), lay.seg_feat, seg[..., :2], types, ids
 
 
-def _map_points(seg_pts: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
+def _map_points(seg_z: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
     """Kept segments' float32 scene-frame points [M, P, 3] and their x, y micrometres."""
     map_um = _fixed_xy(seg_xy, sid, "map_points")
-    map_points = np.zeros(seg_pts.shape, dtype=np.float32)
+    map_points = np.zeros(seg_z.shape + (3,), dtype=np.float32)
     map_points[..., :2] = shards.xy_to_float32(map_um)
-    map_points[..., 2] = np.where(seg_valid, seg_pts[..., 2], 0.0)
+    map_points[..., 2] = np.where(seg_valid, seg_z, 0.0)
     return map_points, map_um
 
 
@@ -608,12 +632,12 @@ def _scene(
     track_index, kept, row_of = _select_tracks(scenario, valid_all)
     hist, history, hist_valid, hist_um = _history(frame, states, valid_all, kept, sid)
     fut = _futures(frame, states, valid_all, kept, track_index, split, sid)
-    seg_pts, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(geometry, frame, spacing_m, gap_m)
+    seg_z, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(geometry, frame, spacing_m, gap_m)
     if len(seg_feat) > max_map_segments:
         anchors = _target_anchors(hist, hist_valid, row_of[track_index])
         sel = _nearest_segments(seg_xy, seg_valid, anchors, max_map_segments)
-        seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
-    map_points, map_um = _map_points(seg_pts, seg_valid, seg_xy, sid)
+        seg_z, seg_valid, seg_feat, seg_xy = seg_z[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
+    map_points, map_um = _map_points(seg_z, seg_valid, seg_xy, sid)
     interest = set(scenario.objects_of_interest)
     scene = {
         "scenario_id": sid,
