@@ -55,46 +55,50 @@ def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
     """Payload ranges of the tracks and map features, and the other fields' bytes (None: not the simple layout)."""
     n, pos = len(buf), 0
     tracks, features, light = [], [], []
+    light_start = light_end = 0  # the run of light fields being collected
     try:
         while pos < n:
             start, key = pos, buf[pos]
             if key & 0x80:
                 return None
-            wire_type, pos = key & 7, pos + 1
+            wire_type = key & 7
             if wire_type == 2:
-                length = buf[pos]
+                # lengths of one or two bytes inline (a field under 16 KB), longer ones by the loop
+                length, pos = buf[pos + 1], pos + 2
                 if length & 0x80:
-                    length, pos = wire._varint(buf, pos)
-                else:
-                    pos += 1
+                    if buf[pos] & 0x80:
+                        length, pos = wire._varint(buf, pos - 1)
+                    else:
+                        length, pos = (length & 0x7F) | (buf[pos] << 7), pos + 1
                 end = pos + length
-                if key == 0x12:
-                    tracks.append((pos, end))
-                elif key == 0x42:
-                    features.append((pos, end))
-                else:
-                    light.append((start, end))
+                if key == 0x12 or key == 0x42:
+                    (tracks if key == 0x12 else features).append((pos, end))
+                    pos = end
+                    continue
                 pos = end
-                continue
-            if wire_type == 0:
+            elif wire_type == 0:
+                pos += 1
                 while buf[pos] & 0x80:
                     pos += 1
                 pos += 1
             elif wire_type == 1:
-                pos += 8
+                pos += 9
             elif wire_type == 5:
-                pos += 4
+                pos += 5
             else:
                 return None
-            if light and light[-1][1] == start:
-                light[-1] = (light[-1][0], pos)
-            else:
-                light.append((start, pos))
+            if light_end != start:
+                if light_end > light_start:
+                    light.append(buf[light_start:light_end])
+                light_start = start
+            light_end = pos
     except IndexError:
         return None
     if pos != n:
         return None
-    return tracks, features, b"".join(buf[a:b] for a, b in light)
+    if light_end > light_start:
+        light.append(buf[light_start:light_end])
+    return tracks, features, b"".join(light)
 
 
 def _int32(value: int) -> int:
@@ -112,7 +116,9 @@ def _track_headers(buf: bytes, tracks: list) -> tuple[list, list, list] | None:
             key = buf[pos]
             if key not in (0x08, 0x10):
                 return None
-            value, pos = wire._varint(buf, pos + 1)
+            value, pos = buf[pos + 1], pos + 2
+            if value & 0x80:
+                value, pos = wire._varint(buf, pos - 1)
             if key == 0x08:
                 tid = _int32(value)
             else:
