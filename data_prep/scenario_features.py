@@ -294,29 +294,34 @@ def _layout(
 ) -> _Layout:
     """The segmentation of `segment_map` (its docstring and the module's) as indices only."""
     lens = np.asarray(lens, dtype=np.int64)
+    # distance from the previous point, for the input order (the first point of a feature gets a
+    # step too; it starts a piece, so its step is zeroed before use)
+    step = np.empty(len(x))
+    step[:1] = 0.0
+    np.hypot(x[1:] - x[:-1], y[1:] - y[:-1], out=step[1:])
     src = None  # input row of each point once polygons are closed (None: the identity)
     # close polygons: repeat each polygon's first point after its last
     closing = ~is_polyline & (lens > 2)
     if closing.any():
         ends = np.cumsum(lens)
-        src = np.insert(np.arange(len(x)), ends[closing], (ends - lens)[closing])
+        last_row, first_row = ends[closing] - 1, (ends - lens)[closing]
+        src = np.insert(np.arange(len(x)), ends[closing], first_row)
+        step = np.insert(step, ends[closing], np.hypot(x[first_row] - x[last_row], y[first_row] - y[last_row]))
         lens = lens + closing
     keep_feat = (lens > 0) & (types >= 0)
     if not keep_feat.all():
-        src = np.compress(np.repeat(keep_feat, lens), np.arange(len(x)) if src is None else src)
+        keep_point = np.repeat(keep_feat, lens)
+        src = np.compress(keep_point, np.arange(len(x)) if src is None else src)
+        step = np.compress(keep_point, step)
         lens = np.where(keep_feat, lens, 0)
-    if lens.sum() == 0:
+    n = len(step)
+    if n == 0:
         z = np.zeros(0, dtype=np.int64)
         return _Layout(z, z, z, z, 0, z)
-    if src is not None:
-        x, y = np.take(x, src), np.take(y, src)
-    n = len(x)
-    row0 = np.cumsum(lens) - lens
+    ends = np.cumsum(lens)
     first_of_feat = np.zeros(n, dtype=bool)
-    first_of_feat[row0[lens > 0]] = True
+    first_of_feat[(ends - lens)[lens > 0]] = True
     poly = np.repeat(is_polyline, lens)
-    step = np.zeros(n)
-    step[1:] = np.hypot(np.diff(x), np.diff(y))
     start = first_of_feat | (poly & (step > gap_m))
     step[start] = 0.0
     # arc length inside each piece (cumsum over all points, as the docstring's rule is defined)
@@ -328,28 +333,28 @@ def _layout(
     last[:-1] = start[1:]
     bins = np.floor(arc / spacing_m)
     new_bin = np.ones(n, dtype=bool)
-    new_bin[1:] = bins[1:] != bins[:-1]
+    np.not_equal(bins[1:], bins[:-1], out=new_bin[1:])
     kept = np.flatnonzero(~poly | start | last | new_bin)
     # rank of each kept point inside its piece (every piece's first point is kept)
     m = len(kept)
-    pstart = start[kept]
-    first_idx = np.flatnonzero(pstart)
+    first_idx = np.flatnonzero(start[kept])
     plen = np.diff(np.append(first_idx, m))
     rank = np.arange(m) - np.repeat(first_idx, plen)
     stride = P - 1
     nseg = np.maximum(1, -(-(plen - 1) // stride))
     seg_base = np.cumsum(nseg) - nseg
+    seg, slot = np.divmod(rank, stride)
     is_last = rank == np.repeat(plen, plen) - 1
-    on_edge = (rank > 0) & (rank % stride == 0)
-    primary = ~(is_last & on_edge)
-    seg = np.where(primary, rank // stride, rank // stride - 1)
-    slot = np.where(primary, rank % stride, stride)
+    on_edge = (rank > 0) & (slot == 0)
+    end_here = is_last & on_edge  # the piece's last point closes the previous segment instead
+    seg[end_here] -= 1
+    slot[end_here] = stride
     flat = (np.repeat(seg_base, plen) + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
     dup = np.flatnonzero(on_edge & ~is_last)  # also the last point of the previous segment
     dup_flat = flat[dup] - P + stride
-    piece_of_point = np.repeat(np.arange(len(lens)), lens)[kept[first_idx]]  # feature of each piece
+    feat_of_piece = np.searchsorted(ends, kept[first_idx], side="right")  # feature row of each piece
     rows = kept if src is None else src[kept]
-    return _Layout(rows, flat, dup, dup_flat, int(nseg.sum()), np.repeat(piece_of_point, nseg))
+    return _Layout(rows, flat, dup, dup_flat, int(nseg.sum()), np.repeat(feat_of_piece, nseg))
 
 
 def segment_map(
@@ -544,9 +549,14 @@ def _map_segments(
     xyz, counts, types, ids, is_poly = geometry
     xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
     lay = _layout(xyz[:, 0], xyz[:, 1], counts, types, is_poly, spacing_m, gap_m, POINTS_PER_SEGMENT)
-    # the kept points only, rotated before the scatter (the same values frame.xy gives on the grid)
-    kept = np.take(xyz, lay.rows, axis=0)
-    seg = lay.scatter(np.concatenate([frame.xy(kept[:, :2]), kept[:, 2:]], axis=1), POINTS_PER_SEGMENT)
+    # the kept points only, rotated before the scatter (frame.xy's arithmetic, on contiguous columns)
+    dx = np.take(xyz[:, 0], lay.rows) - frame.x0
+    dy = np.take(xyz[:, 1], lay.rows) - frame.y0
+    kept = np.empty((len(lay.rows), 3))
+    np.add(frame.c * dx, frame.s * dy, out=kept[:, 0])
+    np.subtract(frame.c * dy, frame.s * dx, out=kept[:, 1])
+    np.take(xyz[:, 2], lay.rows, out=kept[:, 2])
+    seg = lay.scatter(kept, POINTS_PER_SEGMENT)
     return seg[..., 2], lay.valid(POINTS_PER_SEGMENT), lay.seg_feat, seg[..., :2], types, ids
 
 
