@@ -162,16 +162,17 @@ def _bounds_stepwise(u8, first, count, tag, total):
     size = len(u8)
     steps = int(count.max())
     pos = np.empty((steps, len(first)), dtype=np.int64)
-    at_len = first + 1  # each record's length byte
+    # row k holds record k's start minus 2k: its length byte is then u8[2k + 1:][row], so one step
+    # is a read and an add (clipped reads keep indexes in range; the checks below reject anything
+    # that needed clipping)
     last = size - 2
-    for k in range(steps):
-        pos[k] = at_len
-        # clipped reads keep indexes in range; the checks below reject anything that needed clipping
-        at_len += u8.take(at_len, mode="clip")
-        at_len += 2
+    pos[0] = first
+    for k in range(steps - 1):
+        np.add(pos[k], u8[2 * k + 1 :].take(pos[k], mode="clip"), out=pos[k + 1])
+    pos += 2 * np.arange(steps)[:, None]
     # record k of group g exists when k < count[g]; group-major order like the other paths
     live = (np.arange(steps)[:, None] < count[None, :]).T
-    starts = pos.T[live] - 1
+    starts = pos.T[live]
     if starts.max() > last or (u8[starts] != tag).any() or (u8[starts + 1] & 0x80).any():
         return None
     ends = starts + 2 + u8[starts + 1].astype(np.int64)

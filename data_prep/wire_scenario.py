@@ -34,6 +34,8 @@ _LANE_TAIL_TAGS = np.zeros(256, dtype=bool)
 _LANE_TAIL_TAGS[[0x4A, 0x52, 0x5A, 0x62, 0x6A, 0x72]] = True
 _NUM_LANE_TYPES, _NUM_ROAD_LINE_TYPES, _NUM_ROAD_EDGE_TYPES, _NUM_OBJECT_TYPES = 4, 9, 3, 5
 _POINT_BYTES = 29  # tag, length 27, then x, y, z doubles with their one-byte tags
+_POINT_HEADER_AT = np.array([1, 2, 11, 20])  # the length and the x, y, z tags
+_POINT_HEADER = np.array([27, 0x09, 0x11, 0x19], dtype=np.uint8)
 
 
 @dataclasses.dataclass
@@ -328,11 +330,12 @@ def _points(buf: bytes, first: np.ndarray, counts: np.ndarray, rec_tag: np.ndarr
         return None
     # one slice per feature: the runs are contiguous, so joining them is one pass over the bytes
     runs = b"".join(buf[f : f + _POINT_BYTES * c] for f, c in zip(first.tolist(), counts.tolist(), strict=True))
-    rec = np.frombuffer(runs, dtype=wire._POINT_RECORD)
-    if not ((rec["len"] == 27).all() and (rec["tx"] == 0x09).all() and (rec["ty"] == 0x11).all()
-            and (rec["tz"] == 0x19).all() and (rec["tag"] == np.repeat(rec_tag, counts)).all()):
+    rec = np.frombuffer(runs, dtype=np.uint8).reshape(total, _POINT_BYTES)
+    if not ((rec[:, _POINT_HEADER_AT] == _POINT_HEADER).all()
+            and (rec[:, 0] == np.repeat(rec_tag, counts)).all()):
         return None
-    return np.stack([rec["x"], rec["y"], rec["z"]], axis=1)
+    # x, y, z are the doubles at bytes 3, 12 and 21 of each record (one strided copy)
+    return np.ascontiguousarray(np.ndarray(shape=(total, 3), dtype="<f8", buffer=runs, offset=3, strides=(_POINT_BYTES, 9)))
 
 
 def decode_scenario(raw: bytes) -> WireScenario | None:
