@@ -552,12 +552,12 @@ def _map_segments(
     # the kept points only, rotated before the scatter (frame.xy's arithmetic, on contiguous columns)
     dx = np.take(xyz[:, 0], lay.rows) - frame.x0
     dy = np.take(xyz[:, 1], lay.rows) - frame.y0
-    kept = np.empty((len(lay.rows), 3))
-    np.add(frame.c * dx, frame.s * dy, out=kept[:, 0])
-    np.subtract(frame.c * dy, frame.s * dx, out=kept[:, 1])
-    np.take(xyz[:, 2], lay.rows, out=kept[:, 2])
-    seg = lay.scatter(kept, POINTS_PER_SEGMENT)
-    return seg[..., 2], lay.valid(POINTS_PER_SEGMENT), lay.seg_feat, seg[..., :2], types, ids
+    kept_xy = np.empty((len(lay.rows), 2))
+    np.add(frame.c * dx, frame.s * dy, out=kept_xy[:, 0])
+    np.subtract(frame.c * dy, frame.s * dx, out=kept_xy[:, 1])
+    seg_xy = lay.scatter(kept_xy, POINTS_PER_SEGMENT)
+    seg_z = lay.scatter(np.take(xyz[:, 2], lay.rows)[:, None], POINTS_PER_SEGMENT)[..., 0]
+    return seg_z, lay.valid(POINTS_PER_SEGMENT), lay.seg_feat, seg_xy, types, ids
 
 
 def _map_points(seg_z: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
