@@ -47,6 +47,7 @@ from data_prep.atomic_file import atomic_file
 SCHEMA_VERSION = 2  # 2: fixed-point scene-frame x, y (module docstring)
 MAGIC = b"FLOWSHD1"
 ALIGN = 64
+_ZEROS = bytes(ALIGN)
 MANIFEST_NAME = "manifest.json"
 SHARD_SUFFIX = ".shard"
 TEMP_SUFFIX = ".tmp"
@@ -196,6 +197,8 @@ class ShardWriter:
         self._hash = hashlib.sha256()
         self._pos = 0
         self._fields: list[dict[str, Any]] | None = None
+        self._dtypes: list[np.dtype] = []  # of self._fields, and their trailing shapes as tuples
+        self._trailing: list[tuple] = []
         self._string_keys: list[str] = []
         self._index: list[np.ndarray] = []
         self._scenario_ids: list[str] = []
@@ -235,6 +238,8 @@ class ShardWriter:
                 )
             self._string_keys = strings
             self._strings = {k: [] for k in strings}
+            self._dtypes = [np.dtype(f["dtype"]) for f in self._fields]
+            self._trailing = [tuple(f["trailing_shape"]) for f in self._fields]
         names = [f["name"] for f in self._fields]
         if sorted(arrays) != names or strings != self._string_keys:
             raise ShardError(
@@ -242,18 +247,28 @@ class ShardWriter:
                 f"the shard's first scene had {names + self._string_keys}"
             )
         row = np.zeros((len(names), 2), dtype=np.int64)
+        # the scene's bytes are collected, then written and hashed once (one call per field adds up)
+        chunks: list[bytes | memoryview] = []
+        pos = self._pos
         for j, spec in enumerate(self._fields):
             arr = np.asarray(arrays[spec["name"]])
-            if arr.dtype.newbyteorder("<").str != spec["dtype"] or list(arr.shape[1:]) != spec["trailing_shape"]:
+            want = self._dtypes[j]
+            if (arr.dtype != want and arr.dtype.newbyteorder("<").str != spec["dtype"]) or (
+                    arr.shape[1:] != self._trailing[j]):
                 raise ShardError(
                     f"{self.path}: scene {sid!r} field {spec['name']!r} is {arr.dtype}{list(arr.shape)}, "
                     f"expected {spec['dtype']}[*, {spec['trailing_shape']}]"
                 )
-            arr = np.ascontiguousarray(arr, dtype=np.dtype(spec["dtype"]))
-            self._pad()
-            row[j] = (self._pos, arr.shape[0])
+            arr = np.ascontiguousarray(arr, dtype=want)
+            pad = (-pos) % ALIGN
+            if pad:
+                chunks.append(_ZEROS[:pad])
+                pos += pad
+            row[j] = (pos, arr.shape[0])
             if arr.nbytes:
-                self._write(memoryview(arr).cast("B"))
+                chunks.append(memoryview(arr).cast("B"))
+                pos += arr.nbytes
+        self._write(b"".join(chunks))
         self._index.append(row)
         self._scenario_ids.append(sid)
         for k in strings:
