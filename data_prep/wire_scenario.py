@@ -54,7 +54,8 @@ class WireScenario:
 
 
 def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
-    """Payload ranges of the tracks and map features, and the other fields' bytes (None: not the simple layout)."""
+    """Payload ranges of the tracks and map features (flat: start, end, start, end ...), and the other
+    fields' bytes (None: not the simple layout)."""
     n, pos = len(buf), 0
     tracks, features, light = [], [], []
     light_start = light_end = 0  # the run of light fields being collected
@@ -74,7 +75,7 @@ def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
                         length, pos = (length & 0x7F) | (buf[pos] << 7), pos + 1
                 end = pos + length
                 if key == 0x12 or key == 0x42:
-                    (tracks if key == 0x12 else features).append((pos, end))
+                    (tracks if key == 0x12 else features).extend((pos, end))
                     pos = end
                     continue
                 pos = end
@@ -110,9 +111,9 @@ def _int32(value: int) -> int:
 
 
 def _track_headers(buf: bytes, tracks: list) -> tuple[list, list, list] | None:
-    """Per track: id, object type and the offset of its first state record (None: another layout)."""
+    """Per track (payload ranges, flat): id, object type and the offset of its first state record (None: another layout)."""
     ids, types, firsts = [], [], []
-    for start, end in tracks:
+    for start, end in zip(tracks[::2], tracks[1::2], strict=True):
         pos, tid, otype = start, 0, 0
         while pos < end and buf[pos] != 0x1A:
             key = buf[pos]
@@ -134,7 +135,8 @@ def _track_headers(buf: bytes, tracks: list) -> tuple[list, list, list] | None:
 
 
 def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> tuple | None:
-    """Track ids [T], object types [T], states [T, S, 10] when every track holds exactly `num_steps` states."""
+    """Track ids [T], object types [T], states [T, S, 10] when every track (flat payload ranges) holds exactly
+    `num_steps` states."""
     headers = _track_headers(buf, tracks)
     if headers is None or not tracks or num_steps < 1:
         return None
@@ -144,7 +146,7 @@ def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> t
     if bounds is None:
         return None
     # the last state must end its track: no more states, no fields after them
-    if not (bounds[1][num_steps - 1 :: num_steps] == np.array([e for _, e in tracks], dtype=np.int64)).all():
+    if not (bounds[1][num_steps - 1 :: num_steps] == np.array(tracks[1::2], dtype=np.int64)).all():
         return None
     values = wire.decode_records(u8, bounds[0], bounds[1], wire.STATE_FIELDS, wire._STATE_TABLES)
     if values is None:
@@ -239,13 +241,14 @@ def _stop_sign_points(buf: bytes, starts: np.ndarray, ends: np.ndarray) -> np.nd
 
 
 def _map_arrays(buf: bytes, u8: np.ndarray, features: list) -> tuple | None:
-    """Points [n, 3], counts [F], type codes [F], ids [F], is-polyline [F] of the map features (None: another layout)."""
-    nf = len(features)
+    """Points [n, 3], counts [F], type codes [F], ids [F], is-polyline [F] of the map features (flat payload
+    ranges; None: another layout)."""
+    nf = len(features) // 2
     if nf == 0:
         z = np.zeros(0, dtype=np.int64)
         return np.zeros((0, 3)), z, z.copy(), z.copy(), np.zeros(0, dtype=bool)
     fr = np.array(features, dtype=np.int64)
-    s, e = fr[:, 0], fr[:, 1]
+    s, e = fr[0::2], fr[1::2]
     size = len(u8)
     if not ((s < e) & (u8[np.minimum(s, size - 1)] == 0x08)).all():
         return None  # every feature starts with its id
