@@ -32,6 +32,9 @@ _POLYGON_CODE = {0x42: CROSSWALK, 0x4A: SPEED_BUMP, 0x52: DRIVEWAY}
 # LaneCenter fields after the polyline (9..14, all length-delimited)
 _LANE_TAIL_TAGS = np.zeros(256, dtype=bool)
 _LANE_TAIL_TAGS[[0x4A, 0x52, 0x5A, 0x62, 0x6A, 0x72]] = True
+_LANE_TAIL_TAG_SET = frozenset(np.flatnonzero(_LANE_TAIL_TAGS).tolist())
+_RUN_WINDOW = 16  # point slots read per lane to find where its polyline ends (_lane_runs)
+_PYTHON_TAILS = 16  # lanes left whose tail fields are walked in Python (_lane_tails_ok)
 _NUM_LANE_TYPES, _NUM_ROAD_LINE_TYPES, _NUM_ROAD_EDGE_TYPES, _NUM_OBJECT_TYPES = 4, 9, 3, 5
 _POINT_BYTES = 29  # tag, length 27, then x, y, z doubles with their one-byte tags
 _POINT_HEADER_AT = np.array([1, 2, 11, 20])  # the length and the x, y, z tags
@@ -183,16 +186,14 @@ def _small_field(u8: np.ndarray, cur: np.ndarray, end: np.ndarray, tag: int, ski
     return value, np.where(at, cur + 1 + skip, cur)
 
 
-def _lane_runs(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> np.ndarray:
-    """Number of consecutive 29-byte polyline records (tag 0x42) from each cursor before its end."""
-    cap = (end - cur) // _POINT_BYTES
+def _first_non_point(u8: np.ndarray, cur: np.ndarray, cap: np.ndarray) -> np.ndarray:
+    """Per lane, how many of the `cap` 29-byte slots from `cur` look like polyline points (tag 0x42) before the first that does not."""
     total = int(cap.sum())
     if total == 0:
-        return cap
+        return cap.copy()
     rank = np.arange(total) - np.repeat(np.cumsum(cap) - cap, cap)
     pos = np.repeat(cur, cap) + _POINT_BYTES * rank
     ok = (u8[pos] == 0x42) & (u8[pos + 1] == 27) & (u8[pos + 2] == 0x09)
-    # first record that is not a point, per lane (cap when all are)
     first_bad = np.where(ok, np.iinfo(np.int64).max, rank)
     starts = np.cumsum(cap) - cap
     has = cap > 0
@@ -201,13 +202,46 @@ def _lane_runs(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> np.ndarray:
     return runs
 
 
-def _lane_tails_ok(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> bool:
-    """True when the bytes from each cursor to its end are length-delimited LaneCenter fields 9..14 only."""
+def _lane_runs(u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Number of consecutive 29-byte polyline records (tag 0x42) from each cursor before its end.
+
+    A lane's fields after its polyline take a few hundred bytes, so the run ends among the last
+    `_RUN_WINDOW` slots: those are read, and a lane's whole run only when its window starts past the
+    run's end. (Slots before the window are taken for points here; `_points` checks every one.)"""
+    cap = (end - cur) // _POINT_BYTES
+    lo = np.maximum(cap - _RUN_WINDOW, 0)
+    runs = lo + _first_non_point(u8, cur + _POINT_BYTES * lo, cap - lo)
+    longer = (runs == lo) & (lo > 0)
+    if longer.any():
+        runs[longer] = _first_non_point(u8, cur[longer], cap[longer])
+    return runs
+
+
+def _tail_ok(buf: bytes, pos: int, end: int) -> bool:
+    """`_lane_tails_ok` for one lane, field by field."""
+    while pos < end:
+        if buf[pos] not in _LANE_TAIL_TAG_SET:
+            return False
+        length, pos = buf[pos + 1], pos + 2
+        if length & 0x80:
+            if buf[pos] & 0x80:
+                return False
+            length, pos = (length & 0x7F) | (buf[pos] << 7), pos + 1
+        pos += length
+    return pos == end
+
+
+def _lane_tails_ok(buf: bytes, u8: np.ndarray, cur: np.ndarray, end: np.ndarray) -> bool:
+    """True when the bytes from each cursor to its end are length-delimited LaneCenter fields 9..14 only.
+
+    One field of every lane per numpy step; the last few lanes (those with the most fields) in Python."""
+    if (cur > end).any():
+        return False
     last = len(u8) - 1
     while True:
         live = cur < end
-        if not live.any():
-            return bool((cur == end).all())
+        if np.count_nonzero(live) <= _PYTHON_TAILS:
+            return all(_tail_ok(buf, c, e) for c, e in zip(cur[live].tolist(), end[live].tolist(), strict=True))
         c, e = cur[live], end[live]
         if not _LANE_TAIL_TAGS[u8[c]].all():
             return False
@@ -315,7 +349,7 @@ def _map_arrays(buf: bytes, u8: np.ndarray, features: list) -> tuple | None:
         if (cur > end).any():
             return None
         runs = _lane_runs(u8, cur, end)
-        if not _lane_tails_ok(u8, cur + _POINT_BYTES * runs, end):
+        if not _lane_tails_ok(buf, u8, cur + _POINT_BYTES * runs, end):
             return None
         types[sel], first[sel], rec_tag[sel], counts[sel] = tv[0], cur, 0x42, runs
     xyz = _points(buf, first, counts, rec_tag)

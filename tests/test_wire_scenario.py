@@ -5,6 +5,7 @@ of the segmenting rule; the prep path's scenes and shards are those of the full 
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -297,12 +298,19 @@ def _layouts_left_to_protobuf(raw: bytes) -> dict[str, bytes]:
     }
 
 
-def test_other_layouts_take_the_full_parse_with_the_same_scene():
-    raw = _edge_scenario().SerializeToString()
-    for name, variant in _layouts_left_to_protobuf(raw).items():
-        assert decode_scenario(variant) is None, name
-        full = sf.extract_scene(scenario_pb2.Scenario.FromString(variant), "val")
-        _assert_same_scene(sf.scene_from_bytes(variant, "val"), full)
+def test_other_layouts_take_the_full_parse_with_the_same_scene(real_payload):
+    # the real scene's ~200 lanes take the vectorised steps of the lane checks, the small one the Python walk
+    for raw in (_edge_scenario().SerializeToString(), real_payload):
+        for name, variant in _layouts_left_to_protobuf(raw).items():
+            assert decode_scenario(variant) is None, name
+            # (features added far from the real scene's SDC: both paths refuse it the same way)
+            try:
+                full = sf.extract_scene(scenario_pb2.Scenario.FromString(variant), "val")
+            except sf.SceneError as exc:
+                with pytest.raises(sf.SceneError, match=re.escape(str(exc))):
+                    sf.scene_from_bytes(variant, "val")
+                continue
+            _assert_same_scene(sf.scene_from_bytes(variant, "val"), full)
 
 
 def test_truncated_or_foreign_bytes_never_decode():
