@@ -514,11 +514,11 @@ def _futures(
         future[:] = fut[..., [0, 1, 6, 7, 8]]
         future[..., :2] = shards.xy_to_float32(future_um)
         future_valid[:] = valid_all[track_index, cur + 1 : cur + 1 + FUTURE_STEPS]
-        bx = frame.states(states[kept][:, BOX_STEPS])
+        bx = frame.states(states[kept[:, None], BOX_STEPS])
         box_um[:] = _fixed_xy(bx[..., :2], sid, "box_future")
         box[:] = bx[..., [0, 1, 3, 4, 6]]
         box[..., :2] = shards.xy_to_float32(box_um)
-        box_valid[:] = valid_all[kept][:, BOX_STEPS]
+        box_valid[:] = valid_all[kept[:, None], BOX_STEPS]
     return {"future": future, "future_valid": future_valid, "box_future": box, "box_future_valid": box_valid,
             "future_xy_um": future_um, "box_future_xy_um": box_um}
 
