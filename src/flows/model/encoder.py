@@ -7,6 +7,7 @@ from torch import nn
 
 from data_prep.womd import NUM_MAP_TYPES
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
+from flows.model import local_attention
 from flows.model.context import SceneContext
 from flows.model.local_attention import LocalAttentionLayer, gather_tokens
 from flows.model.polyline_encoder import PolylineEncoder
@@ -212,14 +213,34 @@ class SceneEncoder(nn.Module):
         nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)][None]  # [1, n, k] packed
         nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)[None]  # [1, n, k]
         rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)[None]  # [1, n, k, 5]
-        pose_feat = self.neighbor_pose(rel)  # [1, n, k, H_pose]
-        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
+        if self._pose_blocks(rel):
+            pose_feat = pose_act = self._pose_act_blocks(rel)  # (the factored layers read only pose_act)
+        else:
+            pose_feat = self.neighbor_pose(rel)  # [1, n, k, H_pose]
+            pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
         ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
         for layer in self.layers:
             tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act)
         tokens = self.final_norm(tokens[0])  # [n, D]
         out = tokens.new_zeros(B * L, tokens.shape[-1]).index_copy(0, rows, tokens)
         return out.reshape(B, L, -1)  # [B, L, D], zeros at padding
+
+    def _pose_blocks(self, rel: torch.Tensor) -> bool:
+        """Whether the packed path builds relu(neighbor_pose) in token blocks (CPU inference, factored layers only)."""
+        return (rel.device.type == "cpu" and not torch.is_grad_enabled() and not torch.compiler.is_compiling()
+                and rel.shape[1] > local_attention._ROW_BLOCK
+                and all(layer.attention_backend == "factored" for layer in self.layers))
+
+    def _pose_act_blocks(self, rel: torch.Tensor) -> torch.Tensor:
+        """relu(neighbor_pose(rel)) for rel [1, n, k, 5] -> [1, n, k, H_pose], a block of tokens at a time (same
+        values): its MLP's hidden tensors are the size of the output each (~50 MiB for a batch of 16 real scenes)."""
+        n, rows = rel.shape[1], local_attention._ROW_BLOCK
+        first = torch.relu(self.neighbor_pose(rel[:, :rows]))
+        out = first.new_empty(1, n, *first.shape[2:])
+        out[:, :rows] = first
+        for s in range(rows, n, rows):
+            out[:, s:s + rows] = torch.relu(self.neighbor_pose(rel[:, s:s + rows]))
+        return out
 
     def forward(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5).

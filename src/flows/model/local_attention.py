@@ -341,10 +341,12 @@ class LocalAttentionLayer(nn.Module):
         `pose_act`, if given, must be relu(pose_feat) (the start of pose_proj): callers that share
         pose_feat across layers compute it once.
         """
+        if self.attention_backend == "factored" and pose_act is None:
+            pose_act = torch.relu(pose_feat)
+        if self._blocked_inference(x):
+            return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask)
         h = self.norm_attn(x)
         if self.attention_backend == "factored":
-            if pose_act is None:
-                pose_act = torch.relu(pose_feat)
             attn = self._factored_attention(h, nbr_index, nbr_valid, pose_act)
         else:
             attn = self._materialised_attention(h, nbr_index, nbr_valid, pose_feat)
@@ -352,6 +354,49 @@ class LocalAttentionLayer(nn.Module):
         x = x + self.drop(row_blocks(lambda t: self.ffn(self.norm_ffn(t)), x))
         # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
         return x * token_mask[..., None].to(x.dtype)
+
+    def _blocked_inference(self, x: torch.Tensor) -> bool:
+        """Whether this forward runs token block by token block (`_forward_blocks`)."""
+        # CPU only: there, fresh large tensors cost page faults; CUDA's caching allocator reuses its blocks
+        return (self.attention_backend == "factored" and x.device.type == "cpu" and not torch.is_grad_enabled()
+                and not (self.training and self.has_dropout) and not torch.compiler.is_compiling()
+                and x.shape[0] * x.shape[1] > _ROW_BLOCK)
+
+    def _forward_blocks(
+        self, x: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor,
+        token_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        """forward() without autograd, in blocks of _ROW_BLOCK query tokens (the same values): [B, L, D].
+
+        Only the keys/values of all tokens (every block's neighbours) are built whole; the rest of
+        the layer (query, attention, output projection, FFN) runs on one block at a time, so its
+        intermediates stay small and cache-resident instead of batch-sized tensors that cost a
+        page fault per 4 KiB and a pass through memory each (a batch of 16 real-size scenes holds
+        ~12k tokens: 12 MiB per [n, D] float32 tensor).
+        """
+        B, L, D = x.shape
+        H, n, k, P = self.num_heads, B * L, nbr_index.shape[-1], pose_act.shape[-1]
+        dh = D // H
+        projection = self.pose_proj[1]
+        xf = x.reshape(n, D)
+        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), xf).reshape(n * 2 * H, dh)  # row (token, key/value, head)
+        flat = flat_token_index(nbr_index, L).reshape(n, k)
+        valid, pose, keep = nbr_valid.reshape(n, k), pose_act.reshape(n, k, P), token_mask.reshape(n)
+        out = torch.empty_like(xf)
+        for s in range(0, n, _ROW_BLOCK):
+            e = min(n, s + _ROW_BLOCK)
+            xb = xf[s:e]
+            q = (self.q_proj(self.norm_attn(xb)) * (1.0 / math.sqrt(dh))).reshape(e - s, H, dh)
+            any_valid = valid[s:e].any(dim=-1)
+            mask = valid[s:e].clone()
+            mask[:, 0] |= ~any_valid  # as in _factored_attention
+            mixed, mix = _mix_forward(q, projection.query_pose(q), kv, pose[s:e], flat[s:e], mask, 0.0,
+                                      keep_weights=False)[:2]
+            attn = (mixed + projection.pose_value(mix)).reshape(e - s, D) * any_valid[:, None].to(xb.dtype)
+            y = xb + self.out_proj(attn)
+            y = y + self.ffn(self.norm_ffn(y))
+            out[s:e] = y * keep[s:e, None].to(y.dtype)
+        return out.reshape(B, L, D)
 
     def _materialised_attention(
         self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_feat: torch.Tensor
