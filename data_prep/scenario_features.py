@@ -32,6 +32,7 @@ import numpy as np
 
 from data_prep import shards, wire
 from data_prep.proto import scenario_pb2
+from data_prep.wire_scenario import WireScenario, decode_scenario
 from data_prep.womd import (  # noqa: F401  (NUM_STEPS, HISTORY_STEPS, NUM_MAP_TYPES: read here by callers)
     CROSSWALK,
     CURRENT_INDEX,
@@ -255,6 +256,107 @@ def map_polylines(map_features) -> tuple[list[np.ndarray], np.ndarray, np.ndarra
     return np.split(xyz, np.cumsum(counts)[:-1]), types, ids, is_polyline
 
 
+def _rows24(a: np.ndarray) -> np.ndarray:
+    """A C-contiguous float64 [n, 3] array as [n] 24-byte items (a view: row scatters then copy whole rows)."""
+    return a.view(np.dtype((np.void, a.shape[1] * a.itemsize))).reshape(-1)
+
+
+class _Layout:
+    """Where `segment_map` puts each kept point: input row, flat (segment, slot) index, and the
+    kept points that also end the previous segment."""
+
+    def __init__(self, rows: np.ndarray, flat: np.ndarray, dup: np.ndarray, dup_flat: np.ndarray,
+                 num_segments: int, seg_feat: np.ndarray) -> None:
+        """rows [m] into the input points, flat [m] into [M * P], dup [d] into rows, dup_flat [d], M, seg_feat [M]."""
+        self.rows, self.flat, self.dup, self.dup_flat = rows, flat, dup, dup_flat
+        self.num_segments, self.seg_feat = num_segments, seg_feat
+
+    def scatter(self, values: np.ndarray, points_per_segment: int) -> np.ndarray:
+        """Per kept point values [m, k] (float64, C-contiguous) -> [M, P, k] (zeros where no point)."""
+        k = values.shape[1]
+        out = np.zeros((self.num_segments, points_per_segment, k))
+        rows = _rows24(out.reshape(-1, k))
+        rows[self.flat] = _rows24(values)
+        rows[self.dup_flat] = _rows24(np.take(values, self.dup, axis=0))
+        return out
+
+    def valid(self, points_per_segment: int) -> np.ndarray:
+        """[M, P] bool: where a point is."""
+        valid = np.zeros(self.num_segments * points_per_segment, dtype=bool)
+        valid[self.flat] = True
+        valid[self.dup_flat] = True
+        return valid.reshape(self.num_segments, points_per_segment)
+
+
+def _layout(
+    x: np.ndarray, y: np.ndarray, lens: np.ndarray, types: np.ndarray, is_polyline: np.ndarray,
+    spacing_m: float, gap_m: float, P: int,
+) -> _Layout:
+    """The segmentation of `segment_map` (its docstring and the module's) as indices only."""
+    lens = np.asarray(lens, dtype=np.int64)
+    # distance from the previous point, for the input order (the first point of a feature gets a
+    # step too; it starts a piece, so its step is zeroed before use)
+    step = np.empty(len(x))
+    step[:1] = 0.0
+    np.hypot(x[1:] - x[:-1], y[1:] - y[:-1], out=step[1:])
+    src = None  # input row of each point once polygons are closed (None: the identity)
+    # close polygons: repeat each polygon's first point after its last
+    closing = ~is_polyline & (lens > 2)
+    if closing.any():
+        ends = np.cumsum(lens)
+        last_row, first_row = ends[closing] - 1, (ends - lens)[closing]
+        src = np.insert(np.arange(len(x)), ends[closing], first_row)
+        step = np.insert(step, ends[closing], np.hypot(x[first_row] - x[last_row], y[first_row] - y[last_row]))
+        lens = lens + closing
+    keep_feat = (lens > 0) & (types >= 0)
+    if not keep_feat.all():
+        keep_point = np.repeat(keep_feat, lens)
+        src = np.compress(keep_point, np.arange(len(x)) if src is None else src)
+        step = np.compress(keep_point, step)
+        lens = np.where(keep_feat, lens, 0)
+    n = len(step)
+    if n == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return _Layout(z, z, z, z, 0, z)
+    ends = np.cumsum(lens)
+    first_of_feat = np.zeros(n, dtype=bool)
+    first_of_feat[(ends - lens)[lens > 0]] = True
+    poly = np.repeat(is_polyline, lens)
+    start = first_of_feat | (poly & (step > gap_m))
+    step[start] = 0.0
+    # arc length inside each piece (cumsum over all points, as the docstring's rule is defined)
+    cum = np.cumsum(step)
+    start_idx = np.flatnonzero(start)
+    piece_len = np.diff(np.append(start_idx, n))
+    arc = cum - np.repeat(cum[start_idx], piece_len)
+    last = np.ones(n, dtype=bool)
+    last[:-1] = start[1:]
+    bins = np.floor(arc / spacing_m)
+    new_bin = np.ones(n, dtype=bool)
+    np.not_equal(bins[1:], bins[:-1], out=new_bin[1:])
+    kept = np.flatnonzero(~poly | start | last | new_bin)
+    # rank of each kept point inside its piece (every piece's first point is kept)
+    m = len(kept)
+    first_idx = np.flatnonzero(start[kept])
+    plen = np.diff(np.append(first_idx, m))
+    rank = np.arange(m) - np.repeat(first_idx, plen)
+    stride = P - 1
+    nseg = np.maximum(1, -(-(plen - 1) // stride))
+    seg_base = np.cumsum(nseg) - nseg
+    seg, slot = np.divmod(rank, stride)
+    is_last = rank == np.repeat(plen, plen) - 1
+    on_edge = (rank > 0) & (slot == 0)
+    end_here = is_last & on_edge  # the piece's last point closes the previous segment instead
+    seg[end_here] -= 1
+    slot[end_here] = stride
+    flat = (np.repeat(seg_base, plen) + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
+    dup = np.flatnonzero(on_edge & ~is_last)  # also the last point of the previous segment
+    dup_flat = flat[dup] - P + stride
+    feat_of_piece = np.searchsorted(ends, kept[first_idx], side="right")  # feature row of each piece
+    rows = kept if src is None else src[kept]
+    return _Layout(rows, flat, dup, dup_flat, int(nseg.sum()), np.repeat(feat_of_piece, nseg))
+
+
 def segment_map(
     points: list[np.ndarray] | tuple[np.ndarray, np.ndarray],
     types: np.ndarray,
@@ -274,72 +376,9 @@ def segment_map(
     else:
         lens = np.array([len(p) for p in points], dtype=np.int64)
         xyz = np.concatenate(points) if len(points) else np.zeros((0, 3))
-    lens = np.asarray(lens, dtype=np.int64)
-    # close polygons: repeat each polygon's first point after its last
-    closing = ~is_polyline & (lens > 2)
-    if closing.any():
-        # scatter instead of np.insert: each point moves by the closing points inserted before it
-        shift = np.repeat(np.cumsum(closing) - closing, lens)
-        new_lens = lens + closing
-        closed = np.empty((len(xyz) + int(closing.sum()), 3))
-        closed[np.arange(len(xyz)) + shift] = xyz
-        closed[np.cumsum(new_lens)[closing] - 1] = xyz[(np.cumsum(lens) - lens)[closing]]
-        xyz, lens = closed, new_lens
-    keep_feat = (lens > 0) & (types >= 0)
-    if not keep_feat.all():
-        xyz = xyz[np.repeat(keep_feat, lens)]
-        lens = np.where(keep_feat, lens, 0)
-    if lens.sum() == 0:
-        return np.zeros((0, P, 3)), np.zeros((0, P), dtype=bool), np.zeros(0, dtype=np.int64)
-    feat = np.repeat(np.arange(len(lens)), lens)
-    n = len(xyz)
-    first_of_feat = np.ones(n, dtype=bool)
-    first_of_feat[1:] = feat[1:] != feat[:-1]
-    poly = is_polyline[feat]
-    step = np.zeros(n)
-    step[1:] = np.hypot(np.diff(xyz[:, 0]), np.diff(xyz[:, 1]))
-    step[first_of_feat] = 0.0
-    start = first_of_feat | (poly & (step > gap_m))
-    step[start] = 0.0
-    # arc length inside each piece
-    cum = np.cumsum(step)
-    piece = np.cumsum(start) - 1
-    arc = cum - cum[np.nonzero(start)[0]][piece]
-    last = np.ones(n, dtype=bool)
-    last[:-1] = start[1:]
-    bins = np.floor(arc / spacing_m)
-    new_bin = np.ones(n, dtype=bool)
-    new_bin[1:] = bins[1:] != bins[:-1]
-    keep = ~poly | start | last | new_bin
-    xyz, piece = xyz[keep], piece[keep]
-    # rank of each kept point inside its piece
-    m = len(xyz)
-    pstart = np.ones(m, dtype=bool)
-    pstart[1:] = piece[1:] != piece[:-1]
-    first_idx = np.nonzero(pstart)[0]
-    pid = np.cumsum(pstart) - 1
-    rank = np.arange(m) - first_idx[pid]
-    plen = np.diff(np.append(first_idx, m))
-    stride = P - 1
-    nseg = np.maximum(1, -(-(plen - 1) // stride))
-    seg_base = np.concatenate([[0], np.cumsum(nseg)[:-1]])
-    is_last = rank == plen[pid] - 1
-    primary = ~(is_last & (rank > 0) & (rank % stride == 0))
-    seg = np.where(primary, rank // stride, rank // stride - 1)
-    slot = np.where(primary, rank % stride, stride)
-    M = int(nseg.sum())
-    out = np.zeros((M, P, 3))
-    valid = np.zeros((M, P), dtype=bool)
-    flat = (seg_base[pid] + seg) * P + slot  # flat (segment, slot) index: one-axis scatters are faster
-    out_flat, valid_flat = out.reshape(-1, 3), valid.reshape(-1)
-    out_flat[flat] = xyz
-    valid_flat[flat] = True
-    dup = (rank > 0) & (rank % stride == 0) & ~is_last  # also the last point of the previous segment
-    dup_flat = flat[dup] - P + stride
-    out_flat[dup_flat] = xyz[dup]
-    valid_flat[dup_flat] = True
-    feat_of_piece = feat[keep][first_idx]
-    return out, valid, np.repeat(feat_of_piece, nseg)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+    lay = _layout(xyz[:, 0], xyz[:, 1], lens, types, is_polyline, spacing_m, gap_m, P)
+    return lay.scatter(np.take(xyz, lay.rows, axis=0), P), lay.valid(P), lay.seg_feat
 
 
 # ---------------------------------------------------------------- scene
@@ -347,21 +386,26 @@ def segment_map(
 
 def _check_scenario(scenario: scenario_pb2.Scenario, split: str) -> int:
     """Steps per track; ValueError for an unknown split, SceneError for a scenario of the wrong shape."""
+    tracks = scenario.tracks
+    return _check_shape(scenario, split, [t.id for t in tracks], [len(t.states) for t in tracks])
+
+
+def _check_shape(scenario: scenario_pb2.Scenario, split: str, track_ids: list, num_states: list) -> int:
+    """`_check_scenario` on tracks given by their ids and states counts (the scenario's tracks may be absent)."""
     sid = scenario.scenario_id
     if split not in ("train", "val", "test"):
         raise ValueError(f"split must be train, val or test, got {split!r}")
     cur = scenario.current_time_index
     if cur != CURRENT_INDEX:
         raise SceneError(f"scenario {sid!r}: current_time_index {cur}, expected {CURRENT_INDEX}")
-    tracks = scenario.tracks
-    if not len(tracks):
+    if not len(num_states):
         raise SceneError(f"scenario {sid!r}: no tracks")
-    num_steps = len(tracks[0].states)
+    num_steps = num_states[0]
     need = HISTORY_STEPS if split == "test" else NUM_STEPS
-    for i, t in enumerate(tracks):
-        if len(t.states) != num_steps or num_steps < need:
+    for i, (tid, n) in enumerate(zip(track_ids, num_states, strict=True)):
+        if n != num_steps or num_steps < need:
             raise SceneError(
-                f"scenario {sid!r}: track {i} (id {t.id}) has {len(t.states)} states; every track needs "
+                f"scenario {sid!r}: track {i} (id {tid}) has {n} states; every track needs "
                 f"the same number, at least {need} for the {split} split"
             )
     return num_steps
@@ -411,14 +455,14 @@ class _SceneFrame:
 def _sdc_frame(scenario: scenario_pb2.Scenario, states: np.ndarray, valid_all: np.ndarray) -> _SceneFrame:
     """The frame of the SDC's current state (SceneError when the SDC is not a track valid now)."""
     sdc, cur = scenario.sdc_track_index, scenario.current_time_index
-    if not 0 <= sdc < len(scenario.tracks) or not valid_all[sdc, cur]:
+    if not 0 <= sdc < len(states) or not valid_all[sdc, cur]:
         raise SceneError(f"scenario {scenario.scenario_id!r}: sdc_track_index {sdc} is not a track valid at step {cur}")
     return _SceneFrame(states[sdc, cur, 0], states[sdc, cur, 1], float(states[sdc, cur, 6]))
 
 
 def _select_tracks(scenario: scenario_pb2.Scenario, valid_all: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Targets' track indices, the kept tracks (valid in the history, or a target), each track's kept row (-1: dropped)."""
-    sid, n_tracks = scenario.scenario_id, len(scenario.tracks)
+    sid, n_tracks = scenario.scenario_id, len(valid_all)
     track_index = np.array([p.track_index for p in scenario.tracks_to_predict], dtype=np.int64)
     if len(track_index) and (track_index.min() < 0 or track_index.max() >= n_tracks):
         raise SceneError(f"scenario {sid!r}: tracks_to_predict index out of range ({track_index.tolist()})")
@@ -470,11 +514,11 @@ def _futures(
         future[:] = fut[..., [0, 1, 6, 7, 8]]
         future[..., :2] = shards.xy_to_float32(future_um)
         future_valid[:] = valid_all[track_index, cur + 1 : cur + 1 + FUTURE_STEPS]
-        bx = frame.states(states[kept][:, BOX_STEPS])
+        bx = frame.states(states[kept[:, None], BOX_STEPS])
         box_um[:] = _fixed_xy(bx[..., :2], sid, "box_future")
         box[:] = bx[..., [0, 1, 3, 4, 6]]
         box[..., :2] = shards.xy_to_float32(box_um)
-        box_valid[:] = valid_all[kept][:, BOX_STEPS]
+        box_valid[:] = valid_all[kept[:, None], BOX_STEPS]
     return {"future": future, "future_valid": future_valid, "box_future": box, "box_future_valid": box_valid,
             "future_xy_um": future_um, "box_future_xy_um": box_um}
 
@@ -498,23 +542,30 @@ def _nearest_segments(seg_xy: np.ndarray, seg_valid: np.ndarray, anchors: np.nda
 
 
 def _map_segments(
-    scenario: scenario_pb2.Scenario, raw: bytes | None, map_ranges: list | None, frame: _SceneFrame,
-    spacing_m: float, gap_m: float,
+    geometry: tuple, frame: _SceneFrame, spacing_m: float, gap_m: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All map segments: points [M, P, 3], valid, feature row, scene-frame x, y (invalid: 0); feature types, ids."""
-    xyz, counts, types, ids, is_poly = map_geometry(scenario.map_features, raw, map_ranges)
-    seg_pts, seg_valid, seg_feat = segment_map((xyz, counts), types, ids, is_poly, spacing_m, gap_m)
-    seg_xy = frame.xy(seg_pts[..., :2])
-    seg_xy[~seg_valid] = 0.0
-    return seg_pts, seg_valid, seg_feat, seg_xy, types, ids
+    """All map segments of `map_geometry`'s arrays: z [M, P] (invalid: 0), valid, feature row,
+    scene-frame x, y [M, P, 2] (invalid: 0); feature types, ids."""
+    xyz, counts, types, ids, is_poly = geometry
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3)
+    lay = _layout(xyz[:, 0], xyz[:, 1], counts, types, is_poly, spacing_m, gap_m, POINTS_PER_SEGMENT)
+    # the kept points only, rotated before the scatter (frame.xy's arithmetic, on contiguous columns)
+    dx = np.take(xyz[:, 0], lay.rows) - frame.x0
+    dy = np.take(xyz[:, 1], lay.rows) - frame.y0
+    kept_xy = np.empty((len(lay.rows), 2))
+    np.add(frame.c * dx, frame.s * dy, out=kept_xy[:, 0])
+    np.subtract(frame.c * dy, frame.s * dx, out=kept_xy[:, 1])
+    seg_xy = lay.scatter(kept_xy, POINTS_PER_SEGMENT)
+    seg_z = lay.scatter(np.take(xyz[:, 2], lay.rows)[:, None], POINTS_PER_SEGMENT)[..., 0]
+    return seg_z, lay.valid(POINTS_PER_SEGMENT), lay.seg_feat, seg_xy, types, ids
 
 
-def _map_points(seg_pts: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
+def _map_points(seg_z: np.ndarray, seg_valid: np.ndarray, seg_xy: np.ndarray, sid: str) -> tuple[np.ndarray, np.ndarray]:
     """Kept segments' float32 scene-frame points [M, P, 3] and their x, y micrometres."""
     map_um = _fixed_xy(seg_xy, sid, "map_points")
-    map_points = np.zeros(seg_pts.shape, dtype=np.float32)
+    map_points = np.zeros(seg_z.shape + (3,), dtype=np.float32)
     map_points[..., :2] = shards.xy_to_float32(map_um)
-    map_points[..., 2] = np.where(seg_valid, seg_pts[..., 2], 0.0)
+    map_points[..., 2] = np.where(seg_valid, seg_z, 0.0)
     return map_points, map_um
 
 
@@ -545,26 +596,64 @@ def extract_scene(
     `raw`, the bytes the scenario was parsed from, lets the bulk arrays be decoded from them
     directly (faster; the result is the same)."""
     num_steps = _check_scenario(scenario, split)
-    sid, tracks = scenario.scenario_id, scenario.tracks
+    tracks = scenario.tracks
     states, raw, map_ranges = _decode_states(scenario, num_steps, raw)
+    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
+    object_types = np.array([t.object_type for t in tracks], dtype=np.int8)
+    geometry = map_geometry(scenario.map_features, raw, map_ranges)
+    return _scene(scenario, split, states, track_ids, object_types, geometry, max_map_segments, spacing_m, gap_m)
+
+
+def extract_wire_scene(
+    decoded: WireScenario,
+    split: str,
+    max_map_segments: int = 1024,
+    spacing_m: float = 1.0,
+    gap_m: float = 5.0,
+) -> dict:
+    """`extract_scene` of a scenario decoded by `wire_scenario.decode_scenario` (the same record)."""
+    light, states = decoded.light, decoded.states
+    _check_shape(light, split, decoded.track_ids.tolist(), [states.shape[1]] * len(states))
+    geometry = (decoded.map_xyz, decoded.map_counts, decoded.map_types, decoded.map_ids, decoded.map_is_polyline)
+    return _scene(light, split, states, decoded.track_ids, decoded.object_types.astype(np.int8), geometry,
+                  max_map_segments, spacing_m, gap_m)
+
+
+def scene_from_bytes(
+    raw: bytes, split: str, max_map_segments: int = 1024, spacing_m: float = 1.0, gap_m: float = 5.0
+) -> dict:
+    """`extract_scene` of the Scenario serialized in `raw`, without building its tracks and map as messages
+    where the bytes allow (`wire_scenario`); DecodeError when they are not a Scenario."""
+    decoded = decode_scenario(raw)
+    if decoded is None:
+        return extract_scene(scenario_pb2.Scenario.FromString(raw), split, max_map_segments, spacing_m, gap_m, raw)
+    return extract_wire_scene(decoded, split, max_map_segments, spacing_m, gap_m)
+
+
+def _scene(
+    scenario: scenario_pb2.Scenario, split: str, states: np.ndarray, track_ids: np.ndarray, object_types: np.ndarray,
+    geometry: tuple, max_map_segments: int, spacing_m: float, gap_m: float,
+) -> dict:
+    """The scene record from global track states [T, S, 10] and map geometry (`map_geometry`'s five arrays);
+    `scenario` gives the other fields (its tracks and map features are not read)."""
+    sid = scenario.scenario_id
     valid_all = states[..., 9] > 0.5
     frame = _sdc_frame(scenario, states, valid_all)
     track_index, kept, row_of = _select_tracks(scenario, valid_all)
-    track_ids = np.array([t.id for t in tracks], dtype=np.int64)
     hist, history, hist_valid, hist_um = _history(frame, states, valid_all, kept, sid)
     fut = _futures(frame, states, valid_all, kept, track_index, split, sid)
-    seg_pts, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(scenario, raw, map_ranges, frame, spacing_m, gap_m)
+    seg_z, seg_valid, seg_feat, seg_xy, types, ids = _map_segments(geometry, frame, spacing_m, gap_m)
     if len(seg_feat) > max_map_segments:
         anchors = _target_anchors(hist, hist_valid, row_of[track_index])
         sel = _nearest_segments(seg_xy, seg_valid, anchors, max_map_segments)
-        seg_pts, seg_valid, seg_feat, seg_xy = seg_pts[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
-    map_points, map_um = _map_points(seg_pts, seg_valid, seg_xy, sid)
+        seg_z, seg_valid, seg_feat, seg_xy = seg_z[sel], seg_valid[sel], seg_feat[sel], seg_xy[sel]
+    map_points, map_um = _map_points(seg_z, seg_valid, seg_xy, sid)
     interest = set(scenario.objects_of_interest)
     scene = {
         "scenario_id": sid,
         "origin": np.array([frame.x0, frame.y0, frame.h0], dtype=np.float64),
         "track_ids": track_ids[kept],
-        "object_types": np.array([t.object_type for t in tracks], dtype=np.int8)[kept],
+        "object_types": object_types[kept],
         "is_sdc": kept == scenario.sdc_track_index,
         "is_interest": np.array([int(track_ids[k]) in interest for k in kept], dtype=bool),
         "history": history,
