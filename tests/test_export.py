@@ -89,3 +89,16 @@ def test_register_kind_dispatch(trained, tmp_path):
     torch.save({"kind": "wrapper_for_test", "member": str(run / "export" / "flows.ckpt")}, tmp_path / "w.ckpt")
     p = load_predictor(tmp_path / "w.ckpt")
     assert p.kind == "inference" and seen["path"] == tmp_path / "w.ckpt"
+
+
+def test_checkpoint_from_before_refiner_padding_keeps_zero_padding(trained, tmp_path):
+    _, run = trained
+    ckpt = torch.load(run / "export" / "flows.ckpt", map_location="cpu", weights_only=False)
+    now = load_predictor(run / "export" / "flows.ckpt").module.model.prior.refiner
+    assert now.conv_in.padding_mode == "replicate"  # today's default
+    del ckpt["hyper_parameters"]["model"]["prior"]["refiner_padding"]  # as written before the key existed
+    old = tmp_path / "old.ckpt"
+    torch.save(ckpt, old)
+    with pytest.warns(UserWarning, match="refiner_padding existed"):
+        refiner = load_predictor(old).module.model.prior.refiner
+    assert {c.padding_mode for c in (refiner.conv_in, refiner.conv_mid, refiner.conv_out)} == {"zeros"}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from functools import partial
 from pathlib import Path
@@ -19,11 +20,22 @@ ModuleBuilder = Callable[[dict[str, Any]], torch.nn.Module]
 _SECTIONS = {"model", "loss", "optim", "inference"}
 
 
+def _with_prior_padding(hparams: dict[str, Any], path: Path) -> dict[str, Any]:
+    """A prior saved before `model.prior.refiner_padding` existed was trained zero-padded: it keeps that, said in a warning."""
+    prior = ((hparams.get("model") or {}).get("prior")) or {}
+    if not prior or "refiner_padding" in prior or not prior.get("enabled", True):
+        return hparams
+    warnings.warn(f"{path}: written before model.prior.refiner_padding existed; its prior keeps the zero padding "
+                  f"it was trained with (today's default is replicate, docs/decisions.md)", stacklevel=3)
+    model = {**hparams["model"], "prior": {**prior, "refiner_padding": "zeros"}}
+    return {**hparams, "model": model}
+
+
 def _module_from_hparams(hparams: dict[str, Any], path: Path, build: ModuleBuilder) -> torch.nn.Module:
     missing = _SECTIONS - set(hparams)
     if missing:
         raise CheckpointError(f"{path}: hyper_parameters lack {sorted(missing)}")
-    return build(hparams)
+    return build(_with_prior_padding(hparams, path))
 
 
 def _config_of(ckpt: dict[str, Any], hparams: dict[str, Any]) -> dict[str, Any]:

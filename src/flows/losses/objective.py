@@ -44,7 +44,7 @@ class FlowsObjective:
         lambda_mix: float = 1.0,
         lambda_ent: float = 0.01,
         lambda_div: float = 0.1,
-        lambda_smooth: float = 0.0,
+        lambda_smooth: float = 0.3,
         smooth_power: int = 2,
         lambda_flow: float = 1.0,
         lambda_cons: float = 1.0,

@@ -68,8 +68,8 @@ class LearnedPrior(nn.Module):
         init_log_sigma: float = -0.5,
         log_sigma_rise: float = 0.5,
         sigma_min: float = 0.0,
-        waypoint_basis: str = "linear",
-        refiner_padding: str = "zeros",
+        waypoint_basis: str = "bspline",
+        refiner_padding: str = "replicate",
     ) -> None:
         super().__init__()
         if num_waypoints < 2 or num_waypoints > future_steps:
