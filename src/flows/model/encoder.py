@@ -9,7 +9,7 @@ from data_prep.womd import NUM_MAP_TYPES
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
 from flows.model import local_attention
 from flows.model.context import SceneContext
-from flows.model.local_attention import LocalAttentionLayer, gather_tokens
+from flows.model.local_attention import LocalAttentionLayer, gather_tokens, row_blocks
 from flows.model.polyline_encoder import PolylineEncoder
 from flows.model.relative_pose import RelativePoseEmbedding
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
@@ -232,15 +232,12 @@ class SceneEncoder(nn.Module):
                 and all(layer.attention_backend == "factored" for layer in self.layers))
 
     def _pose_act_blocks(self, rel: torch.Tensor) -> torch.Tensor:
-        """relu(neighbor_pose(rel)) for rel [1, n, k, 5] -> [1, n, k, H_pose], a block of tokens at a time (same
+        """relu(neighbor_pose(rel)) for rel [1, n, k, 5] -> [1, n, k, H_pose], _ROW_BLOCK tokens at a time (same
         values): its MLP's hidden tensors are the size of the output each (~50 MiB for a batch of 16 real scenes)."""
-        n, rows = rel.shape[1], local_attention._ROW_BLOCK
-        first = torch.relu(self.neighbor_pose(rel[:, :rows]))
-        out = first.new_empty(1, n, *first.shape[2:])
-        out[:, :rows] = first
-        for s in range(rows, n, rows):
-            out[:, s:s + rows] = torch.relu(self.neighbor_pose(rel[:, s:s + rows]))
-        return out
+        _, n, k, f = rel.shape
+        act = row_blocks(lambda t: torch.relu(self.neighbor_pose(t)), rel.reshape(n * k, f),
+                         rows=local_attention._ROW_BLOCK * k)  # [n * k, H_pose], token-major
+        return act.reshape(1, n, k, -1)
 
     def forward(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Encode a collated batch (docs/contracts.md §4) into a SceneContext (§5).

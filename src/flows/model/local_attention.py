@@ -31,7 +31,12 @@ def row_blocks(fn, x: torch.Tensor, rows: int | None = None) -> torch.Tensor:
     n = x.shape[-2]
     if torch.is_grad_enabled() or n <= rows or torch.compiler.is_compiling():
         return fn(x)
-    return torch.cat([fn(x[..., s:s + rows, :]) for s in range(0, n, rows)], dim=-2)
+    first = fn(x[..., :rows, :])
+    out = first.new_empty(*first.shape[:-2], n, first.shape[-1])  # written block by block: no list of blocks to join
+    out[..., :rows, :] = first
+    for s in range(rows, n, rows):
+        out[..., s:s + rows, :] = fn(x[..., s:s + rows, :])
+    return out
 
 
 def nearest_valid(
