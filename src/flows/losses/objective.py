@@ -76,14 +76,14 @@ class FlowsObjective:
         self.consistency, self.pairing, self.tau_pair = bool(consistency), pairing, float(tau_pair)
         if tau_mix <= 0 or div_margin <= 0:
             raise ValueError(f"loss: tau_mix ({tau_mix}) and div_margin ({div_margin}) must be > 0")
+        if smooth_power not in (1, 2):
+            raise ValueError(f"loss.smooth_power: expected 1 or 2, got {smooth_power}")
+        self.smooth_power = int(smooth_power)
         if anchor_tau < 0 or (anchor_tau > 0 and 0 < anchor_noise_control_points < 4):
             raise ValueError(f"loss: anchor_tau must be >= 0 (got {anchor_tau}) and anchor_noise_control_points 0 "
                              f"(white noise) or >= 4 (cubic B-spline), got {anchor_noise_control_points}")
         # Training-only temperature of the paired starts: the field learns from starts off the prior's
         # mean (smooth in time with num_control > 0), while candidates and scorer see inference's tau.
-        if smooth_power not in (1, 2):
-            raise ValueError(f"loss.smooth_power: expected 1 or 2, got {smooth_power}")
-        self.smooth_power = int(smooth_power)
         self.anchor_tau, self.anchor_noise_control_points = float(anchor_tau), int(anchor_noise_control_points)
         self.weights = {
             "nll": lambda_nll, "mix": lambda_mix, "ent": lambda_ent, "div": lambda_div, "smooth": lambda_smooth,

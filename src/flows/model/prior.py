@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -145,7 +146,13 @@ def smooth_noise(shape: torch.Size, num_control: int, generator: torch.Generator
     per-step norm, so `tau sigma eps` keeps eq. 7's per-step scale while being smooth in time.
     """
     *lead, steps, coords = shape
-    basis = bspline_basis(num_control, steps).to(device=device, dtype=dtype)  # [C, T]
+    basis = _unit_variance_basis(num_control, steps).to(device=device, dtype=dtype)  # [C, T]
     z = torch.randn((*lead, num_control, coords), generator=generator, device=device, dtype=dtype)
-    eps = torch.einsum("...cj,ct->...tj", z, basis)
-    return eps / basis.pow(2).sum(0).sqrt()[:, None]
+    return torch.einsum("...cj,ct->...tj", z, basis)
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_variance_basis(num_control: int, steps: int) -> torch.Tensor:
+    """The B-spline basis [C, T] with every step's column scaled to unit norm (built once per shape: it runs per training step)."""
+    basis = bspline_basis(num_control, steps)
+    return basis / basis.pow(2).sum(0).sqrt()
