@@ -10,6 +10,7 @@
 # context_dim of prior/field/scoring is taken from encoder.d_model; num_modes/future_steps of
 # the field and scoring from the prior section.
 model:
+  cpu_gemm: onednn        # onednn | blas: how float32 CPU linears multiply (same fp32 arithmetic; oneDNN ran 2.2x MKL on AMD, docs/decisions.md)
   encoder:
     d_model: 256
     num_layers: 6

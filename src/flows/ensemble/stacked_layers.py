@@ -14,6 +14,7 @@ from torch import nn
 
 from flows.ensemble.weight_groups import grouped_linear, grouped_product
 from flows.model.film import ModeFiLM
+from flows.model.linear import Linear
 from flows.model.local_attention import PoseProjection
 from flows.model.polyline_encoder import PooledConcatLinear
 
@@ -167,6 +168,7 @@ class PerMember(nn.Module):
 
 STACKED_LAYERS: dict[type, type] = {
     nn.Linear: StackedLinear,
+    Linear: StackedLinear,
     PooledConcatLinear: StackedPooledConcatLinear,
     PoseProjection: StackedPoseProjection,
     ModeFiLM: StackedModeFiLM,

@@ -8,6 +8,7 @@ from torch import nn
 
 from flows.model.context import SceneContext
 from flows.model.embeddings import sinusoidal_embedding
+from flows.model.linear import Linear
 from flows.model.path_memory import PathMemory
 from flows.model.trajectory_basis import SplineHead, basis_projection
 
@@ -33,10 +34,10 @@ class CrossAttentionBlock(nn.Module):
         self.num_heads = num_heads
         self.norm_q = nn.LayerNorm(dim)
         self.norm_m = nn.LayerNorm(memory_dim)
-        self.q = nn.Linear(dim, dim)
-        self.kv = nn.Linear(memory_dim, 2 * dim)
-        self.out = nn.Linear(dim, dim)
-        self.ffn = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), nn.Linear(2 * dim, dim))
+        self.q = Linear(dim, dim)
+        self.kv = Linear(memory_dim, 2 * dim)
+        self.out = Linear(dim, dim)
+        self.ffn = nn.Sequential(nn.LayerNorm(dim), Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), Linear(2 * dim, dim))
         self.dropout = dropout
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:
@@ -98,15 +99,15 @@ class DisplacementField(nn.Module):
         self.parametrization, self.endpoint_reference = parametrization, endpoint_reference
         self.future_steps, self.time_embed_dim = future_steps, time_embed_dim
         self.num_candidates = int(num_candidates)
-        self.traj_in = nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.traj_in = nn.Sequential(Linear(future_steps * 2, hidden_dim), nn.GELU(), Linear(hidden_dim, hidden_dim))
         self.query_embedding = nn.Embedding(self.num_candidates, hidden_dim)
         # The path's start (the anchor A, or the N(0, I) draw) as conditioning: with it the field
         # need not rebuild the prior to know where X_t's path began (X_t - A = t (Y - A)).
-        self.start_in = (nn.Sequential(nn.Linear(future_steps * 2, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
+        self.start_in = (nn.Sequential(Linear(future_steps * 2, hidden_dim), nn.GELU(), Linear(hidden_dim, hidden_dim))
                          if start_conditioning else None)
         n_traj = 3 if start_conditioning else 2
         self.cond_in = nn.Sequential(
-            nn.Linear(hidden_dim * n_traj + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim)
+            Linear(hidden_dim * n_traj + context_dim + 2 * time_embed_dim, hidden_dim), nn.GELU(), Linear(hidden_dim, hidden_dim)
         )
         bad = [w for w in path_waypoints if not 0 <= int(w) < future_steps]
         if path_neighbors > 0 and bad:
@@ -120,7 +121,7 @@ class DisplacementField(nn.Module):
             projection = basis_projection(self.out.basis)
         else:
             projection = torch.eye(future_steps)
-            self.out = nn.Linear(hidden_dim, future_steps * 2)
+            self.out = Linear(hidden_dim, future_steps * 2)
             nn.init.zeros_(self.out.weight)
             nn.init.zeros_(self.out.bias)
         self.register_buffer("reference_projection", projection, persistent=False)  # [T, T]

@@ -7,6 +7,8 @@ import math
 import torch
 from torch import nn
 
+from flows.model.linear import Linear
+
 
 def sinusoidal_embedding(x: torch.Tensor, dim: int, scale: float = 1000.0, max_period: float = 10000.0) -> torch.Tensor:
     """[...] scalars in [0, 1] -> [..., dim] sin/cos features (x scaled so small d stay distinguishable)."""
@@ -27,10 +29,10 @@ class ResidualMLP(nn.Module):
         self.blocks = nn.ModuleList(
             nn.Sequential(
                 nn.LayerNorm(dim),
-                nn.Linear(dim, hidden_dim),
+                Linear(dim, hidden_dim),
                 nn.GELU(),
                 nn.Dropout(dropout),
-                nn.Linear(hidden_dim, dim),
+                Linear(hidden_dim, dim),
             )
             for _ in range(num_layers)
         )

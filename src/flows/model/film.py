@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import torch
-from torch import nn
+
+from flows.model.linear import Linear
 
 
-class ModeFiLM(nn.Linear):
-    """nn.Linear(H, 2H) from a mode query q_k to its FiLM parameters (gamma_k, beta_k), and the modulation."""
+class ModeFiLM(Linear):
+    """Linear(H, 2H) from a mode query q_k to its FiLM parameters (gamma_k, beta_k), and the modulation."""
 
     def modulate(self, h: torch.Tensor, queries: torch.Tensor) -> torch.Tensor:
         """h [B, N, H], mode queries [K, H] -> z [B, N, K, H] with z_k = (1 + gamma_k) * h + beta_k."""

@@ -9,6 +9,7 @@ from torch import nn
 
 from flows.model.context import SceneContext
 from flows.model.displacement_field import DisplacementField
+from flows.model.linear import set_cpu_gemm
 from flows.model.nms import nms
 from flows.model.normalizer import TrajectoryNormalizer
 from flows.model.prior import LearnedPrior, PriorOutput, anchors
@@ -49,6 +50,7 @@ class FlowsModel(nn.Module):
         samples: int = 1,
         nms_args: dict | None = None,
         step_tokens: tuple[float, ...] | list[float] | None = None,
+        cpu_gemm: str = "onednn",
     ) -> None:
         super().__init__()
         # A disabled part is None (no unused parameters under DDP).
@@ -67,6 +69,9 @@ class FlowsModel(nn.Module):
         # objective (FlowsModule); a bare model assumes velocity only.
         self.register_buffer("trained_step_tokens", torch.full((MAX_STEP_TOKENS,), -1.0))
         self.set_step_tokens(VELOCITY_TOKENS if step_tokens is None else step_tokens)
+        # float32 CPU products by oneDNN or the BLAS (flows.model.linear; runtime only, not in the state dict)
+        self.cpu_gemm = cpu_gemm
+        set_cpu_gemm(self, cpu_gemm)
 
     def set_step_tokens(self, tokens) -> None:
         """Record the step tokens the field is trained on (0 = velocity; d > 0 = a step-consistent jump)."""
@@ -124,9 +129,9 @@ class FlowsModel(nn.Module):
         from flows.model.encoder import SceneEncoder
 
         cfg = {k: dict(model.get(k) or {}) for k in ("encoder", "prior", "field", "scoring", "nms", "normalizer")}
-        unknown = set(model) - set(cfg)
+        unknown = set(model) - set(cfg) - {"cpu_gemm"}
         if unknown:
-            raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted(cfg)})")
+            raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted([*cfg, 'cpu_gemm'])})")
         encoder = SceneEncoder(**cfg["encoder"])
         d = encoder.d_model
         prior_cfg, field_cfg = cfg["prior"], cfg["field"]
@@ -149,7 +154,7 @@ class FlowsModel(nn.Module):
         return cls(
             encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps, **cfg["normalizer"]),
             num_modes=num_modes, future_steps=future_steps, samples=samples,
-            nms_args=cfg["nms"],
+            nms_args=cfg["nms"], cpu_gemm=str(model.get("cpu_gemm", "onednn")),
         )
 
     def geometry(self, batch: dict) -> SceneGeometry:

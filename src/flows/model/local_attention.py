@@ -8,6 +8,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model.linear import Linear
+
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
@@ -221,9 +223,13 @@ class _NeighbourMix(torch.autograd.Function):
         grad_q = torch.empty_like(q)
         grad_q_pose = torch.empty_like(q_pose)
         grad_pose = torch.empty_like(pose)
-        # kv rows are (token, key/value, head): token-major [n, 2, H, dh], scattered by whole token rows
-        grad_kv = torch.zeros(n, 2, H, dh, dtype=kv.dtype, device=kv.device)
-        grad_nbr = kv.new_empty(min(chunk, n), k, 2, H, dh)
+        # kv rows are (token, key/value, head): keys and values scattered by whole token rows into
+        # one buffer each, joined token-major [n, 2, H, dh] at the end (writing the outer products
+        # into the two halves of one [c, k, 2, H, dh] block directly ran 2x slower: strided writes)
+        grad_key = torch.zeros(n, H, dh, dtype=kv.dtype, device=kv.device)
+        grad_value = torch.zeros(n, H, dh, dtype=kv.dtype, device=kv.device)
+        block_key = kv.new_empty(min(chunk, n), k, H, dh)
+        block_value = kv.new_empty(min(chunk, n), k, H, dh)
         grad_out = grad_out.contiguous()
         grad_mix = grad_mix.contiguous()
         for s in range(0, n, chunk):
@@ -245,12 +251,15 @@ class _NeighbourMix(torch.autograd.Function):
             g_s = w * (g_w - (w * g_w).sum(dim=-1, keepdim=True))  # softmax backward [c, H, k]
             grad_q[s:e] = torch.bmm(g_s.reshape(c * H, 1, k), kv_nbr[0]).reshape(c, H, dh)
             grad_q_pose[s:e] = torch.bmm(g_s, pose[s:e])
-            # outer products straight into the token-major layout: d key_j = g_s_j q, d value_j = w'_j d out
-            block = grad_nbr[:c]
-            torch.mul(g_s.transpose(1, 2)[..., None], q[s:e, None], out=block[:, :, 0])
-            torch.mul(wd.transpose(1, 2)[..., None], g_out[:, None], out=block[:, :, 1])
-            grad_kv.index_add_(0, flat[s:e].reshape(-1), block.reshape(c * k, 2, H, dh))
+            # outer products per neighbour slot: d key_j = g_s_j q, d value_j = w'_j d out  [c, k, H, dh]
+            bk, bv = block_key[:c], block_value[:c]
+            torch.mul(g_s.transpose(1, 2)[..., None], q[s:e, None], out=bk)
+            torch.mul(wd.transpose(1, 2)[..., None], g_out[:, None], out=bv)
+            rows = flat[s:e].reshape(-1)
+            grad_key.index_add_(0, rows, bk.reshape(c * k, H, dh))
+            grad_value.index_add_(0, rows, bv.reshape(c * k, H, dh))
             grad_pose[s:e] = torch.bmm(g_s.transpose(1, 2), q_pose[s:e]) + torch.bmm(wd.transpose(1, 2), g_mix[..., :P])
+        grad_kv = torch.stack([grad_key, grad_value], dim=1)  # [n, 2, H, dh]
         return grad_q, grad_q_pose, grad_kv.reshape(n * 2 * H, dh), grad_pose, None, None, None
 
 
@@ -275,7 +284,7 @@ def neighbour_mix(
     return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False)[:2]
 
 
-class PoseProjection(nn.Linear):
+class PoseProjection(Linear):
     """The relative-pose projection [W_k; W_v] p + [b_k; b_v] added to the keys and values (pose_dim -> 2D),
     with the two products the factored attention takes from it instead of calling it."""
 
@@ -322,13 +331,13 @@ class LocalAttentionLayer(nn.Module):
         self.has_dropout = dropout > 0.0
         self.attention_backend = attention_backend
         self.norm_attn = nn.LayerNorm(d_model)
-        self.q_proj = nn.Linear(d_model, d_model)
-        self.kv_proj = nn.Linear(d_model, 2 * d_model)
+        self.q_proj = Linear(d_model, d_model)
+        self.kv_proj = Linear(d_model, 2 * d_model)
         self.pose_proj = nn.Sequential(nn.ReLU(), PoseProjection(pose_dim, 2 * d_model))
-        self.out_proj = nn.Linear(d_model, d_model)
+        self.out_proj = Linear(d_model, d_model)
         self.norm_ffn = nn.LayerNorm(d_model)
         self.ffn = nn.Sequential(
-            nn.Linear(d_model, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout), nn.Linear(ffn_dim, d_model)
+            Linear(d_model, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout), Linear(ffn_dim, d_model)
         )
         self.drop = nn.Dropout(dropout)
 

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
+
+from flows.model.linear import Linear, linear
 
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -15,7 +16,7 @@ def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return torch.where(any_valid, pooled, torch.zeros_like(pooled))
 
 
-class PooledConcatLinear(nn.Linear):
+class PooledConcatLinear(Linear):
     """nn.Linear over cat[x, pooled] (in_dim = 2 H) that never builds the concat.
 
     Linear(cat[x, pooled]) = W_x x + (W_p pooled + b): the pooled half is projected once per
@@ -25,10 +26,12 @@ class PooledConcatLinear(nn.Linear):
     def forward_pooled(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
         """x [..., P, H], pooled [..., H] -> [..., P, out]."""
         hidden = x.shape[-1]
-        return F.linear(x, self.weight[:, :hidden]) + F.linear(pooled, self.weight[:, hidden:], self.bias)[..., None, :]
+        w = self.weight
+        return (linear(x, w[:, :hidden], None, self.cpu_gemm)
+                + linear(pooled, w[:, hidden:], self.bias, self.cpu_gemm)[..., None, :])
 
 
-def _point_layer(in_dim: int, out_dim: int, linear: type[nn.Linear] = nn.Linear) -> nn.Module:
+def _point_layer(in_dim: int, out_dim: int, linear: type[Linear] = Linear) -> nn.Module:
     # LayerNorm (not BatchNorm as in MTR): per-element statistics keep padding from
     # influencing valid polylines.
     return nn.Sequential(linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
@@ -53,7 +56,7 @@ class PolylineEncoder(nn.Module):
         post = [_point_layer(2 * hidden_dim, hidden_dim, PooledConcatLinear) if i == 0 else _point_layer(hidden_dim, hidden_dim)
                 for i in range(num_post)]
         self.post = nn.Sequential(*post)
-        self.out = nn.Sequential(nn.Linear(hidden_dim, out_dim), nn.ReLU(), nn.Linear(out_dim, out_dim))
+        self.out = nn.Sequential(Linear(hidden_dim, out_dim), nn.ReLU(), Linear(out_dim, out_dim))
         self.in_dim = in_dim
 
     def forward(self, features: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:

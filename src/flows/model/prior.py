@@ -12,6 +12,7 @@ from torch import nn
 
 from flows.model.embeddings import ResidualMLP
 from flows.model.film import ModeFiLM
+from flows.model.linear import Linear
 from flows.model.trajectory_basis import bspline_basis
 
 
@@ -32,7 +33,7 @@ class TemporalRefiner(nn.Module):
         if padding_mode not in ("zeros", "replicate"):
             raise ValueError(f"prior.refiner_padding: expected 'zeros' or 'replicate', got {padding_mode!r}")
         pad = kernel_size // 2
-        self.cond = nn.Linear(cond_dim, channels)
+        self.cond = Linear(cond_dim, channels)
         # 'zeros' pads the curve with 0 beyond both ends: a step at the horizon's end that the
         # convolutions turn into a kink there (docs/decisions.md, smoothness); 'replicate' repeats the ends.
         conv = dict(padding=pad, padding_mode=padding_mode)
@@ -83,16 +84,16 @@ class LearnedPrior(nn.Module):
         # 'linear': piecewise-linear interpolation between them.
         self.register_buffer("waypoint_basis", bspline_basis(num_waypoints, future_steps) if waypoint_basis == "bspline"
                              else torch.zeros(0), persistent=False)
-        self.input = nn.Linear(context_dim, hidden_dim)
+        self.input = Linear(context_dim, hidden_dim)
         self.h = ResidualMLP(hidden_dim, num_layers, hidden_dim, dropout)
         self.h_norm = nn.LayerNorm(hidden_dim)
         # Mode queries q_k; FiLM parameters gamma_k, beta_k are produced from them.
         self.mode_queries = nn.Parameter(torch.randn(num_modes, hidden_dim))
         self.film = ModeFiLM(hidden_dim, 2 * hidden_dim)
-        self.waypoint_head = nn.Sequential(nn.Linear(hidden_dim, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, num_waypoints * 2))
+        self.waypoint_head = nn.Sequential(Linear(hidden_dim, hidden_dim), nn.GELU(), Linear(hidden_dim, num_waypoints * 2))
         self.refiner = TemporalRefiner(hidden_dim, decoder_channels, padding_mode=refiner_padding) if decoder_channels > 0 else None
-        self.sigma_head = nn.Linear(hidden_dim, future_steps * 2)
-        self.logit_head = nn.Linear(hidden_dim, 1)
+        self.sigma_head = Linear(hidden_dim, future_steps * 2)
+        self.logit_head = Linear(hidden_dim, 1)
         # sigma starts at exp(init_log_sigma) at the first step rising linearly by log_sigma_rise.
         base = init_log_sigma + log_sigma_rise * torch.linspace(0.0, 1.0, future_steps)
         self.register_buffer("log_sigma_base", base[:, None].expand(future_steps, 2).clone())  # [T, 2]

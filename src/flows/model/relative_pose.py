@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from flows.model.linear import Linear
+
 RELATIVE_POSE_DIM = 5  # dx, dy, cos dθ, sin dθ, distance
 
 
@@ -36,11 +38,11 @@ class RelativePoseEmbedding(nn.Module):
         super().__init__()
         self.distance_scale = float(distance_scale)
         self.mlp = nn.Sequential(
-            nn.Linear(RELATIVE_POSE_DIM, hidden_dim),
+            Linear(RELATIVE_POSE_DIM, hidden_dim),
             nn.ReLU(),
-            nn.Linear(hidden_dim, hidden_dim),
+            Linear(hidden_dim, hidden_dim),
             nn.ReLU(),
-            nn.Linear(hidden_dim, out_dim),
+            Linear(hidden_dim, out_dim),
         )
 
     def forward(self, rel: torch.Tensor) -> torch.Tensor:

@@ -8,6 +8,7 @@ from torch import nn
 
 from flows.model.context import SceneContext
 from flows.model.displacement_field import CrossAttentionBlock, memory_attention_mask
+from flows.model.linear import Linear
 
 
 class SelfAttentionBlock(nn.Module):
@@ -17,8 +18,8 @@ class SelfAttentionBlock(nn.Module):
         super().__init__()
         self.num_heads, self.dropout = num_heads, dropout
         self.norm = nn.LayerNorm(dim)
-        self.qkv = nn.Linear(dim, 3 * dim)
-        self.out = nn.Linear(dim, dim)
+        self.qkv = Linear(dim, 3 * dim)
+        self.out = Linear(dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [R, Q, H] -> [R, Q, H]."""
@@ -42,13 +43,13 @@ class ScoringHead(nn.Module):
         dropout: float = 0.0,
     ) -> None:
         super().__init__()
-        self.traj_in = nn.Sequential(nn.Linear(future_steps * 2 + 1, hidden_dim), nn.GELU(), nn.Linear(hidden_dim, hidden_dim))
-        self.ctx_in = nn.Linear(context_dim, hidden_dim)
+        self.traj_in = nn.Sequential(Linear(future_steps * 2 + 1, hidden_dim), nn.GELU(), Linear(hidden_dim, hidden_dim))
+        self.ctx_in = Linear(context_dim, hidden_dim)
         self.self_blocks = nn.ModuleList(SelfAttentionBlock(hidden_dim, num_heads, dropout) for _ in range(num_layers))
         self.cross_blocks = nn.ModuleList(CrossAttentionBlock(hidden_dim, context_dim, num_heads, dropout) for _ in range(num_layers))
         self.norm = nn.LayerNorm(hidden_dim)
-        self.conf_head = nn.Linear(hidden_dim, 1)
-        self.rank_head = nn.Linear(hidden_dim, 1)
+        self.conf_head = Linear(hidden_dim, 1)
+        self.rank_head = Linear(hidden_dim, 1)
 
     def forward(
         self, candidates: torch.Tensor, init_logit: torch.Tensor, ctx: SceneContext

@@ -9,6 +9,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from flows.model.linear import Linear
+
 
 def bspline_basis(num_control: int, num_steps: int, degree: int = 3) -> torch.Tensor:
     """[num_control, num_steps] values of the clamped uniform B-splines of `degree` at the steps (Cox-de Boor).
@@ -53,7 +55,7 @@ class SplineHead(nn.Module):
     def __init__(self, in_dim: int, num_control: int, num_steps: int, zero_init: bool = True) -> None:
         super().__init__()
         self.num_control, self.num_steps = num_control, num_steps
-        self.proj = nn.Linear(in_dim, num_control * 2)
+        self.proj = Linear(in_dim, num_control * 2)
         self.register_buffer("basis", bspline_basis(num_control, num_steps), persistent=False)  # [C, T]
         if zero_init:
             nn.init.zeros_(self.proj.weight)

@@ -1,0 +1,108 @@
+"""nn.Linear whose float32 CPU products can run through oneDNN instead of the BLAS (the same fp32 arithmetic).
+
+PyTorch's CPU `F.linear` calls the BLAS it was built with (MKL). On some CPUs MKL picks a slow
+code path: on the AMD EPYC of docs/decisions.md ("oneDNN GEMMs") a 1024^3 fp32 product ran at
+85 GFLOP/s through MKL and ~195 GFLOP/s through oneDNN's `mkldnn::_linear_pointwise`, the op
+inductor itself emits for CPU linears. Both are float32 products with float32 accumulation; only
+the summation order differs (rounding-level differences, as between two BLAS builds).
+
+`cpu_gemm` selects per layer: "onednn" (the default where this torch has oneDNN) or "blas"
+(`F.linear`). Anything but a float32 CPU tensor, autocast, torch.compile tracing and empty inputs
+take `F.linear` whatever the setting.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.autograd.function import once_differentiable
+
+CPU_GEMMS = ("onednn", "blas")
+
+
+def onednn_available() -> bool:
+    """Whether this torch build has the oneDNN linear op (x86-64 and aarch64 CPU wheels do)."""
+    return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+
+
+_ONEDNN = onednn_available()
+
+
+def _dense(m: torch.Tensor) -> torch.Tensor:
+    """m [r, c] as it lies when row- or column-major dense, else a contiguous copy."""
+    # oneDNN reads both dense layouts at full speed; any other strides (a column slice of a wider
+    # weight) take its reference kernel, ~100x slower.
+    return m if m.is_contiguous() or m.t().is_contiguous() else m.contiguous()
+
+
+def _product(x2d: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """x2d [R, in] @ weight [out, in]^T + bias -> [R, out] by oneDNN."""
+    return torch.ops.mkldnn._linear_pointwise(_dense(x2d), _dense(weight), bias, "none", [], "")
+
+
+class _OneDNNLinear(torch.autograd.Function):
+    """y = x W^T + b with the three products of forward and backward by oneDNN."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):  # noqa: D102 (autograd.Function API)
+        # x [R, in] -> [R, out]; 2-D in and out: a reshape inside would make the output a view,
+        # which autograd forbids modifying in place (the ReLU(inplace=True) after a layer)
+        ctx.save_for_backward(x, weight)
+        ctx.has_bias = bias is not None
+        return _product(x, weight, bias)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx, grad):  # noqa: D102 (autograd.Function API)
+        x, weight = ctx.saved_tensors
+        g = grad.contiguous()  # [R, out] (g.t() below is then column-major dense)
+        grad_x = grad_w = grad_b = None
+        if ctx.needs_input_grad[0]:
+            grad_x = _product(g, weight.t(), None)  # g W
+        if ctx.needs_input_grad[1]:
+            grad_w = _product(g.t(), x.t(), None)  # g^T x  [out, in]
+        if ctx.has_bias and ctx.needs_input_grad[2]:
+            grad_b = g.sum(0)
+        return grad_x, grad_w, grad_b
+
+
+def _onednn_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
+    return (_ONEDNN and x.device.type == "cpu" and x.dtype == torch.float32 and weight.dtype == torch.float32
+            and x.numel() > 0 and x.dim() >= 1 and not torch.is_autocast_enabled("cpu")
+            and not torch.compiler.is_compiling())
+
+
+def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn") -> torch.Tensor:
+    """F.linear(x, weight, bias) for x [..., in], weight [out, in] -> [..., out], by oneDNN where `cpu_gemm` says and it applies."""
+    if cpu_gemm != "onednn" or not _onednn_applies(x, weight):
+        return F.linear(x, weight, bias)
+    x2d = x.reshape(-1, x.shape[-1])
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
+        y = _OneDNNLinear.apply(x2d, weight, bias)
+    else:
+        y = _product(x2d, weight, bias)
+    return y.reshape(*x.shape[:-1], weight.shape[0])
+
+
+class Linear(nn.Linear):
+    """nn.Linear (same parameters and state dict) whose CPU float32 product follows `cpu_gemm` (see `linear`)."""
+
+    cpu_gemm: str = "onednn"  # per instance through set_cpu_gemm; the class default applies otherwise
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x [..., in] -> [..., out]."""
+        return linear(x, self.weight, self.bias, self.cpu_gemm)
+
+
+def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
+    """Set `cpu_gemm` on every Linear of `model` -> how many layers it set."""
+    if cpu_gemm not in CPU_GEMMS:
+        raise ValueError(f"model.cpu_gemm: expected one of {CPU_GEMMS}, got {cpu_gemm!r}")
+    layers = [m for m in model.modules() if isinstance(m, Linear)]
+    for m in layers:
+        m.cpu_gemm = cpu_gemm
+    return len(layers)
+
+
+__all__ = ["CPU_GEMMS", "Linear", "linear", "onednn_available", "set_cpu_gemm"]

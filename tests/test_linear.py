@@ -1,0 +1,138 @@
+"""flows.model.linear: the oneDNN product equals F.linear (values and gradients); the switch and its fallbacks."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+import torch.nn.functional as F
+from batch_factory import random_batch
+from tiny_model import tiny_config
+from torch import nn
+
+from flows.model import linear as linear_mod
+from flows.model.flows_model import FlowsModel
+from flows.model.linear import CPU_GEMMS, Linear, linear, onednn_available, set_cpu_gemm
+
+needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this torch build has no oneDNN linear op")
+TOL = dict(atol=1e-5, rtol=1e-5)  # float32 products that differ only in summation order
+
+
+def _grads(fn, *tensors):
+    leaves = [t.detach().clone().requires_grad_(True) for t in tensors]
+    out = fn(*leaves)
+    (out * torch.linspace(-1, 1, out.numel()).reshape(out.shape)).sum().backward()
+    return out.detach(), [t.grad for t in leaves]
+
+
+@needs_onednn
+@pytest.mark.parametrize("shape", [(7, 13), (3, 5, 13), (2, 3, 4, 13), (13,)])
+@pytest.mark.parametrize("bias", [True, False])
+def test_forward_and_backward_equal_f_linear(shape, bias):
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(*shape, generator=g)
+    w = torch.randn(11, 13, generator=g)
+    b = torch.randn(11, generator=g) if bias else None
+    args = (x, w, b) if bias else (x, w)
+    ref, ref_grads = _grads(lambda *t: F.linear(*t), *args)
+    out, grads = _grads(lambda *t: linear(*t, cpu_gemm="onednn") if bias else linear(t[0], t[1], None, "onednn"), *args)
+    assert out.shape == ref.shape == (*shape[:-1], 11)
+    torch.testing.assert_close(out, ref, **TOL)
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want, **TOL)
+
+
+@needs_onednn
+def test_strided_inputs_and_sliced_weights():
+    g = torch.Generator().manual_seed(1)
+    wide = torch.randn(9, 20, generator=g)
+    w = wide[:, 4:14]  # a column slice: neither row- nor column-major dense
+    x = torch.randn(10, 6, generator=g).t()  # [6, 10] column-major
+    x3 = torch.randn(5, 4, 12, generator=g)[:, :, 1:11]  # non-contiguous last axis
+    torch.testing.assert_close(linear(x, w, None, "onednn"), F.linear(x, w), **TOL)
+    torch.testing.assert_close(linear(x3, w.t().contiguous().t(), None, "onednn"), F.linear(x3, w), **TOL)
+    ref, ref_grads = _grads(lambda a, b: F.linear(a, b[:, 4:14]), x3, wide)
+    out, grads = _grads(lambda a, b: linear(a, b[:, 4:14], None, "onednn"), x3, wide)
+    torch.testing.assert_close(out, ref, **TOL)
+    for got, want in zip(grads, ref_grads, strict=True):
+        torch.testing.assert_close(got, want, **TOL)
+
+
+def test_empty_input_and_no_grad():
+    layer = Linear(4, 3)
+    assert layer(torch.zeros(0, 4)).shape == (0, 3)
+    assert layer(torch.zeros(2, 0, 4)).shape == (2, 0, 3)
+    x = torch.randn(5, 4)
+    with torch.no_grad():
+        out = layer(x)
+    assert not out.requires_grad
+    torch.testing.assert_close(out, F.linear(x, layer.weight, layer.bias), **TOL)
+
+
+def test_inplace_relu_after_a_layer_keeps_gradients():
+    torch.manual_seed(0)
+    ours = nn.Sequential(Linear(6, 8), nn.ReLU(inplace=True), Linear(8, 2))
+    ref = nn.Sequential(nn.Linear(6, 8), nn.ReLU(inplace=True), nn.Linear(8, 2))
+    ref.load_state_dict(ours.state_dict())  # same parameters and state dict keys as nn.Linear
+    x = torch.randn(3, 4, 6)
+    ours(x).square().sum().backward()
+    ref(x).square().sum().backward()
+    for a, b in zip(ours.parameters(), ref.parameters(), strict=True):
+        torch.testing.assert_close(a.grad, b.grad, **TOL)
+
+
+def _count_onednn_calls(monkeypatch) -> list[int]:
+    calls = [0]
+    real = linear_mod._product
+
+    def counted(*args):
+        calls[0] += 1
+        return real(*args)
+
+    monkeypatch.setattr(linear_mod, "_product", counted)
+    return calls
+
+
+@needs_onednn
+def test_fallbacks_take_f_linear(monkeypatch):
+    calls = _count_onednn_calls(monkeypatch)
+    x, w = torch.randn(4, 5), torch.randn(3, 5)
+    linear(x, w, None, "blas")
+    linear(x.double(), w.double(), None, "onednn")
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = linear(x, w, None, "onednn")
+    assert out.dtype == torch.bfloat16  # autocast's own lowering, not ours
+    assert calls[0] == 0
+    linear(x, w, None, "onednn")
+    assert calls[0] == 1
+
+
+def test_set_cpu_gemm_sets_every_layer_and_names_the_key():
+    model = nn.Sequential(Linear(2, 3), nn.ReLU(), nn.Sequential(Linear(3, 3), nn.Linear(3, 1)))
+    assert set_cpu_gemm(model, "blas") == 2
+    assert [m.cpu_gemm for m in model.modules() if isinstance(m, Linear)] == ["blas", "blas"]
+    with pytest.raises(ValueError, match=r"model\.cpu_gemm.*'mkl'"):
+        set_cpu_gemm(model, "mkl")
+
+
+@needs_onednn
+def test_model_config_key_switches_and_predictions_agree(monkeypatch):
+    """model.cpu_gemm reaches every layer; a tiny model predicts the same through either GEMM."""
+    batch = random_batch(batch_size=2, num_agents=10, num_map=12, num_targets=2, seed=3)
+    preds = {}
+    for name in CPU_GEMMS:
+        cfg = tiny_config()["model"]
+        cfg["cpu_gemm"] = name
+        torch.manual_seed(0)
+        model = FlowsModel.build(cfg).eval()
+        layers = [m for m in model.modules() if isinstance(m, Linear)]
+        assert layers and all(m.cpu_gemm == name for m in layers)
+        calls = _count_onednn_calls(monkeypatch)
+        with torch.no_grad():
+            preds[name] = model.predict(batch)
+        assert (calls[0] > 0) == (name == "onednn")
+    for key in ("trajectory", "score"):
+        torch.testing.assert_close(preds["onednn"][key], preds["blas"][key], atol=1e-4, rtol=1e-4)
+    cfg = tiny_config()["model"]
+    cfg["cpu_gemm"] = "fast"
+    with pytest.raises(ValueError, match="model.cpu_gemm"):
+        FlowsModel.build(cfg)
