@@ -85,10 +85,10 @@ def timed_interleaved(fns: dict, repeats: int, warmup: int = 1) -> dict[str, lis
 
 
 def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
-    """Achieved GFLOP/s of a plain fp32 n x n matmul on this machine."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    ms = timed(lambda: a @ b, repeats, warmup=2)
-    return 2 * n**3 / (ms * 1e-3) / 1e9
+    """Achieved GFLOP/s of a plain fp32 n x n matmul on this machine (the faster CPU GEMM, `real_size.matmul_rates`)."""
+    from real_size import matmul_rates  # bench/ is the script's directory
+
+    return max(matmul_rates(n, repeats).values())
 
 
 def count_flops(fn) -> int:
@@ -149,7 +149,7 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
     from real_size import (  # bench/ is the script's directory
         RealSizeScenes,
         checkout_path,
-        matmul_gflops,
+        matmul_rates,
         op_table,
     )
 
@@ -163,13 +163,14 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
     samples = scenes.samples(batch, seed=1)
     big = collate_scenes(samples)
     singles = [collate_scenes([s]) for s in samples]
-    mm = matmul_gflops()
+    rates = matmul_rates()
     with torch.no_grad():
         times = timed_interleaved({"b1": lambda: [model.predict(b) for b in singles], "b16": lambda: model.predict(big)},
                                   repeats)
         flops1 = sum(count_flops(lambda b=b: model.predict(b)) for b in singles)
         flops16 = count_flops(lambda: model.predict(big))
-    mm = max(mm, matmul_gflops())
+    rates = {k: max(v, r) for (k, v), r in zip(rates.items(), matmul_rates().values(), strict=True)}
+    mm = max(rates.values())  # fractions are of the faster CPU GEMM (the rate this machine can reach)
     best = {k: min(v) / batch for k, v in times.items()}
     out = {
         "batch": batch,
@@ -181,6 +182,7 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
         "b16_vs_b1": best["b16"] / best["b1"],
         "gflop_per_scene_b1": flops1 / batch / 1e9, "gflop_per_scene_b16": flops16 / batch / 1e9,
         "matmul_gflops_fp32_1024": mm,
+        "matmul_gflops_fp32_1024_by_gemm": rates,
         # the useful work is the unpadded (batch-1) FLOPs: padded FLOPs are waste, not throughput
         "matmul_fraction_b16": flops1 / (best["b16"] * batch * 1e-3) / 1e9 / mm,
         "matmul_fraction_b1": flops1 / (best["b1"] * batch * 1e-3) / 1e9 / mm,
@@ -247,6 +249,7 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
             "gflop_per_scene_b16_padded": cur[0]["gflop_per_scene_b16"],
             "baseline_gflop_per_scene_b16_padded": bas[0]["gflop_per_scene_b16"],
             "matmul_gflops_fp32_1024": mm,
+            "matmul_gflops_fp32_1024_by_gemm": cur[0].get("matmul_gflops_fp32_1024_by_gemm"),
             "matmul_fraction_b16": flops / (best["current"]["ms_per_scene_b16"] * 1e-3) / mm,
             "baseline_matmul_fraction_b16": flops / (best["baseline"]["ms_per_scene_b16"] * 1e-3) / mm,
             "ms_per_scene_median": {"current": [r["ms_per_scene_median"] for r in cur],

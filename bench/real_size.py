@@ -157,21 +157,35 @@ def export_baseline(commit: str, dest: Path) -> dict:
     return {"commit": full, "root": str(dest), "pythonpath": f"{dest / 'src'}{os.pathsep}{dest}"}
 
 
-def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
-    """Achieved GFLOP/s of a plain fp32 n x n matmul on this machine (best of `repeats`)."""
+def matmul_rates(n: int = 1024, repeats: int = 5) -> dict[str, float]:
+    """Achieved GFLOP/s of a plain fp32 n x n product on this machine (best of `repeats`), per CPU GEMM:
+    "blas" (`a @ b`, the BLAS torch was built with) and, where this torch has it, "onednn" (the
+    product `flows.model.linear` uses; on some CPUs it runs at twice the BLAS rate)."""
     import time
 
     import torch
 
     a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(2):
-        a @ b
-    best = math.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * n**3 / best / 1e9
+    products = {"blas": lambda: a @ b}
+    if torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise"):
+        bt = b.t().contiguous()  # [out, in]: x @ b as a linear layer's weight
+        products["onednn"] = lambda: torch.ops.mkldnn._linear_pointwise(a, bt, None, "none", [], "")
+    rates = {}
+    for name, fn in products.items():
+        for _ in range(2):
+            fn()
+        best = math.inf
+        for _ in range(repeats):
+            t = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t)
+        rates[name] = 2 * n**3 / best / 1e9
+    return rates
+
+
+def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:
+    """The fp32 matmul rate fractions are taken of: the faster of the CPU GEMMs of `matmul_rates`."""
+    return max(matmul_rates(n, repeats).values())
 
 
 def op_table(prof, rows: int = 15) -> list[dict]:

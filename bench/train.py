@@ -205,7 +205,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         RealSizeScenes,
         SavedActivations,
         checkout_path,
-        matmul_gflops,
+        matmul_rates,
         op_table,
     )
     from torch.utils.flop_counter import FlopCounterMode
@@ -226,7 +226,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     n_batches = warmup + steps
     samples = scenes.samples(n_batches * batch_size, seed)
     batches = [collate_scenes(samples[i * batch_size:(i + 1) * batch_size]) for i in range(n_batches)]
-    mm_before = matmul_gflops()
+    mm_before = matmul_rates()
     wall, cpu = [], []
     for i, batch in enumerate(batches):
         torch.manual_seed(seed * 1000 + i)  # the same draws (pairs, dropout) for every checkout at step i
@@ -235,7 +235,8 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         if i >= warmup:
             wall.append(time.perf_counter() - w0)
             cpu.append(time.thread_time() - c0)
-    mm_after = matmul_gflops()
+    mm_after = matmul_rates()
+    mm_by_gemm = {k: round(max(v, mm_after[k]), 1) for k, v in mm_before.items()}
     probe = batches[warmup]
     # FLOPs of one step: forward without and with the teacher (same draws), then backward
     module.ema_model.eval()
@@ -265,7 +266,9 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         },
         "step_s": [round(x, 4) for x in wall],
         "step_cpu_s": [round(x, 4) for x in cpu],
-        "matmul_gflops_fp32_1024": round(max(mm_before, mm_after), 1),
+        # fractions are of the faster CPU GEMM (the rate this machine can reach), both recorded
+        "matmul_gflops_fp32_1024": max(mm_by_gemm.values()),
+        "matmul_gflops_fp32_1024_by_gemm": mm_by_gemm,
         "flops_per_scene": (flops_fwd + flops_bwd) / B,
         "flops_per_scene_parts": {"forward_student": flops_student_fwd / B, "forward_teacher": (flops_fwd - flops_student_fwd) / B,
                                   "backward": flops_bwd / B},
@@ -354,6 +357,7 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             "flops_per_scene_parts": cur[0]["flops_per_scene_parts"],
             "baseline_flops_per_scene": bas[0]["flops_per_scene"],
             "matmul_gflops_fp32_1024": mm,
+            "matmul_gflops_fp32_1024_by_gemm": cur[0].get("matmul_gflops_fp32_1024_by_gemm"),
             "achieved_gflops": round(flops * sps / 1e9, 2),
             "matmul_fraction": round(flops * sps / 1e9 / mm, 4),
             "baseline_matmul_fraction": round(bas[0]["flops_per_scene"] * rate(bas) / 1e9
