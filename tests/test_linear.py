@@ -136,3 +136,19 @@ def test_model_config_key_switches_and_predictions_agree(monkeypatch):
     cfg["cpu_gemm"] = "fast"
     with pytest.raises(ValueError, match="model.cpu_gemm"):
         FlowsModel.build(cfg)
+
+
+@needs_onednn
+def test_flop_counter_counts_the_onednn_products():
+    """torch.utils.flop_counter counts a layer's forward and backward as it counts F.linear's."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    counts = {}
+    for name in CPU_GEMMS:
+        layer = Linear(13, 11)
+        set_cpu_gemm(layer, name)
+        x = torch.randn(3, 7, 13, requires_grad=True)
+        with FlopCounterMode(display=False) as counter:
+            layer(x).sum().backward()
+        counts[name] = counter.get_total_flops()
+    assert counts["onednn"] == counts["blas"] == 3 * (2 * 21 * 13 * 11)  # forward, grad of x, grad of W

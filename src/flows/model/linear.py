@@ -29,6 +29,22 @@ def onednn_available() -> bool:
 _ONEDNN = onednn_available()
 
 
+def _linear_pointwise_flops(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of oneDNN's x [..., in] @ w [out, in]^T, counted as torch's flop counter counts mm."""
+    rows = 1
+    for size in x_shape[:-1]:
+        rows *= size
+    return 2 * rows * x_shape[-1] * w_shape[0]
+
+
+if _ONEDNN:
+    from torch.utils.flop_counter import flop_registry, register_flop_formula
+
+    # FlopCounterMode knows aten's products only: without this the layers' FLOPs would vanish from counts
+    if torch.ops.mkldnn._linear_pointwise not in flop_registry:
+        register_flop_formula(torch.ops.mkldnn._linear_pointwise)(_linear_pointwise_flops)
+
+
 def _dense(m: torch.Tensor) -> torch.Tensor:
     """m [r, c] as it lies when row- or column-major dense, else a contiguous copy."""
     # oneDNN reads both dense layouts at full speed; any other strides (a column slice of a wider
