@@ -15,6 +15,13 @@ from flows.model.linear import CPU_GEMMS, Linear, linear, onednn_available, set_
 
 needs_onednn = pytest.mark.skipif(not onednn_available(), reason="this torch build has no oneDNN linear op")
 TOL = dict(atol=1e-5, rtol=1e-5)  # float32 products that differ only in summation order
+MIN_FLOPS = linear_mod.ONEDNN_MIN_FLOPS
+
+
+@pytest.fixture(autouse=True)
+def every_product_by_onednn(monkeypatch):
+    """The small products of these tests through oneDNN too (by default they keep the BLAS: test_small_products_keep_the_blas)."""
+    monkeypatch.setattr(linear_mod, "ONEDNN_MIN_FLOPS", 0)
 
 
 def _grads(fn, *tensors):
@@ -152,3 +159,18 @@ def test_flop_counter_counts_the_onednn_products():
             layer(x).sum().backward()
         counts[name] = counter.get_total_flops()
     assert counts["onednn"] == counts["blas"] == 3 * (2 * 21 * 13 * 11)  # forward, grad of x, grad of W
+
+
+@needs_onednn
+def test_small_products_keep_the_blas(monkeypatch):
+    """Under ONEDNN_MIN_FLOPS a product takes F.linear (oneDNN's per-call cost would exceed its gain)."""
+    monkeypatch.setattr(linear_mod, "ONEDNN_MIN_FLOPS", MIN_FLOPS)
+    calls = _count_onednn_calls(monkeypatch)
+    out_features, in_features = 64, 64
+    rows_at_threshold = -(-MIN_FLOPS // (2 * in_features * out_features))
+    w = torch.randn(out_features, in_features)
+    linear(torch.randn(rows_at_threshold - 1, in_features), w, None, "onednn")
+    assert calls[0] == 0
+    x = torch.randn(rows_at_threshold, in_features)
+    torch.testing.assert_close(linear(x, w, None, "onednn"), F.linear(x, w), **TOL)
+    assert calls[0] == 1

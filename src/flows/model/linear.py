@@ -7,8 +7,8 @@ inductor itself emits for CPU linears. Both are float32 products with float32 ac
 the summation order differs (rounding-level differences, as between two BLAS builds).
 
 `cpu_gemm` selects per layer: "onednn" (the default where this torch has oneDNN) or "blas"
-(`F.linear`). Anything but a float32 CPU tensor, autocast, torch.compile tracing and empty inputs
-take `F.linear` whatever the setting.
+(`F.linear`). Anything but a float32 CPU tensor, autocast, torch.compile tracing, empty inputs and
+products under `ONEDNN_MIN_FLOPS` take `F.linear` whatever the setting.
 """
 
 from __future__ import annotations
@@ -19,6 +19,10 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 CPU_GEMMS = ("onednn", "blas")
+# oneDNN's call costs ~17 us more than MKL's before any arithmetic (no prepacked weights here):
+# products under ~4 MFLOP ran faster through F.linear (1 thread; 8 x 256 x 1024 and
+# 512 x 64 x 64 were the first to gain), so smaller layers keep the BLAS whatever `cpu_gemm` says.
+ONEDNN_MIN_FLOPS = 1 << 22
 
 
 def onednn_available() -> bool:
@@ -91,7 +95,7 @@ def _onednn_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn") -> torch.Tensor:
     """F.linear(x, weight, bias) for x [..., in], weight [out, in] -> [..., out], by oneDNN where `cpu_gemm` says and it applies."""
-    if cpu_gemm != "onednn" or not _onednn_applies(x, weight):
+    if cpu_gemm != "onednn" or not _onednn_applies(x, weight) or 2 * x.numel() * weight.shape[0] < ONEDNN_MIN_FLOPS:
         return F.linear(x, weight, bias)
     x2d = x.reshape(-1, x.shape[-1])
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
@@ -121,4 +125,4 @@ def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
     return len(layers)
 
 
-__all__ = ["CPU_GEMMS", "Linear", "linear", "onednn_available", "set_cpu_gemm"]
+__all__ = ["CPU_GEMMS", "ONEDNN_MIN_FLOPS", "Linear", "linear", "onednn_available", "set_cpu_gemm"]
