@@ -350,6 +350,12 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             "baseline_scenes_per_s": round(rate(bas), 3),
             "baseline_commit": base["commit"],
             "speedup": round(sps / rate(bas), 3),
+            # on a shared machine noise only adds time: the fastest step of each side is the least
+            # disturbed (bench/latency.py takes best-of too); the median above is the headline
+            "fastest_step_s": {"current": min(x for r in cur for x in r["step_s"]),
+                               "baseline": min(x for r in bas for x in r["step_s"])},
+            "speedup_fastest_step": round(min(x for r in bas for x in r["step_s"])
+                                          / min(x for r in cur for x in r["step_s"]), 3),
             "scenes_per_cpu_s": round(rate(cur, "step_cpu_s"), 3),
             "baseline_scenes_per_cpu_s": round(rate(bas, "step_cpu_s"), 3),
             "speedup_cpu_time": round(rate(cur, "step_cpu_s") / rate(bas, "step_cpu_s"), 3),
@@ -444,7 +450,7 @@ def main() -> int:
             for name, r in real["configs"].items():
                 r["gpu_batch_fit"] = gpu_batch_fit(r["parameters"], r["peak_activation_mb_per_scene"])
                 print(f"real-size {name}: {r['scenes_per_s']} scenes/s vs baseline {r['baseline_scenes_per_s']} "
-                      f"(x{r['speedup']}; CPU time x{r['speedup_cpu_time']}), {r['flops_per_scene'] / 1e9:.1f} GFLOP/scene, "
+                      f"(x{r['speedup']}; fastest step x{r['speedup_fastest_step']}; CPU time x{r['speedup_cpu_time']}), {r['flops_per_scene'] / 1e9:.1f} GFLOP/scene, "
                       f"{100 * r['matmul_fraction']:.1f} % of the fp32 matmul rate, "
                       f"{r['peak_activation_mb_per_scene']} MB activations/scene", flush=True)
     report = {
