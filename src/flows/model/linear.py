@@ -95,7 +95,8 @@ def _onednn_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
 
 def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn") -> torch.Tensor:
     """F.linear(x, weight, bias) for x [..., in], weight [out, in] -> [..., out], by oneDNN where `cpu_gemm` says and it applies."""
-    if cpu_gemm != "onednn" or not _onednn_applies(x, weight) or 2 * x.numel() * weight.shape[0] < ONEDNN_MIN_FLOPS:
+    # the size test first: most of a small model's calls end there, at F.linear's own cost
+    if 2 * x.numel() * weight.shape[0] < ONEDNN_MIN_FLOPS or cpu_gemm != "onednn" or not _onednn_applies(x, weight):
         return F.linear(x, weight, bias)
     x2d = x.reshape(-1, x.shape[-1])
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
@@ -112,6 +113,8 @@ class Linear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x [..., in] -> [..., out]."""
+        if 2 * x.numel() * self.out_features < ONEDNN_MIN_FLOPS:
+            return F.linear(x, self.weight, self.bias)  # small: no further tests (a call of nn.Linear's cost)
         return linear(x, self.weight, self.bias, self.cpu_gemm)
 
 
