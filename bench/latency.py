@@ -148,6 +148,7 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
     """Real-size latency of one config in this process (baseline or this checkout: whichever `flows` imports)."""
     from real_size import (  # bench/ is the script's directory
         RealSizeScenes,
+        best_rates,
         checkout_path,
         matmul_rates,
         op_table,
@@ -169,7 +170,7 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
                                   repeats)
         flops1 = sum(count_flops(lambda b=b: model.predict(b)) for b in singles)
         flops16 = count_flops(lambda: model.predict(big))
-    rates = {k: max(v, r) for (k, v), r in zip(rates.items(), matmul_rates().values(), strict=True)}
+    rates = best_rates(rates, matmul_rates())
     mm = max(rates.values())  # fractions are of the faster CPU GEMM (the rate this machine can reach)
     best = {k: min(v) / batch for k, v in times.items()}
     out = {
@@ -203,7 +204,7 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
     import sys
     import tempfile
 
-    from real_size import export_baseline, git_head
+    from real_size import best_rates, export_baseline, git_head
 
     with tempfile.TemporaryDirectory(prefix="flows-bench-latency-") as tmp:
         base = export_baseline(baseline_commit, Path(tmp) / "baseline")
@@ -234,7 +235,8 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
     for name, both in runs.items():
         cur, bas = both["current"], both["baseline"]
         best = {w: {k: min(r[k] for r in rs) for k in ("ms_per_scene_b1", "ms_per_scene_b16")} for w, rs in both.items()}
-        mm = max(r["matmul_gflops_fp32_1024"] for r in cur)
+        by_gemm = best_rates(*(r["matmul_gflops_fp32_1024_by_gemm"] for r in cur))
+        mm = max(by_gemm.values())
         flops = cur[0]["gflop_per_scene_b1"]
         report["configs"][name] = {
             "per_scene": cur[0]["per_scene"],
@@ -249,7 +251,7 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
             "gflop_per_scene_b16_padded": cur[0]["gflop_per_scene_b16"],
             "baseline_gflop_per_scene_b16_padded": bas[0]["gflop_per_scene_b16"],
             "matmul_gflops_fp32_1024": mm,
-            "matmul_gflops_fp32_1024_by_gemm": cur[0].get("matmul_gflops_fp32_1024_by_gemm"),
+            "matmul_gflops_fp32_1024_by_gemm": by_gemm,
             "matmul_fraction_b16": flops / (best["current"]["ms_per_scene_b16"] * 1e-3) / mm,
             "baseline_matmul_fraction_b16": flops / (best["baseline"]["ms_per_scene_b16"] * 1e-3) / mm,
             "ms_per_scene_median": {"current": [r["ms_per_scene_median"] for r in cur],

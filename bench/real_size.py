@@ -167,6 +167,7 @@ def matmul_rates(n: int = 1024, repeats: int = 5) -> dict[str, float]:
 
     a, b = torch.randn(n, n), torch.randn(n, n)
     products = {"blas": lambda: a @ b}
+    # not flows.model.linear.onednn_available: the baseline checkout's children import this file too
     if torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise"):
         bt = b.t().contiguous()  # [out, in]: x @ b as a linear layer's weight
         products["onednn"] = lambda: torch.ops.mkldnn._linear_pointwise(a, bt, None, "none", [], "")
@@ -181,6 +182,11 @@ def matmul_rates(n: int = 1024, repeats: int = 5) -> dict[str, float]:
             best = min(best, time.perf_counter() - t)
         rates[name] = 2 * n**3 / best / 1e9
     return rates
+
+
+def best_rates(*measured: dict[str, float]) -> dict[str, float]:
+    """Per CPU GEMM, the highest of several `matmul_rates` results."""
+    return {name: max(m[name] for m in measured) for name in measured[0]}
 
 
 def matmul_gflops(n: int = 1024, repeats: int = 5) -> float:

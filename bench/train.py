@@ -204,6 +204,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     from real_size import (  # bench/ is the script's directory
         RealSizeScenes,
         SavedActivations,
+        best_rates,
         checkout_path,
         matmul_rates,
         op_table,
@@ -236,7 +237,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
             wall.append(time.perf_counter() - w0)
             cpu.append(time.thread_time() - c0)
     mm_after = matmul_rates()
-    mm_by_gemm = {k: round(max(v, mm_after[k]), 1) for k, v in mm_before.items()}
+    mm_by_gemm = {k: round(v, 1) for k, v in best_rates(mm_before, mm_after).items()}
     probe = batches[warmup]
     # FLOPs of one step: forward without and with the teacher (same draws), then backward
     module.ema_model.eval()
@@ -299,7 +300,7 @@ def gpu_batch_fit(parameters: int, activation_mb_per_scene: float) -> dict:
 
 def real_size_ab(tmp: Path, names: list[str], args) -> dict:
     """Interleaved A/B of the real-size step: baseline children (its `flows`) and this checkout's."""
-    from real_size import export_baseline, git_head
+    from real_size import best_rates, export_baseline, git_head
 
     base = export_baseline(args.baseline_commit, tmp / "baseline")
     runs: dict[str, dict[str, list[dict]]] = {}
@@ -340,7 +341,11 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             return batch / statistics.median([x for r in rs for x in r[key]])
 
         flops = cur[0]["flops_per_scene"]
-        mm = max(r["matmul_gflops_fp32_1024"] for r in cur)
+        by_gemm = best_rates(*(r["matmul_gflops_fp32_1024_by_gemm"] for r in cur))
+        mm = max(by_gemm.values())
+        # on a shared machine noise only adds time: the fastest step of each side is the least
+        # disturbed (bench/latency.py takes best-of too); the median-based speedup is the headline
+        fastest = {side: min(x for r in rs for x in r["step_s"]) for side, rs in (("current", cur), ("baseline", bas))}
         sps = rate(cur)
         report["configs"][name] = {
             "config": str(CONFIGS[name][0].relative_to(ROOT)),
@@ -350,12 +355,8 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             "baseline_scenes_per_s": round(rate(bas), 3),
             "baseline_commit": base["commit"],
             "speedup": round(sps / rate(bas), 3),
-            # on a shared machine noise only adds time: the fastest step of each side is the least
-            # disturbed (bench/latency.py takes best-of too); the median above is the headline
-            "fastest_step_s": {"current": min(x for r in cur for x in r["step_s"]),
-                               "baseline": min(x for r in bas for x in r["step_s"])},
-            "speedup_fastest_step": round(min(x for r in bas for x in r["step_s"])
-                                          / min(x for r in cur for x in r["step_s"]), 3),
+            "fastest_step_s": fastest,
+            "speedup_fastest_step": round(fastest["baseline"] / fastest["current"], 3),
             "scenes_per_cpu_s": round(rate(cur, "step_cpu_s"), 3),
             "baseline_scenes_per_cpu_s": round(rate(bas, "step_cpu_s"), 3),
             "speedup_cpu_time": round(rate(cur, "step_cpu_s") / rate(bas, "step_cpu_s"), 3),
@@ -363,7 +364,7 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             "flops_per_scene_parts": cur[0]["flops_per_scene_parts"],
             "baseline_flops_per_scene": bas[0]["flops_per_scene"],
             "matmul_gflops_fp32_1024": mm,
-            "matmul_gflops_fp32_1024_by_gemm": cur[0].get("matmul_gflops_fp32_1024_by_gemm"),
+            "matmul_gflops_fp32_1024_by_gemm": by_gemm,
             "achieved_gflops": round(flops * sps / 1e9, 2),
             "matmul_fraction": round(flops * sps / 1e9 / mm, 4),
             "baseline_matmul_fraction": round(bas[0]["flops_per_scene"] * rate(bas) / 1e9

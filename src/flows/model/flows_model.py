@@ -69,8 +69,7 @@ class FlowsModel(nn.Module):
         # objective (FlowsModule); a bare model assumes velocity only.
         self.register_buffer("trained_step_tokens", torch.full((MAX_STEP_TOKENS,), -1.0))
         self.set_step_tokens(VELOCITY_TOKENS if step_tokens is None else step_tokens)
-        # float32 CPU products by oneDNN or the BLAS (flows.model.linear; runtime only, not in the state dict)
-        self.cpu_gemm = cpu_gemm
+        # float32 CPU products by oneDNN or the BLAS (flows.model.linear; held by the layers, not in the state dict)
         set_cpu_gemm(self, cpu_gemm)
 
     def set_step_tokens(self, tokens) -> None:
