@@ -52,7 +52,7 @@ if _ONEDNN:
 def _dense(m: torch.Tensor) -> torch.Tensor:
     """m [r, c] as it lies when row- or column-major dense, else a contiguous copy."""
     # oneDNN reads both dense layouts at full speed; any other strides (a column slice of a wider
-    # weight) take its reference kernel, ~100x slower.
+    # weight) take its reference kernel, orders of magnitude slower (docs/decisions.md).
     return m if m.is_contiguous() or m.t().is_contiguous() else m.contiguous()
 
 
