@@ -75,7 +75,7 @@ def _layer_under_fixed_mask(weight_seed: int, input_seed: int, mask_seed: int):
     torch.manual_seed(weight_seed)
     layer = LocalAttentionLayer(16, 4, 24, 0.5, 6, attention_backend="factored").double().train()
     layer.drop = torch.nn.Identity()
-    layer.ffn[2] = torch.nn.Identity()
+    layer.ffn[1] = torch.nn.ReLU()  # the FFN's ReLU without its dropout
     inputs = _inputs(seed=input_seed)
     B, L, k = inputs[1].shape
     g = torch.Generator().manual_seed(mask_seed)

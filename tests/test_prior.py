@@ -134,3 +134,33 @@ def test_replicate_padding_keeps_a_constant_curve_constant_to_the_ends():
     assert (zer[:, 0] - zer[:, 10]).abs().max() > 1e-2 and torch.allclose(zer[:, 6:14], rep[:, 6:14], atol=1e-5)  # 3 convs of width 5 reach 6 steps
     with pytest.raises(ValueError, match="refiner_padding"):
         TemporalRefiner(8, 6, padding_mode="reflect")
+
+
+@pytest.mark.parametrize("mode", ["zeros", "replicate"])
+def test_refiner_equals_its_convolution_over_the_concatenated_condition(mode):
+    """TemporalRefiner (which projects the constant condition once per row under replicate padding)
+    equals conv_in over cat[curve, condition expanded over time], values and gradients."""
+    import torch.nn.functional as F
+
+    from flows.model.prior import TemporalRefiner
+
+    torch.manual_seed(0)
+    refiner = TemporalRefiner(8, 6, padding_mode=mode).double()
+    torch.nn.init.normal_(refiner.conv_out.weight)
+    coarse = torch.randn(4, 20, 2, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(4, 8, dtype=torch.float64, requires_grad=True)
+
+    def reference(coarse, z):
+        x = coarse.transpose(1, 2)
+        cond = refiner.cond(z)[..., None].expand(-1, -1, coarse.shape[1])
+        h = F.gelu(refiner.conv_in(torch.cat([x, cond], dim=1)))
+        h = h + F.gelu(refiner.conv_mid(h))
+        return (x + refiner.conv_out(h)).transpose(1, 2)
+
+    out, ref = refiner(coarse, z), reference(coarse, z)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    w = torch.randn_like(out)
+    got = torch.autograd.grad((out * w).sum(), [coarse, z, *refiner.parameters()])
+    expect = torch.autograd.grad((ref * w).sum(), [coarse, z, *refiner.parameters()])
+    for a, b in zip(got, expect, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

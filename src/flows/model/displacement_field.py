@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from flows.model.context import SceneContext
+from flows.model.dropout import Dropout
 from flows.model.embeddings import sinusoidal_embedding
 from flows.model.linear import Linear
 from flows.model.path_memory import PathMemory
@@ -37,7 +38,7 @@ class CrossAttentionBlock(nn.Module):
         self.q = Linear(dim, dim)
         self.kv = Linear(memory_dim, 2 * dim)
         self.out = Linear(dim, dim)
-        self.ffn = nn.Sequential(nn.LayerNorm(dim), Linear(dim, 2 * dim), nn.GELU(), nn.Dropout(dropout), Linear(2 * dim, dim))
+        self.ffn = nn.Sequential(nn.LayerNorm(dim), Linear(dim, 2 * dim), nn.GELU(), Dropout(dropout), Linear(2 * dim, dim))
         self.dropout = dropout
 
     def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:

@@ -7,6 +7,7 @@ import math
 import torch
 from torch import nn
 
+from flows.model.dropout import Dropout
 from flows.model.linear import Linear
 
 
@@ -31,7 +32,7 @@ class ResidualMLP(nn.Module):
                 nn.LayerNorm(dim),
                 Linear(dim, hidden_dim),
                 nn.GELU(),
-                nn.Dropout(dropout),
+                Dropout(dropout),
                 Linear(hidden_dim, dim),
             )
             for _ in range(num_layers)

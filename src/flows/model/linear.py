@@ -81,7 +81,11 @@ class _OneDNNLinear(torch.autograd.Function):
         if ctx.needs_input_grad[0]:
             grad_x = _product(g, weight.t(), None)  # g W
         if ctx.needs_input_grad[1]:
-            grad_w = _product(g.t(), x.t(), None)  # g^T x  [out, in]
+            # oneDNN copies its (transposed) first operand to row-major: transpose the narrower of g, x
+            if x.shape[1] < g.shape[1]:
+                grad_w = _product(x.t(), g.t(), None).t().contiguous()  # (x^T g)^T = g^T x  [out, in]
+            else:
+                grad_w = _product(g.t(), x.t(), None)  # g^T x  [out, in]
         if ctx.has_bias and ctx.needs_input_grad[2]:
             grad_b = g.sum(0)
         return grad_x, grad_w, grad_b

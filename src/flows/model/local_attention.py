@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model.dropout import Dropout, ReLUDropout, dropout
 from flows.model.linear import Linear
 
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
@@ -129,7 +130,7 @@ def neighbour_attention(
         scores = (q4 @ k4.transpose(-1, -2)) / math.sqrt(dh)  # [B*L, H, 1, n]
         scores = scores.masked_fill(~m4, float("-inf"))
         weights = torch.softmax(scores, dim=-1)
-        weights = F.dropout(weights, p=dropout_p, training=dropout_p > 0.0)
+        weights = dropout(weights, dropout_p, dropout_p > 0.0)
         out = weights @ v4
     else:
         raise ValueError(f"neighbour_attention: backend must be 'sdpa' or 'math', got {backend!r}")
@@ -175,7 +176,7 @@ def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights
         scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
         scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
         weights = torch.softmax(scores, dim=-1)
-        dropped = F.dropout(weights, p=dropout_p, training=train)  # [c, H, k]
+        dropped = dropout(weights, dropout_p, train)  # [c, H, k]
         outs.append(torch.bmm(dropped.reshape(c * H, 1, k), kv_nbr[1]).reshape(c, H, dh))
         mix = torch.bmm(dropped, pose[s:e])  # [c, H, P]: sum_j w_j p_j
         if train:
@@ -336,10 +337,10 @@ class LocalAttentionLayer(nn.Module):
         self.pose_proj = nn.Sequential(nn.ReLU(), PoseProjection(pose_dim, 2 * d_model))
         self.out_proj = Linear(d_model, d_model)
         self.norm_ffn = nn.LayerNorm(d_model)
-        self.ffn = nn.Sequential(
-            Linear(d_model, ffn_dim), nn.ReLU(inplace=True), nn.Dropout(dropout), Linear(ffn_dim, d_model)
-        )
-        self.drop = nn.Dropout(dropout)
+        # ReLU and dropout as one op (one saved mask); the Identity keeps the second Linear at
+        # index 3, where the state dicts of earlier checkpoints have it
+        self.ffn = nn.Sequential(Linear(d_model, ffn_dim), ReLUDropout(dropout), nn.Identity(), Linear(ffn_dim, d_model))
+        self.drop = Dropout(dropout)
 
     def forward(
         self,

@@ -8,8 +8,31 @@ from torch import nn
 from flows.model.linear import Linear, linear
 
 
+class _MaskedMax(torch.autograd.Function):
+    """masked_max with a backward of three passes over x (amax's spent ~5 there, with a slow bool sum)."""
+
+    @staticmethod
+    def forward(ctx, x, valid):  # noqa: D102 (autograd.Function API)
+        filled = x.masked_fill(~valid[..., None], torch.finfo(x.dtype).min)  # [..., P, C]
+        pooled = filled.amax(dim=-2)  # [..., C]
+        any_valid = valid.any(dim=-1, keepdim=True)  # [..., 1]
+        ctx.save_for_backward(filled, pooled, any_valid)
+        return torch.where(any_valid, pooled, 0.0)
+
+    @staticmethod
+    def backward(ctx, grad):  # noqa: D102 (autograd.Function API)
+        filled, pooled, any_valid = ctx.saved_tensors
+        # amax's gradient: split evenly over the elements equal to the max (padding never is,
+        # unless a polyline has no valid element, whose output and gradient are 0)
+        at_max = torch.eq(filled, pooled[..., None, :], out=torch.empty_like(filled))  # [..., P, C]
+        share = torch.where(any_valid, grad, 0.0) / at_max.sum(dim=-2)  # [..., C]
+        return at_max.mul_(share[..., None, :]), None
+
+
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Max over dim -2 of x [..., P, C] using only elements with valid [..., P]; 0 where none is valid."""
+    if torch.is_grad_enabled() and x.requires_grad and not torch.compiler.is_compiling():
+        return _MaskedMax.apply(x, valid)
     neg = torch.finfo(x.dtype).min
     pooled = x.masked_fill(~valid[..., None], neg).amax(dim=-2)  # [..., C]
     any_valid = valid.any(dim=-1, keepdim=True)  # [..., 1]

@@ -48,8 +48,16 @@ class TemporalRefiner(nn.Module):
         """coarse [R, T, 2], z [R, H] -> refined [R, T, 2]."""
         steps = coarse.shape[1]
         x = coarse.transpose(1, 2)  # [R, 2, T]
-        cond = self.cond(z)[..., None].expand(-1, -1, steps)  # [R, C, T]
-        h = F.gelu(self.conv_in(torch.cat([x, cond], dim=1)))
+        cond = self.cond(z)  # [R, C]
+        if self.conv_in.padding_mode == "replicate":
+            # cond is constant over time, and so is its replicate padding: its part of conv_in is
+            # (sum over the kernel of its weights) cond at every step, one [C, C] product per row
+            # instead of a C-channel convolution over T steps (the same sum, in another order)
+            w = self.conv_in.weight  # [C, 2 + C, kernel]
+            h = self.conv_in._conv_forward(x, w[:, :2], self.conv_in.bias)  # [R, C, T]
+            h = F.gelu(h + F.linear(cond, w[:, 2:].sum(dim=-1))[..., None])
+        else:
+            h = F.gelu(self.conv_in(torch.cat([x, cond[..., None].expand(-1, -1, steps)], dim=1)))
         h = h + F.gelu(self.conv_mid(h))
         return (x + self.conv_out(h)).transpose(1, 2)
 
