@@ -14,7 +14,8 @@ ReLU's output and a mask, and an in-place ReLU on a layer's output made autograd
 activation back in the backward. `dropout` saves its mask as floats (0 or the scale): one multiply
 each way, where torch's bool mask costs a conversion and two multiplies on CPU.
 
-CUDA, torch.compile tracing, p >= 1 and small tensors keep `F.dropout` (a fused kernel there).
+CUDA (for `dropout`; `relu_dropout` runs as here for its memory), torch.compile tracing, p >= 1
+and small tensors keep `F.dropout` (a fused kernel there, saving a bool mask).
 """
 
 from __future__ import annotations
@@ -60,8 +61,8 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.devic
                     out=torch.empty(shape, dtype=dtype, device=device))
 
 
-def _fast_path(x: torch.Tensor, p: float) -> bool:
-    return (x.device.type == "cpu" and x.is_floating_point() and x.numel() >= MIN_ELEMENTS and 0.0 < p < 1.0
+def _fast_path(x: torch.Tensor, p: float, devices: tuple[str, ...] = ("cpu",)) -> bool:
+    return (x.device.type in devices and x.is_floating_point() and x.numel() >= MIN_ELEMENTS and 0.0 < p < 1.0
             and not torch.compiler.is_compiling())
 
 
@@ -120,7 +121,8 @@ def relu_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tens
     if not training or p == 0.0:
         # no mask to draw: an in-place ReLU where autograd does not need x (inference)
         return torch.relu_(x) if not torch.is_grad_enabled() else torch.relu(x)
-    if not _fast_path(x, p):
+    # on CUDA too: there the draws are cheap either way, but ReLU then dropout saves two more tensors
+    if not _fast_path(x, p, ("cpu", "cuda")):
         return F.dropout(torch.relu(x), p, training=True)
     mask, scale = _scaled_mask(x, p)
     if torch.is_grad_enabled() and x.requires_grad:
