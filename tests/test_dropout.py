@@ -137,6 +137,13 @@ def test_small_tensors_and_p_one_use_torch_dropout():
     assert torch.equal(a, b)
     big = torch.randn(MIN_ELEMENTS * 2)
     assert not dropout(big, 1.0, training=True).any()
+    # half precision: torch's kernels scale in float32 (a bf16 scale would round)
+    half = torch.randn(MIN_ELEMENTS * 2).to(torch.bfloat16)
+    for fn, ref in ((dropout, lambda t: F.dropout(t, 0.1, True)), (relu_dropout, lambda t: F.dropout(torch.relu(t), 0.1, True))):
+        torch.manual_seed(6)
+        a = fn(half, 0.1, True)
+        torch.manual_seed(6)
+        assert torch.equal(a, ref(half))
 
 
 def test_inplace_dropout_module_keeps_torch_semantics():

@@ -14,8 +14,9 @@ ReLU's output and a mask, and an in-place ReLU on a layer's output made autograd
 activation back in the backward. `dropout` saves its mask as floats (0 or the scale): one multiply
 each way, where torch's bool mask costs a conversion and two multiplies on CPU.
 
-CUDA (for `dropout`; `relu_dropout` runs as here for its memory), torch.compile tracing, p >= 1
-and small tensors keep `F.dropout` (a fused kernel there, saving a bool mask).
+CUDA (for `dropout`; `relu_dropout` runs as here for its memory), half-precision tensors (bf16-mixed
+training), torch.compile tracing, p >= 1 and small tensors keep `F.dropout` (a fused kernel there,
+saving a bool mask).
 """
 
 from __future__ import annotations
@@ -62,8 +63,10 @@ def keep_mask(shape: torch.Size | tuple[int, ...], p: float, device: torch.devic
 
 
 def _fast_path(x: torch.Tensor, p: float, devices: tuple[str, ...] = ("cpu",)) -> bool:
-    return (x.device.type in devices and x.is_floating_point() and x.numel() >= MIN_ELEMENTS and 0.0 < p < 1.0
-            and not torch.compiler.is_compiling())
+    # float32/64 only: in bf16 or fp16 the scale itself would round (bf16: 1/0.9 by up to 0.4 %), a bias
+    # torch's kernels avoid by scaling in float32
+    return (x.device.type in devices and x.dtype in (torch.float32, torch.float64) and x.numel() >= MIN_ELEMENTS
+            and 0.0 < p < 1.0 and not torch.compiler.is_compiling())
 
 
 class _ScaledMask(torch.autograd.Function):
