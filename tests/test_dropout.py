@@ -58,17 +58,20 @@ def test_keep_mask_shapes_and_seed():
     assert as_float.dtype == torch.float32 and torch.equal(as_float, a.float())
 
 
-def test_dropout_is_x_times_mask_over_keep_probability():
+@pytest.mark.parametrize("fn, definition, derivative", [
+    (dropout, lambda x, m: x * m, lambda x, m: m),  # x times the keep mask over the keep probability
+    (relu_dropout, lambda x, m: torch.relu(x * m), lambda x, m: m * (x > 0)),  # ReLU, then the same mask
+])
+def test_values_and_gradients_are_the_definition_under_the_same_mask(fn, definition, derivative):
     x = torch.randn(64, 1024, requires_grad=True)
     p = 0.1
     torch.manual_seed(5)
-    out = dropout(x, p, training=True)
+    out = fn(x, p, training=True)
     torch.manual_seed(5)
-    keep = keep_mask(x.shape, p)
-    scale = 1.0 / keep_probability(p)
-    assert torch.equal(out, x.detach() * (keep.float() * scale))
+    m = keep_mask(x.shape, p).float() * (1.0 / keep_probability(p))  # 0 or the scale
+    assert torch.equal(out, definition(x.detach(), m))
     out.backward(torch.ones_like(out))
-    assert torch.equal(x.grad, keep.float() * scale)
+    assert torch.equal(x.grad, derivative(x.detach(), m))
 
 
 def test_dropout_is_unbiased():
@@ -80,19 +83,6 @@ def test_dropout_is_unbiased():
     assert values[1].item() == pytest.approx(2.0 / keep_probability(0.3), rel=1e-6)
     q = keep_probability(0.3)
     assert abs(out.mean().item() - 2.0) < 5 * 2.0 / q * math.sqrt(q * (1 - q) / x.numel())
-
-
-def test_relu_dropout_matches_relu_then_the_same_mask():
-    x = torch.randn(32, 2048, requires_grad=True)
-    p = 0.1
-    torch.manual_seed(9)
-    out = relu_dropout(x, p, training=True)
-    torch.manual_seed(9)
-    keep = keep_mask(x.shape, p)
-    scale = 1.0 / keep_probability(p)
-    assert torch.equal(out, torch.relu(x.detach() * (keep.float() * scale)))
-    out.backward(torch.ones_like(out))
-    assert torch.equal(x.grad, (keep & (x.detach() > 0)).float() * scale)
 
 
 def test_relu_dropout_saves_only_its_output():

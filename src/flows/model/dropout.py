@@ -2,8 +2,8 @@
 
 On CPU `F.dropout` draws one Bernoulli variate per element through mt19937: ~9 ns per element
 here, 27 ms for one [3061, 1024] FFN activation, ~7 % of a paper-config training step. A keep
-mask from 16-bit uniform integers, four per 64-bit draw, cost 6.3 ms for the same tensor
-(docs/decisions.md, "Dropout masks"). The keep probability is then a multiple of 2^-16
+mask from 16-bit uniform integers, four per 64-bit draw, cost ~5 ms for the same tensor
+(docs/decisions.md, "The training step's elementwise work"). The keep probability is then a multiple of 2^-16
 (`keep_probability`: 0.899994 for p = 0.1) and the kept values are scaled by its inverse, so the
 output is unbiased exactly as torch's is; the masks are other draws of the same law, from the
 same seeded generator (`torch.manual_seed` makes them reproducible).
@@ -69,20 +69,6 @@ def _fast_path(x: torch.Tensor, p: float, devices: tuple[str, ...] = ("cpu",)) -
             and 0.0 < p < 1.0 and not torch.compiler.is_compiling())
 
 
-class _ScaledMask(torch.autograd.Function):
-    """y = x * m for a fixed float mask m (0 or the keep scale), saving m."""
-
-    @staticmethod
-    def forward(ctx, x, mask):  # noqa: D102 (autograd.Function API)
-        ctx.save_for_backward(mask)
-        return x * mask
-
-    @staticmethod
-    def backward(ctx, grad):  # noqa: D102 (autograd.Function API)
-        (mask,) = ctx.saved_tensors
-        return grad * mask, None
-
-
 class _ReLUScaledMask(torch.autograd.Function):
     """y = relu(x * m) for a fixed mask m >= 0 taking the values 0 and `scale`, saving y only.
 
@@ -114,9 +100,7 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
     if not _fast_path(x, p):
         return F.dropout(x, p, training=True)
     mask, _ = _scaled_mask(x, p)
-    if torch.is_grad_enabled() and x.requires_grad:
-        return _ScaledMask.apply(x, mask)
-    return x * mask
+    return x * mask  # autograd saves only the mask (x's gradient is grad * mask)
 
 
 def relu_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
@@ -128,9 +112,7 @@ def relu_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tens
     if not _fast_path(x, p, ("cpu", "cuda")):
         return F.dropout(torch.relu(x), p, training=True)
     mask, scale = _scaled_mask(x, p)
-    if torch.is_grad_enabled() and x.requires_grad:
-        return _ReLUScaledMask.apply(x, mask, scale)
-    return torch.mul(x, mask).relu_()
+    return _ReLUScaledMask.apply(x, mask, scale)
 
 
 class Dropout(nn.Dropout):

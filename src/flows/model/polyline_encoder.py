@@ -8,14 +8,18 @@ from torch import nn
 from flows.model.linear import Linear, linear
 
 
+def _masked_pool(x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """x with padding at the dtype's minimum [..., P, C], its max over P [..., C], and valid.any [..., 1]."""
+    filled = x.masked_fill(~valid[..., None], torch.finfo(x.dtype).min)
+    return filled, filled.amax(dim=-2), valid.any(dim=-1, keepdim=True)
+
+
 class _MaskedMax(torch.autograd.Function):
     """masked_max with a backward of three passes over x (amax's spent ~5 there, with a slow bool sum)."""
 
     @staticmethod
     def forward(ctx, x, valid):  # noqa: D102 (autograd.Function API)
-        filled = x.masked_fill(~valid[..., None], torch.finfo(x.dtype).min)  # [..., P, C]
-        pooled = filled.amax(dim=-2)  # [..., C]
-        any_valid = valid.any(dim=-1, keepdim=True)  # [..., 1]
+        filled, pooled, any_valid = _masked_pool(x, valid)
         ctx.save_for_backward(filled, pooled, any_valid)
         return torch.where(any_valid, pooled, 0.0)
 
@@ -31,12 +35,10 @@ class _MaskedMax(torch.autograd.Function):
 
 def masked_max(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Max over dim -2 of x [..., P, C] using only elements with valid [..., P]; 0 where none is valid."""
-    if torch.is_grad_enabled() and x.requires_grad and not torch.compiler.is_compiling():
-        return _MaskedMax.apply(x, valid)
-    neg = torch.finfo(x.dtype).min
-    pooled = x.masked_fill(~valid[..., None], neg).amax(dim=-2)  # [..., C]
-    any_valid = valid.any(dim=-1, keepdim=True)  # [..., 1]
-    return torch.where(any_valid, pooled, torch.zeros_like(pooled))
+    if torch.compiler.is_compiling():
+        _, pooled, any_valid = _masked_pool(x, valid)  # plain ops: the compiler differentiates them itself
+        return torch.where(any_valid, pooled, 0.0)
+    return _MaskedMax.apply(x, valid)
 
 
 class PooledConcatLinear(Linear):
