@@ -60,7 +60,8 @@ def test_inference_blocks_equal_one_pass(monkeypatch):
     with torch.enable_grad():  # autograd on: one pass everywhere
         ref = enc(batch)
     monkeypatch.setattr(local_attention, "_ROW_BLOCK", 5)
-    monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 3 * 24 * 4)  # kNN in blocks of 4 queries
+    monkeypatch.setattr(local_attention, "_KNN_BLOCK_ELEMENTS", 3 * 24 * 4)  # kNN in blocks of 4 queries
+    monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 3 * 24 * 4)  # attention chunks of a few tokens
     monkeypatch.setattr(encoder_module, "_POLYLINE_BLOCK", 3)
     with torch.no_grad():
         out = enc(batch)

@@ -16,9 +16,16 @@ ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
 # token is its own attention batch here, so long inputs are split into chunks of this size.
 _SDPA_MAX_BATCH = 32768
-# Elements of one gathered key/value block of the factored attention (16 MiB of float32: under
-# glibc's largest mmap threshold, 32 MiB, and few chunks, so few small ops on many-thread machines).
-_GATHER_CHUNK_ELEMENTS = 1 << 22
+# Elements of one gathered key/value block of the factored attention on CPU: 4 MiB of float32, so
+# the block, and in the backward the two blocks of outer products as large, stay in the cache from
+# the op that writes them to the ones that read them (16 MiB blocks, which went out to memory, ran a
+# paper-config training step ~6 % slower: docs/decisions.md, "Cache-sized attention chunks").
+_GATHER_CHUNK_ELEMENTS = 1 << 20
+# The same on CUDA: 16 MiB, fewer chunks and so fewer kernel launches.
+_GATHER_CHUNK_ELEMENTS_CUDA = 1 << 22
+# Elements of one block of kNN distances [B, queries, Lk] (16 MiB of float32: under glibc's largest
+# mmap threshold, 32 MiB, and few blocks, so few small ops on many-thread machines).
+_KNN_BLOCK_ELEMENTS = 1 << 22
 # Rows of the per-token blocks of inference (row_blocks): the paper config's FFN hidden of 2048 rows is 8 MiB.
 _ROW_BLOCK = 2048
 
@@ -54,7 +61,7 @@ def nearest_valid(
     if k < 1:
         raise ValueError(f"nearest_valid: k must be >= 1, got {k}")
     B, Lq, Lk = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
-    block = max(1, _GATHER_CHUNK_ELEMENTS // max(1, B * Lk))  # queries per block: [B, block, Lk] distances of <= 16 MiB
+    block = max(1, _KNN_BLOCK_ELEMENTS // max(1, B * Lk))  # queries per block: [B, block, Lk] distances of <= 16 MiB
     if Lq > block and not torch.compiler.is_compiling():
         parts = [nearest_valid(query_xy[:, s:s + block], key_xy, key_mask, k) for s in range(0, Lq, block)]
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
@@ -144,8 +151,10 @@ def _chunk_rows(flat: torch.Tensor, heads: int) -> torch.Tensor:
     return flat[None, :, None, :] * (2 * heads) + part
 
 
-def _chunk_size(k: int, dh: int, heads: int) -> int:
-    return max(1, _GATHER_CHUNK_ELEMENTS // (k * 2 * heads * dh))
+def _chunk_size(k: int, dh: int, heads: int, device: torch.device) -> int:
+    """Query tokens per chunk of the attention core: a gathered [2, c * heads, k, dh] block of the device's size."""
+    elements = _GATHER_CHUNK_ELEMENTS if device.type == "cpu" else _GATHER_CHUNK_ELEMENTS_CUDA
+    return max(1, elements // (k * 2 * heads * dh))
 
 
 def _gather_block(kv: torch.Tensor, rows: torch.Tensor, buffer: torch.Tensor | None) -> torch.Tensor:
@@ -164,7 +173,7 @@ def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights
     """Forward of the attention core chunk by chunk -> (out, mix, weights or None, dropped weights or None)."""
     n, H, dh = q.shape
     k = flat.shape[1]
-    chunk = _chunk_size(k, dh, H) if chunk is None else chunk
+    chunk = _chunk_size(k, dh, H, q.device) if chunk is None else chunk
     train = dropout_p > 0.0 if train is None else train  # a bool given by compiled callers (never symbolic)
     buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
     outs, mixes, weights_all, dropped_all = [], [], [], []
@@ -219,7 +228,7 @@ class _NeighbourMix(torch.autograd.Function):
         q, q_pose, kv, pose, flat, weights, dropped = ctx.saved_tensors
         n, H, dh = q.shape
         k, P = flat.shape[1], pose.shape[-1]
-        chunk = _chunk_size(k, dh, H)
+        chunk = _chunk_size(k, dh, H, q.device)
         buffer = kv.new_empty(2 * min(chunk, n) * H * k, dh) if n > chunk else None
         grad_q = torch.empty_like(q)
         grad_q_pose = torch.empty_like(q_pose)
