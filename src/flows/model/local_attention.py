@@ -161,8 +161,8 @@ def _gather_block(kv: torch.Tensor, rows: torch.Tensor, buffer: torch.Tensor | N
     """kv rows [R] -> [R, dh], into `buffer` (reused across chunks) where given."""
     if buffer is None or torch.compiler.is_compiling():
         return kv.index_select(0, rows)
-    # A fresh 16 MiB output costs ~2x the copy itself in first-touch page faults; reusing one
-    # buffer across chunks keeps it resident.
+    # A fresh output block cost ~2x the copy itself in first-touch page faults (measured with the
+    # 16 MiB blocks of the time); reusing one buffer across chunks keeps it resident.
     out = buffer[: rows.numel()]
     torch.index_select(kv, 0, rows, out=out)
     return out
