@@ -58,9 +58,8 @@ class PooledConcatLinear(Linear):
 
 def _point_layer(in_dim: int, out_dim: int, linear: type[Linear] = Linear) -> nn.Module:
     # LayerNorm (not BatchNorm as in MTR): per-element statistics keep padding from
-    # influencing valid polylines. The ReLU runs in place on the norm's output, which no backward
-    # reads (LayerNorm saves its input and statistics): one [.., P, C] tensor fewer to allocate.
-    return nn.Sequential(linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU(inplace=True))
+    # influencing valid polylines.
+    return nn.Sequential(linear(in_dim, out_dim), nn.LayerNorm(out_dim), nn.ReLU())
 
 
 class PolylineEncoder(nn.Module):
