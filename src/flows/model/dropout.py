@@ -21,6 +21,8 @@ saving a bool mask).
 
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -43,9 +45,7 @@ def keep_probability(p: float) -> float:
 
 def _uniform_levels(shape: torch.Size | tuple[int, ...], device: torch.device | str) -> torch.Tensor:
     """Independent uniform integers in [-2^15, 2^15) of `shape` (int16), four per 64-bit draw."""
-    n = 1
-    for size in shape:
-        n *= int(size)
+    n = math.prod(shape)
     # full-range 64-bit words: random_ with from = int64 min and no upper bound
     words = torch.empty((n + 3) // 4, dtype=torch.int64, device=device).random_(-(1 << 63), None)
     return words.view(torch.int16)[:n].view(shape)
@@ -104,7 +104,10 @@ def dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
 
 
 def relu_dropout(x: torch.Tensor, p: float, training: bool = True) -> torch.Tensor:
-    """dropout(relu(x), p, training), saving only its output for the backward; x any shape."""
+    """dropout(relu(x), p, training), saving only its output for the backward; x any shape.
+
+    Without autograd and with no mask to draw (eval, p = 0) the ReLU runs in place: x is overwritten.
+    """
     if not training or p == 0.0:
         # no mask to draw: an in-place ReLU where autograd does not need x (inference)
         return torch.relu_(x) if not torch.is_grad_enabled() else torch.relu(x)

@@ -346,8 +346,8 @@ class LocalAttentionLayer(nn.Module):
         self.pose_proj = nn.Sequential(nn.ReLU(), PoseProjection(pose_dim, 2 * d_model))
         self.out_proj = Linear(d_model, d_model)
         self.norm_ffn = nn.LayerNorm(d_model)
-        # ReLU and dropout as one op (one saved mask); the Identity keeps the second Linear at
-        # index 3, where the state dicts of earlier checkpoints have it
+        # ReLU and dropout as one op (it saves only its output, no mask); the Identity keeps the
+        # second Linear at index 3, where the state dicts of earlier checkpoints have it
         self.ffn = nn.Sequential(Linear(d_model, ffn_dim), ReLUDropout(dropout), nn.Identity(), Linear(ffn_dim, d_model))
         self.drop = Dropout(dropout)
 
