@@ -44,22 +44,37 @@ class TemporalRefiner(nn.Module):
         nn.init.zeros_(self.conv_out.weight)
         nn.init.zeros_(self.conv_out.bias)
 
+    def _conv(self, h: torch.Tensor, conv: nn.Conv1d, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """h [R, 1, T, C_in] -> conv(h) [R, 1, T, C_out], both time-major (channels last in memory)."""
+        weight = conv.weight if weight is None else weight  # [C_out, C_in, kernel]
+        pad = conv.kernel_size[0] // 2
+        if conv.padding_mode == "replicate":
+            h = torch.cat([h[:, :, :1].expand(-1, -1, pad, -1), h, h[:, :, -1:].expand(-1, -1, pad, -1)], dim=2)
+            padding: tuple[int, int] = (0, 0)
+        else:
+            padding = (0, pad)
+        # A 2D convolution over [R, C, 1, T] in channels-last memory reads and writes the time-major
+        # layout directly; Conv1d's [R, C, T] makes oneDNN reorder every input and output (~2x slower).
+        out = F.conv2d(h.permute(0, 3, 1, 2), weight[:, :, None].contiguous(memory_format=torch.channels_last),
+                       conv.bias, padding=padding)
+        return out.permute(0, 2, 3, 1)
+
     def forward(self, coarse: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """coarse [R, T, 2], z [R, H] -> refined [R, T, 2]."""
         steps = coarse.shape[1]
-        x = coarse.transpose(1, 2)  # [R, 2, T]
+        x = coarse[:, None]  # [R, 1, T, 2]
         cond = self.cond(z)  # [R, C]
         if self.conv_in.padding_mode == "replicate":
             # cond is constant over time, and so is its replicate padding: its part of conv_in is
             # (sum over the kernel of its weights) cond at every step, one [C, C] product per row
             # instead of a C-channel convolution over T steps (the same sum, in another order)
             w = self.conv_in.weight  # [C, 2 + C, kernel]
-            h = self.conv_in._conv_forward(x, w[:, :2], self.conv_in.bias)  # [R, C, T]
-            h = F.gelu(h + F.linear(cond, w[:, 2:].sum(dim=-1))[..., None])
+            h = self._conv(x, self.conv_in, w[:, :2]) + F.linear(cond, w[:, 2:].sum(dim=-1))[:, None, None]
         else:
-            h = F.gelu(self.conv_in(torch.cat([x, cond[..., None].expand(-1, -1, steps)], dim=1)))
-        h = h + F.gelu(self.conv_mid(h))
-        return (x + self.conv_out(h)).transpose(1, 2)
+            h = self._conv(torch.cat([x, cond[:, None, None].expand(-1, 1, steps, -1)], dim=-1), self.conv_in)
+        h = F.gelu(h)  # [R, 1, T, C]
+        h = h + F.gelu(self._conv(h, self.conv_mid))
+        return coarse + self._conv(h, self.conv_out)[:, 0]
 
 
 class LearnedPrior(nn.Module):
