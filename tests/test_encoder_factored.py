@@ -151,3 +151,22 @@ def test_polyline_encoder_matches_concatenating_reference():
     x = enc.post(torch.cat([x, pooled[..., None, :].expand_as(x)], dim=-1))
     ref = enc.out(masked_max(x, valid)) * valid.any(-1, keepdim=True).double()
     torch.testing.assert_close(enc(feats, valid), ref, atol=1e-12, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_polyline_encoder_inference_path_equals_the_autograd_path(dtype):
+    """Without autograd the encoder runs in place (ReLUs, zeroed padding for the pools): same values,
+    garbage in padding and polylines with no valid element included."""
+    torch.manual_seed(0)
+    enc = PolylineEncoder(7, 12, 10, num_layers=4).to(dtype)
+    g = torch.Generator().manual_seed(2)
+    feats = torch.randn(3, 9, 6, 7, generator=g).to(dtype)
+    valid = torch.rand(3, 9, 6, generator=g) > 0.4
+    valid[0, 1] = False
+    feats[~valid] = float("nan")  # padding must never reach a value
+    expect = enc(feats, valid)
+    assert expect.requires_grad and torch.isfinite(expect).all()
+    with torch.no_grad():
+        got = enc(feats, valid)
+    assert torch.equal(got, expect.detach())
+    assert torch.equal(got[0, 1], torch.zeros_like(got[0, 1]))

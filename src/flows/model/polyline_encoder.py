@@ -94,6 +94,8 @@ class PolylineEncoder(nn.Module):
             )
         # Garbage in invalid elements must not reach anything: zero them before the MLP.
         x = features.to(self.pre[0][0].weight.dtype).masked_fill(~valid[..., None], 0.0)
+        if not torch.is_grad_enabled() and not torch.compiler.is_compiling():
+            return self._infer(x, valid)
         x = self.pre(x)  # [B, S, P, H]
         if len(self.post) > 0:
             pooled = masked_max(x, valid)  # [B, S, H]
@@ -102,3 +104,26 @@ class PolylineEncoder(nn.Module):
             x = self.post[1:](first[1:](x))
         token = self.out(masked_max(x, valid))  # [B, S, out_dim]
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)
+
+    def _infer(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """forward's values without autograd, in place where nothing reads the overwritten tensor again."""
+        keep = valid[..., None].to(x.dtype)  # [B, S, P, 1]
+
+        def pool(x: torch.Tensor) -> torch.Tensor:
+            # every point layer ends in a ReLU: with x >= 0, zeroing the padding leaves the max over the
+            # valid elements (0 where none is), as masked_max; mul_ by a 0/1 mask vectorises, a
+            # broadcast masked_fill does not (~10x slower on CPU)
+            return x.mul_(keep).amax(dim=-2)  # [B, S, H]
+
+        def point_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+            for linear, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
+                x = torch.relu_(norm(linear(x)))
+            return x
+
+        x = point_layers(self.pre, x)  # [B, S, P, H]
+        if len(self.post) > 0:
+            first = self.post[0]
+            x = torch.relu_(first[1](first[0].forward_pooled(x, pool(x))))
+            x = point_layers(self.post[1:], x)
+        token = self.out(pool(x))  # [B, S, out_dim]
+        return token.mul_(valid.any(dim=-1, keepdim=True).to(token.dtype))
