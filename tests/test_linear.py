@@ -174,3 +174,30 @@ def test_small_products_keep_the_blas(monkeypatch):
     x = torch.randn(rows_at_threshold, in_features)
     torch.testing.assert_close(linear(x, w, None, "onednn"), F.linear(x, w), **TOL)
     assert calls[0] == 1
+
+
+@needs_onednn
+@pytest.mark.parametrize("bias", [True, False])
+def test_forward_relu_equals_relu_of_the_layer(bias, monkeypatch):
+    """Linear.forward_relu: one oneDNN call with a fused ReLU without autograd, the same values as relu(layer(x));
+    with autograd, relu(layer(x)) and its gradients; linear_relu falls back to relu(layer(x)) for other layers."""
+    from flows.model.linear import linear_relu
+
+    torch.manual_seed(0)
+    layer = Linear(13, 11, bias=bias)
+    x = torch.randn(4, 7, 13)
+    calls = _count_onednn_calls(monkeypatch)
+    with torch.no_grad():
+        fused = layer.forward_relu(x)
+        assert calls[0] == 1  # the ReLU rode along with the product
+        expect = torch.relu(layer(x))
+    assert (expect == 0).any() and (expect > 0).any()
+    assert torch.equal(fused, expect)
+    got, got_grads = _grads(lambda x, w: linear(x, w, layer.bias, "onednn", relu=True), x, layer.weight)
+    ref, ref_grads = _grads(lambda x, w: torch.relu(F.linear(x, w, layer.bias)), x, layer.weight)
+    torch.testing.assert_close(got, ref, **TOL)
+    for a, b in zip(got_grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, **TOL)
+    other = nn.Linear(13, 11)
+    assert torch.equal(linear_relu(other, x), torch.relu(other(x)))
+    assert torch.equal(linear_relu(layer, x), layer.forward_relu(x))

@@ -235,7 +235,7 @@ class SceneEncoder(nn.Module):
         """relu(neighbor_pose(rel)) for rel [1, n, k, 5] -> [1, n, k, H_pose], _ROW_BLOCK tokens at a time (same
         values): its MLP's hidden tensors are the size of the output each (~50 MiB for a batch of 16 real scenes)."""
         _, n, k, f = rel.shape
-        act = row_blocks(lambda t: torch.relu(self.neighbor_pose(t)), rel.reshape(n * k, f),
+        act = row_blocks(lambda t: self.neighbor_pose(t, relu=True), rel.reshape(n * k, f),
                          rows=local_attention._ROW_BLOCK * k)  # [n * k, H_pose], token-major
         return act.reshape(1, n, k, -1)
 

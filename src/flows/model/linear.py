@@ -56,9 +56,9 @@ def _dense(m: torch.Tensor) -> torch.Tensor:
     return m if m.is_contiguous() or m.t().is_contiguous() else m.contiguous()
 
 
-def _product(x2d: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """x2d [R, in] @ weight [out, in]^T + bias -> [R, out] by oneDNN."""
-    return torch.ops.mkldnn._linear_pointwise(_dense(x2d), _dense(weight), bias, "none", [], "")
+def _product(x2d: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, post_op: str = "none") -> torch.Tensor:
+    """x2d [R, in] @ weight [out, in]^T + bias -> [R, out] by oneDNN, `post_op` ("none", "relu") applied on the way out."""
+    return torch.ops.mkldnn._linear_pointwise(_dense(x2d), _dense(weight), bias, post_op, [], "")
 
 
 class _OneDNNLinear(torch.autograd.Function):
@@ -97,16 +97,22 @@ def _onednn_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
             and not torch.compiler.is_compiling())
 
 
-def linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn") -> torch.Tensor:
-    """F.linear(x, weight, bias) for x [..., in], weight [out, in] -> [..., out], by oneDNN where `cpu_gemm` says and it applies."""
+def linear(
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn", relu: bool = False
+) -> torch.Tensor:
+    """F.linear(x, weight, bias) (relu: then ReLU) for x [..., in], weight [out, in] -> [..., out], by oneDNN where
+    `cpu_gemm` says and it applies; without autograd the ReLU is fused into oneDNN's product."""
     # the size test first: most of a small model's calls end there, at F.linear's own cost
     if 2 * x.numel() * weight.shape[0] < ONEDNN_MIN_FLOPS or cpu_gemm != "onednn" or not _onednn_applies(x, weight):
-        return F.linear(x, weight, bias)
+        y = F.linear(x, weight, bias)
+        return torch.relu(y) if relu else y
     x2d = x.reshape(-1, x.shape[-1])
     if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
         y = _OneDNNLinear.apply(x2d, weight, bias)
+        y = torch.relu(y) if relu else y
     else:
-        y = _product(x2d, weight, bias)
+        # a fused ReLU saves a pass over the output and its fresh allocation (page faults on a large one)
+        y = _product(x2d, weight, bias, "relu" if relu else "none")
     return y.reshape(*x.shape[:-1], weight.shape[0])
 
 
@@ -121,6 +127,15 @@ class Linear(nn.Linear):
             return F.linear(x, self.weight, self.bias)  # small: no further tests (a call of nn.Linear's cost)
         return linear(x, self.weight, self.bias, self.cpu_gemm)
 
+    def forward_relu(self, x: torch.Tensor) -> torch.Tensor:
+        """relu(self(x)) [..., out], the ReLU fused into the oneDNN product where one runs without autograd."""
+        return linear(x, self.weight, self.bias, self.cpu_gemm, relu=True)
+
+
+def linear_relu(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """relu(layer(x)): fused where `layer` is a Linear, plain for any other layer (a stacked ensemble's)."""
+    return layer.forward_relu(x) if isinstance(layer, Linear) else torch.relu(layer(x))
+
 
 def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
     """Set `cpu_gemm` on every Linear of `model` -> how many layers it set."""
@@ -132,4 +147,4 @@ def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
     return len(layers)
 
 
-__all__ = ["CPU_GEMMS", "ONEDNN_MIN_FLOPS", "Linear", "linear", "onednn_available", "set_cpu_gemm"]
+__all__ = ["CPU_GEMMS", "ONEDNN_MIN_FLOPS", "Linear", "linear", "linear_relu", "onednn_available", "set_cpu_gemm"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from flows.model.linear import Linear, linear
+from flows.model.linear import Linear, linear, linear_relu
 
 
 def _masked_pool(x: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -125,5 +125,6 @@ class PolylineEncoder(nn.Module):
             first = self.post[0]
             x = torch.relu_(first[1](first[0].forward_pooled(x, pool(x))))
             x = point_layers(self.post[1:], x)
-        token = self.out(pool(x))  # [B, S, out_dim]
+        first, _, last = self.out  # Linear, ReLU, Linear
+        token = last(linear_relu(first, pool(x)))  # [B, S, out_dim]
         return token.mul_(valid.any(dim=-1, keepdim=True).to(token.dtype))
