@@ -67,3 +67,19 @@ def test_inference_blocks_equal_one_pass(monkeypatch):
         out = enc(batch)
     for name in ("tokens", "target_context", "memory", "pool", "pool_mask", "memory_mask"):
         torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=1e-12, rtol=1e-12)
+
+
+@pytest.mark.parametrize("pack_tokens", [True, False])
+def test_attention_backends_compute_the_same_encoder(pack_tokens):
+    """Every layer's pose projection starts with a ReLU, so the encoder hands both kinds of layer relu(pose) (fused
+    into the pose MLP): the factored and the materialised layers compute the same tokens, with and without autograd."""
+    torch.manual_seed(0)
+    factored = SceneEncoder(**TINY, pack_tokens=pack_tokens, attention_backend="factored").double().eval()
+    math_ = SceneEncoder(**TINY, pack_tokens=pack_tokens, attention_backend="math").double().eval()
+    math_.load_state_dict(factored.state_dict())
+    batch = _padded_batch(3)
+    for grad in (True, False):
+        with torch.set_grad_enabled(grad):
+            a, b = factored(batch), math_(batch)
+        for name in ("tokens", "memory", "pool"):
+            torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-10, rtol=1e-10)

@@ -179,8 +179,8 @@ class SceneEncoder(nn.Module):
         token_mask = geometry.token_mask  # [B, L]
         tokens = torch.cat([agent_tok, map_tok], dim=1)  # [B, L, D]
         tokens = tokens * token_mask[..., None].to(tokens.dtype)
-        pose_feat = self.neighbor_pose(geometry.nbr_rel_pose)  # [B, L, k, H_pose]
-        pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
+        # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
+        pose_feat = pose_act = self.neighbor_pose(geometry.nbr_rel_pose, relu=True)  # [B, L, k, H_pose]
         for layer in self.layers:
             tokens = layer(tokens, geometry.nbr_index, geometry.nbr_valid, pose_feat, token_mask, pose_act=pose_act)
         return self.final_norm(tokens) * token_mask[..., None].to(tokens.dtype)  # [B, L, D]
@@ -213,11 +213,11 @@ class SceneEncoder(nn.Module):
         nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)][None]  # [1, n, k] packed
         nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)[None]  # [1, n, k]
         rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)[None]  # [1, n, k, 5]
+        # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
         if self._pose_blocks(rel):
-            pose_feat = pose_act = self._pose_act_blocks(rel)  # (the factored layers read only pose_act)
+            pose_feat = pose_act = self._pose_act_blocks(rel)
         else:
-            pose_feat = self.neighbor_pose(rel)  # [1, n, k, H_pose]
-            pose_act = torch.relu(pose_feat)  # the first op of every layer's pose_proj, shared
+            pose_feat = pose_act = self.neighbor_pose(rel, relu=True)  # [1, n, k, H_pose]
         ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
         for layer in self.layers:
             tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act)
