@@ -49,7 +49,10 @@ class PathMemory(nn.Module):
         wp = traj_m.index_select(3, self.waypoint_steps)  # [B, N, Q, W, 2]
         pxy = pool_pose[..., :2]  # [B, N, P, 2]
         with torch.no_grad():
-            d2 = (wp[:, :, :, :, None, :] - pxy[:, :, None, None]).square().sum(-1)  # [B, N, Q, W, P]
+            # x and y apart: the same sums as .square().sum(-1), without a reduction over a size-2 axis (~10x slower)
+            dx = wp[:, :, :, :, None, 0] - pxy[:, :, None, None, :, 0]  # [B, N, Q, W, P]
+            dy = wp[:, :, :, :, None, 1] - pxy[:, :, None, None, :, 1]
+            d2 = dx * dx + dy * dy
             d2 = d2.masked_fill(~pool_mask[:, :, None, None], float("inf"))
             dist2, idx = d2.topk(k, dim=-1, largest=False)  # [B, N, Q, W, k]
             valid = torch.isfinite(dist2).reshape(B, N, Q, W * k)
