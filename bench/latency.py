@@ -150,12 +150,15 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
         RealSizeScenes,
         best_rates,
         checkout_path,
+        keep_freed_memory_if_any,
         matmul_rates,
+        minor_faults,
         op_table,
     )
 
     from flows.data.collate import collate_scenes
 
+    heap = keep_freed_memory_if_any()  # as the `flows` command does at start (the baseline's code may lack it)
     cfg = to_dict(load_config(checkout_path(CONFIGS[name])))
     scenes = RealSizeScenes(int(cfg["data"]["max_agents"]), int(cfg["data"]["max_map"]))
     torch.manual_seed(0)
@@ -170,6 +173,9 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
                                   repeats)
         flops1 = sum(count_flops(lambda b=b: model.predict(b)) for b in singles)
         flops16 = count_flops(lambda: model.predict(big))
+        faults = minor_faults()
+        model.predict(big)
+        faults = minor_faults() - faults
     rates = best_rates(rates, matmul_rates())
     mm = max(rates.values())  # fractions are of the faster CPU GEMM (the rate this machine can reach)
     best = {k: min(v) / batch for k, v in times.items()}
@@ -187,6 +193,8 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
         # the useful work is the unpadded (batch-1) FLOPs: padded FLOPs are waste, not throughput
         "matmul_fraction_b16": flops1 / (best["b16"] * batch * 1e-3) / 1e9 / mm,
         "matmul_fraction_b1": flops1 / (best["b1"] * batch * 1e-3) / 1e9 / mm,
+        "allocator": heap,
+        "minor_page_faults_per_b16_pass": faults,
     }
     if with_profile:
         from torch.profiler import ProfilerActivity, profile
@@ -256,6 +264,9 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
             "baseline_matmul_fraction_b16": flops / (best["baseline"]["ms_per_scene_b16"] * 1e-3) / mm,
             "ms_per_scene_median": {"current": [r["ms_per_scene_median"] for r in cur],
                                     "baseline": [r["ms_per_scene_median"] for r in bas]},
+            "allocator": {"current": cur[0].get("allocator"), "baseline": bas[0].get("allocator")},
+            "minor_page_faults_per_b16_pass": {"current": [r.get("minor_page_faults_per_b16_pass") for r in cur],
+                                               "baseline": [r.get("minor_page_faults_per_b16_pass") for r in bas]},
             "profile_table_b16": next((r["profile_table_b16"] for r in cur if "profile_table_b16" in r), None),
         }
     return report

@@ -157,6 +157,22 @@ def export_baseline(commit: str, dest: Path) -> dict:
     return {"commit": full, "root": str(dest), "pythonpath": f"{dest / 'src'}{os.pathsep}{dest}"}
 
 
+def keep_freed_memory_if_any() -> dict:
+    """flows.allocator.keep_freed_memory() where the imported flows has it (the `flows` command calls it at start)."""
+    try:
+        from flows.allocator import keep_freed_memory
+    except ImportError:
+        return {"applied": False, "reason": "this checkout has no flows.allocator"}
+    return keep_freed_memory()
+
+
+def minor_faults() -> int:
+    """Minor page faults of this process so far (a fresh page touched for the first time)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+
+
 def matmul_rates(n: int = 1024, repeats: int = 5) -> dict[str, float]:
     """Achieved GFLOP/s of a plain fp32 n x n product on this machine (best of `repeats`), per CPU GEMM:
     "blas" (`a @ b`, the BLAS torch was built with) and, where this torch has it, "onednn" (the

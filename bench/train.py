@@ -206,7 +206,9 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         SavedActivations,
         best_rates,
         checkout_path,
+        keep_freed_memory_if_any,
         matmul_rates,
+        minor_faults,
         op_table,
     )
     from torch.utils.flop_counter import FlopCounterMode
@@ -215,6 +217,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     from flows.data.collate import collate_scenes
     from flows.train import build_module
 
+    heap = keep_freed_memory_if_any()  # as `flows fit` does at start (the baseline's code may lack it)
     path, extra = CONFIGS[name]
     cfg = load_config(checkout_path(path), [*extra, "optim.total_steps=100000", "optim.warmup_steps=0"])
 
@@ -228,14 +231,15 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     samples = scenes.samples(n_batches * batch_size, seed)
     batches = [collate_scenes(samples[i * batch_size:(i + 1) * batch_size]) for i in range(n_batches)]
     mm_before = matmul_rates()
-    wall, cpu = [], []
+    wall, cpu, faults = [], [], []
     for i, batch in enumerate(batches):
         torch.manual_seed(seed * 1000 + i)  # the same draws (pairs, dropout) for every checkout at step i
-        w0, c0 = time.perf_counter(), time.thread_time()
+        w0, c0, f0 = time.perf_counter(), time.thread_time(), minor_faults()
         _full_step(module, batch, opt, sched)
         if i >= warmup:
             wall.append(time.perf_counter() - w0)
             cpu.append(time.thread_time() - c0)
+            faults.append(minor_faults() - f0)
     mm_after = matmul_rates()
     mm_by_gemm = {k: round(v, 1) for k, v in best_rates(mm_before, mm_after).items()}
     probe = batches[warmup]
@@ -267,6 +271,8 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         },
         "step_s": [round(x, 4) for x in wall],
         "step_cpu_s": [round(x, 4) for x in cpu],
+        "minor_page_faults_per_step": faults,
+        "allocator": heap,
         # fractions are of the faster CPU GEMM (the rate this machine can reach), both recorded
         "matmul_gflops_fp32_1024": max(mm_by_gemm.values()),
         "matmul_gflops_fp32_1024_by_gemm": mm_by_gemm,
@@ -373,6 +379,9 @@ def real_size_ab(tmp: Path, names: list[str], args) -> dict:
             "baseline_peak_activation_mb_per_scene": round(bas[0]["activation_bytes_per_scene"] / 2**20, 1),
             "parameters": cur[0]["parameters"],
             "step_s": {"current": [r["step_s"] for r in cur], "baseline": [r["step_s"] for r in bas]},
+            "allocator": {"current": cur[0].get("allocator"), "baseline": bas[0].get("allocator")},
+            "minor_page_faults_per_step": {"current": [r.get("minor_page_faults_per_step") for r in cur],
+                                           "baseline": [r.get("minor_page_faults_per_step") for r in bas]},
             "profile_table": next((r["profile_table"] for r in cur if "profile_table" in r), None),
         }
     return report

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from flows.allocator import keep_freed_memory
 from flows.io.atomic import atomic_write_text
 
 SUMMARY_KEYS = ("minADE", "minFDE", "MissRate", "OverlapRate", "mAP", "soft_mAP")
@@ -157,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     extra = extra + shlex.split(os.environ.get("FLOWS_DEMO_OVERRIDES", ""))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    keep_freed_memory()  # freed tensor memory stays mapped for reuse (flows.allocator)
     threads = args.threads if args.threads > 0 else auto_threads()
     torch.set_num_threads(threads)
     print(f"demo: {threads} torch thread(s)", flush=True)

@@ -36,6 +36,9 @@ def _add_no_progress(subparsers: argparse._SubParsersAction) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the `flows` command line."""
+    from flows.allocator import keep_freed_memory
+
+    keep_freed_memory()  # before any tensor: freed blocks stay mapped for reuse (flows.allocator)
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "func", None) is None:
