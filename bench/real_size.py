@@ -159,10 +159,14 @@ def export_baseline(commit: str, dest: Path) -> dict:
 
 def keep_freed_memory_if_any() -> dict:
     """flows.allocator.keep_freed_memory() where the imported flows has it (the `flows` command calls it at start)."""
-    try:
-        from flows.allocator import keep_freed_memory
-    except ImportError:
+    import flows
+
+    # looked up in the imported package only: an editable install's finder would otherwise serve a
+    # submodule the baseline lacks from the working tree
+    if not (Path(flows.__file__).parent / "allocator.py").is_file():
         return {"applied": False, "reason": "this checkout has no flows.allocator"}
+    from flows.allocator import keep_freed_memory
+
     return keep_freed_memory()
 
 
