@@ -136,8 +136,9 @@ def test_replicate_padding_keeps_a_constant_curve_constant_to_the_ends():
         TemporalRefiner(8, 6, padding_mode="reflect")
 
 
+@pytest.mark.parametrize("steps", [20, 5, 4, 2])  # > 2 pad: replicate ends as corrections; else a padded copy
 @pytest.mark.parametrize("mode", ["zeros", "replicate"])
-def test_refiner_equals_its_convolution_over_the_concatenated_condition(mode):
+def test_refiner_equals_its_convolution_over_the_concatenated_condition(mode, steps):
     """TemporalRefiner (which projects the constant condition once per row under replicate padding)
     equals conv_in over cat[curve, condition expanded over time], values and gradients."""
     import torch.nn.functional as F
@@ -147,7 +148,7 @@ def test_refiner_equals_its_convolution_over_the_concatenated_condition(mode):
     torch.manual_seed(0)
     refiner = TemporalRefiner(8, 6, padding_mode=mode).double()
     torch.nn.init.normal_(refiner.conv_out.weight)
-    coarse = torch.randn(4, 20, 2, dtype=torch.float64, requires_grad=True)
+    coarse = torch.randn(4, steps, 2, dtype=torch.float64, requires_grad=True)
     z = torch.randn(4, 8, dtype=torch.float64, requires_grad=True)
 
     def reference(coarse, z):
