@@ -4,13 +4,14 @@ By default glibc serves blocks above a dynamic threshold (128 KiB rising to at m
 fresh `mmap`s and trims the heap's free top back to the OS. A model's forward allocates and frees
 tensors of a few MiB hundreds of times per pass, so every pass pays a page fault per 4 KiB of them:
 ~12,000 faults per real-size batch of 16 demo-model scenes, 17 % of its wall time on the AVX2 host
-of docs/decisions.md ("glibc heap"). A fixed 32 MiB mmap threshold and a 1 GiB trim threshold keep
-that memory mapped: the process's resident size stays at its peak instead of shrinking between
-passes.
+of docs/decisions.md ("Inference without autograd, and glibc's heap"). A fixed 32 MiB mmap
+threshold and a 1 GiB trim threshold keep that memory mapped: the process's resident size stays at
+its peak instead of shrinking between passes.
 
 `keep_freed_memory()` is called by the `flows` command and `python -m flows.demo` at start. It does
-nothing off glibc, when the environment already tunes the allocator (glibc's MALLOC_MMAP_THRESHOLD_,
-MALLOC_TRIM_THRESHOLD_, MALLOC_TOP_PAD_ or MALLOC_MMAP_MAX_, its malloc tunables, a preloaded jemalloc / tcmalloc), or with FLOWS_KEEP_FREED_MEMORY=0.
+nothing off glibc, when the environment already tunes the allocator (glibc's
+MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_, MALLOC_TOP_PAD_ or MALLOC_MMAP_MAX_, its malloc
+tunables, a preloaded jemalloc / tcmalloc / mimalloc), or with FLOWS_KEEP_FREED_MEMORY=0.
 """
 
 from __future__ import annotations

@@ -116,8 +116,8 @@ class PolylineEncoder(nn.Module):
             return x.mul_(keep).amax(dim=-2)  # [B, S, H]
 
         def point_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-            for linear, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
-                x = torch.relu_(norm(linear(x)))
+            for product, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
+                x = torch.relu_(norm(product(x)))
             return x
 
         x = point_layers(self.pre, x)  # [B, S, P, H]
