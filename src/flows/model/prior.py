@@ -44,8 +44,11 @@ class TemporalRefiner(nn.Module):
         nn.init.zeros_(self.conv_out.weight)
         nn.init.zeros_(self.conv_out.bias)
 
-    def _conv(self, h: torch.Tensor, conv: nn.Conv1d, weight: torch.Tensor | None = None) -> torch.Tensor:
-        """h [R, 1, T, C_in] -> conv(h) [R, 1, T, C_out], both time-major (channels last in memory)."""
+    def _conv(
+        self, h: torch.Tensor, conv: nn.Conv1d, weight: torch.Tensor | None = None, shift: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """h [R, 1, T, C_in] -> conv(h) (+ shift [R, C_out] at every step) [R, 1, T, C_out], both time-major
+        (channels last in memory)."""
         weight = conv.weight if weight is None else weight  # [C_out, C_in, kernel]
         pad = conv.kernel_size[0] // 2
         if conv.padding_mode == "replicate":
@@ -56,7 +59,9 @@ class TemporalRefiner(nn.Module):
         # A 2D convolution over [R, C, 1, T] in channels-last memory reads and writes the time-major
         # layout directly; Conv1d's [R, C, T] makes oneDNN reorder every input and output (~2x slower).
         out = F.conv2d(h.permute(0, 3, 1, 2), weight[:, :, None].contiguous(memory_format=torch.channels_last),
-                       conv.bias, padding=padding)
+                       conv.bias, padding=padding)  # [R, C_out, 1, T]
+        if shift is not None:
+            out = out.add_(shift[..., None, None])  # in place: no backward reads a convolution's output
         return out.permute(0, 2, 3, 1)
 
     def forward(self, coarse: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
@@ -69,11 +74,11 @@ class TemporalRefiner(nn.Module):
             # (sum over the kernel of its weights) cond at every step, one [C, C] product per row
             # instead of a C-channel convolution over T steps (the same sum, in another order)
             w = self.conv_in.weight  # [C, 2 + C, kernel]
-            h = self._conv(x, self.conv_in, w[:, :2]) + F.linear(cond, w[:, 2:].sum(dim=-1))[:, None, None]
+            h = self._conv(x, self.conv_in, w[:, :2], shift=F.linear(cond, w[:, 2:].sum(dim=-1)))
         else:
             h = self._conv(torch.cat([x, cond[:, None, None].expand(-1, 1, steps, -1)], dim=-1), self.conv_in)
         h = F.gelu(h)  # [R, 1, T, C]
-        h = h + F.gelu(self._conv(h, self.conv_mid))
+        h = F.gelu(self._conv(h, self.conv_mid)).add_(h)  # in place: no backward reads a GELU's output
         return coarse + self._conv(h, self.conv_out)[:, 0]
 
 
