@@ -69,10 +69,14 @@ def test_inference_blocks_equal_one_pass(monkeypatch):
         torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=1e-12, rtol=1e-12)
 
 
+@pytest.mark.parametrize("row_block", [2048, 5])  # 5: the packed path's pose MLP and FFNs run in row blocks
 @pytest.mark.parametrize("pack_tokens", [True, False])
-def test_attention_backends_compute_the_same_encoder(pack_tokens):
+def test_attention_backends_compute_the_same_encoder(pack_tokens, row_block, monkeypatch):
     """Every layer's pose projection starts with a ReLU, so the encoder hands both kinds of layer relu(pose) (fused
     into the pose MLP): the factored and the materialised layers compute the same tokens, with and without autograd."""
+    from flows.model import local_attention
+
+    monkeypatch.setattr(local_attention, "_ROW_BLOCK", row_block)
     torch.manual_seed(0)
     factored = SceneEncoder(**TINY, pack_tokens=pack_tokens, attention_backend="factored").double().eval()
     math_ = SceneEncoder(**TINY, pack_tokens=pack_tokens, attention_backend="math").double().eval()

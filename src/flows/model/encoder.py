@@ -226,10 +226,10 @@ class SceneEncoder(nn.Module):
         return out.reshape(B, L, -1)  # [B, L, D], zeros at padding
 
     def _pose_blocks(self, rel: torch.Tensor) -> bool:
-        """Whether the packed path builds relu(neighbor_pose) in token blocks (CPU inference, factored layers only)."""
+        """Whether the packed path builds relu(neighbor_pose) in token blocks (CPU inference; any attention backend,
+        since every layer reads relu(pose))."""
         return (rel.device.type == "cpu" and not torch.is_grad_enabled() and not torch.compiler.is_compiling()
-                and rel.shape[1] > local_attention._ROW_BLOCK
-                and all(layer.attention_backend == "factored" for layer in self.layers))
+                and rel.shape[1] > local_attention._ROW_BLOCK)
 
     def _pose_act_blocks(self, rel: torch.Tensor) -> torch.Tensor:
         """relu(neighbor_pose(rel)) for rel [1, n, k, 5] -> [1, n, k, H_pose], _ROW_BLOCK tokens at a time (same
