@@ -18,12 +18,13 @@ import tempfile
 import time
 from pathlib import Path
 
-from data_prep.prep import run_prep
+from data_prep.prep import DECODE_BATCH, run_prep
 from data_prep.proto import scenario_pb2
 from data_prep.scenario_features import extract_scene, extract_wire_scene
 from data_prep.shards import ShardWriter
 from data_prep.tfrecord import iter_records, write_records
-from data_prep.wire_scenario import decode_scenario
+from data_prep.wire_scenario import decode_scenarios
+from flows.allocator import keep_freed_memory
 from flows.io.atomic import atomic_write_text
 
 REPO = Path(__file__).resolve().parents[1]
@@ -60,7 +61,8 @@ def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict
     """Per-stage wall and CPU (this thread) timings over `payloads` (one shard holds them all).
 
     `parse` is the bare full proto parse, timed as the reference only; prep's own stages are `decode`
-    (bytes -> light Scenario + track and map arrays; the full parse where the bytes do not allow),
+    (bytes -> light Scenario + track and map arrays, `DECODE_BATCH` records at a time, each scene
+    taking an even share of its batch's call; the full parse where the bytes do not allow),
     `extract` (-> scene record) and `write`, as `data_prep.prep` runs them; `total` is their sum."""
     stages = ("parse", "decode", "extract", "write")
     wall: dict = {k: [] for k in stages}
@@ -68,22 +70,29 @@ def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict
     shard = workdir / f"{name}.shard"
     writer = ShardWriter(shard)
     wire_decoded = 0
-    for k, data in enumerate(payloads):
+    for b0 in range(0, len(payloads), DECODE_BATCH):
+        batch = payloads[b0 : b0 + DECODE_BATCH]
+        for data in batch:  # the reference, interleaved with prep batch by batch
+            w0, c0 = time.perf_counter(), time.thread_time()
+            scenario_pb2.Scenario.FromString(data)
+            wall["parse"].append(time.perf_counter() - w0)
+            cpu["parse"].append(time.thread_time() - c0)
         w0, c0 = time.perf_counter(), time.thread_time()
-        scenario_pb2.Scenario.FromString(data)
-        w1, c1 = time.perf_counter(), time.thread_time()
-        decoded = decode_scenario(data)
-        scenario = scenario_pb2.Scenario.FromString(data) if decoded is None else None
-        w2, c2 = time.perf_counter(), time.thread_time()
-        scene = extract_wire_scene(decoded, split) if decoded is not None else extract_scene(scenario, split, raw=data)
-        w3, c3 = time.perf_counter(), time.thread_time()
-        scene["scenario_id"] = f"{scene['scenario_id']}-{k}"
-        writer.add(scene)
-        w4, c4 = time.perf_counter(), time.thread_time()
-        wire_decoded += decoded is not None
-        for clock, marks in ((wall, (w0, w1, w2, w3, w4)), (cpu, (c0, c1, c2, c3, c4))):
-            for stage, a, b in zip(stages, marks[:-1], marks[1:], strict=True):
-                clock[stage].append(b - a)
+        decoded = decode_scenarios(batch)
+        full = [scenario_pb2.Scenario.FromString(data) if d is None else None for d, data in zip(decoded, batch, strict=True)]
+        wall["decode"].extend([(time.perf_counter() - w0) / len(batch)] * len(batch))
+        cpu["decode"].extend([(time.thread_time() - c0) / len(batch)] * len(batch))
+        for k, (d, scenario, data) in enumerate(zip(decoded, full, batch, strict=True)):
+            w2, c2 = time.perf_counter(), time.thread_time()
+            scene = extract_wire_scene(d, split) if d is not None else extract_scene(scenario, split, raw=data)
+            w3, c3 = time.perf_counter(), time.thread_time()
+            scene["scenario_id"] = f"{scene['scenario_id']}-{b0 + k}"
+            writer.add(scene)
+            w4, c4 = time.perf_counter(), time.thread_time()
+            wire_decoded += d is not None
+            for clock, marks in ((wall, (w2, w3, w4)), (cpu, (c2, c3, c4))):
+                clock["extract"].append(marks[1] - marks[0])
+                clock["write"].append(marks[2] - marks[1])
     w, c = time.perf_counter(), time.thread_time()
     _, nbytes = writer.close()
     close_wall, close_cpu = time.perf_counter() - w, time.thread_time() - c
@@ -91,7 +100,7 @@ def measure(payloads: list[bytes], split: str, workdir: Path, name: str) -> dict
     # the footer + fsync are shared by the shard's scenes
     wall["write"] = [x + close_wall / n for x in wall["write"]]
     cpu["write"] = [x + close_cpu / n for x in cpu["write"]]
-    out: dict = {"scenes": n, "scenes_decoded_from_wire": wire_decoded,
+    out: dict = {"scenes": n, "scenes_decoded_from_wire": wire_decoded, "decode_batch": DECODE_BATCH,
                  "stages": "parse: bare Scenario.FromString (reference, not part of prep); "
                            "total = decode + extract + write (what prep spends per scene)"}
     for label, clock in (("ms_per_scene", wall), ("cpu_ms_per_scene", cpu)):
@@ -134,7 +143,8 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=50, help="times the real sample is parsed")
     parser.add_argument("--synth-scenes", type=int, default=20, help="synthetic scenes timed (0: none)")
     args = parser.parse_args()
-    result: dict = {"benchmark": "prep", "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+    heap = keep_freed_memory()  # as the `flows` command does at start: prep and the reference parse run with it
+    result: dict = {"benchmark": "prep", "allocator": heap, "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                     "load_average_at_start": list(os.getloadavg()),
                     "note": "2-core machine shared with other jobs: timings are noisy"},
                     "targets": TARGETS, "mtr_reference": MTR_REFERENCE, "commit": _git_head()}

@@ -60,7 +60,7 @@ from data_prep.normalization import NormalizationAccumulator
 from data_prep.scenario_features import SceneError, extract_scene, extract_wire_scene
 from data_prep.scenarios import SPLITS, check_scenario, parse_scenario
 from data_prep.tfrecord import Record, TFRecordError, describe_bad_start, masked_crc32c
-from data_prep.wire_scenario import decode_scenario
+from data_prep.wire_scenario import WireScenario, decode_scenarios
 
 STATE_DIR = ".prep"
 JOB_PATTERN = "job-{job:03d}-of-{num:03d}.json"
@@ -68,6 +68,9 @@ FILE_PATTERN = "file-{index:05d}.json"
 LOCK_PATTERN = "job-{job:03d}-of-{num:03d}.lock"
 # Every name prep writes in a split directory (shards, their temp names, old and new, the manifest's
 # temp name): nothing else there is ever deleted, and a directory holding anything else is refused.
+# Records decoded together (`decode_scenarios`): its numpy steps cost about as much for one scene as
+# for a few; past ~8 real scenes (~8 MB of bytes) the arrays outgrow the caches (bench/prep.py).
+DECODE_BATCH = 8
 OWN_NAMES = re.compile(
     r"^(manifest\.json|\.manifest\.json\.\d+\.tmp|" + re.escape(STATE_DIR) + r"|"
     r"shard-\d{5}-\d{3}\.shard(\.tmp)?|\.shard-\d{5}-\d{3}\.shard\.\d+\.tmp)$"
@@ -200,14 +203,38 @@ def _skip_entry(err: TFRecordError) -> dict[str, Any]:
     return {"file": err.path, "record": err.record_index, "offset": err.offset, "error": err.message}
 
 
+def _batches(items: Iterator[Record | TFRecordError], size: int) -> Iterator[list[tuple[Record | TFRecordError, Any]]]:
+    """The read records in lists of up to `size`, each with its `decode_scenarios` result (None for a read error)."""
+    batch: list[Record | TFRecordError] = []
+    for item in items:
+        batch.append(item)
+        if len(batch) == size:
+            yield _decoded(batch)
+            batch = []
+    if batch:
+        yield _decoded(batch)
+
+
+def _decoded(batch: list[Record | TFRecordError]) -> list[tuple[Record | TFRecordError, Any]]:
+    t = time.perf_counter()
+    records = [item for item in batch if not isinstance(item, TFRecordError)]
+    decoded = iter(decode_scenarios([r.data for r in records]))
+    share = (time.perf_counter() - t) / max(len(records), 1)  # the joined decode, split evenly
+    return [(item, None if isinstance(item, TFRecordError) else (next(decoded), share)) for item in batch]
+
+
 def _read_scene(path: str, item: Record | TFRecordError, split: str, max_map_segments: int,
-                timing: dict[str, float]) -> dict[str, Any]:
-    """Scene record of one read record, timed into `timing`; TFRecordError for a bad record or rejected scenario."""
+                timing: dict[str, float], decoded: tuple[WireScenario | None, float] | None = None) -> dict[str, Any]:
+    """Scene record of one read record, timed into `timing`; TFRecordError for a bad record or rejected scenario.
+
+    `decoded`: the record's `decode_scenarios` result and its share of that call's seconds (None: decoded here)."""
     if isinstance(item, TFRecordError):
         raise item
     t0 = time.perf_counter()
     # tracks and map straight from the bytes where they allow; else the whole message (same record)
-    decoded = decode_scenario(item.data)
+    if decoded is None:
+        decoded = decode_scenarios([item.data])[0], 0.0
+    decoded, t0 = decoded[0], t0 - decoded[1]
     if decoded is None:
         scenario = parse_scenario(path, item, split)
     else:
@@ -265,25 +292,26 @@ def process_file(
         chunk += 1
 
     try:
-        for item in iter_records_tolerant(path):
-            try:
-                scene = _read_scene(path, item, split, max_map_segments, timing)
-            except TFRecordError as err:
-                if on_error == "fail":
-                    raise
-                entry["skipped"].append(_skip_entry(err))
-                continue
-            t = time.perf_counter()
-            if writer is None:
-                writer = shards_mod.ShardWriter(out / shard_name(file_index, chunk))
-            writer.add(scene)
-            timing["write"] += time.perf_counter() - t
-            norm.add_scene(scene)
-            if on_scene is not None:
-                on_scene()
-            entry["num_targets"] += int(len(scene["target_index"]))
-            if scenes_per_shard and len(writer) >= scenes_per_shard:
-                finish()
+        for batch in _batches(iter_records_tolerant(path), DECODE_BATCH):
+            for item, decoded in batch:
+                try:
+                    scene = _read_scene(path, item, split, max_map_segments, timing, decoded)
+                except TFRecordError as err:
+                    if on_error == "fail":
+                        raise
+                    entry["skipped"].append(_skip_entry(err))
+                    continue
+                t = time.perf_counter()
+                if writer is None:
+                    writer = shards_mod.ShardWriter(out / shard_name(file_index, chunk))
+                writer.add(scene)
+                timing["write"] += time.perf_counter() - t
+                norm.add_scene(scene)
+                if on_scene is not None:
+                    on_scene()
+                entry["num_targets"] += int(len(scene["target_index"]))
+                if scenes_per_shard and len(writer) >= scenes_per_shard:
+                    finish()
         finish()
     except BaseException:
         if writer is not None:

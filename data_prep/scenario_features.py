@@ -574,9 +574,17 @@ def _traffic_lights(scenario: scenario_pb2.Scenario, ids: np.ndarray, types: np.
     cur = scenario.current_time_index
     tl = np.zeros(len(seg_feat), dtype=np.int8)
     if len(scenario.dynamic_map_states) > cur:
-        lane_state = {ls.lane: ls.state for ls in scenario.dynamic_map_states[cur].lane_states}
-        if lane_state:
-            feat_tl = np.array([lane_state.get(int(i), 0) for i in ids], dtype=np.int8)
+        lane_states = scenario.dynamic_map_states[cur].lane_states
+        if len(lane_states):
+            lanes = np.array([ls.lane for ls in lane_states], dtype=np.int64)
+            states = np.array([ls.state for ls in lane_states], dtype=np.int8)
+            # a lane listed twice takes its last state; features look their id up among the lanes sorted
+            order = np.argsort(lanes, kind="stable")
+            lanes, states = lanes[order], states[order]
+            last = np.append(lanes[1:] != lanes[:-1], True)
+            lanes, states = lanes[last], states[last]
+            at = np.minimum(np.searchsorted(lanes, ids), len(lanes) - 1)
+            feat_tl = np.where(lanes[at] == ids, states[at], 0).astype(np.int8)
             is_lane = types[seg_feat] <= 3
             tl = np.where(is_lane, feat_tl[seg_feat], 0).astype(np.int8)
     return tl

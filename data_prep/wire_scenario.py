@@ -61,27 +61,36 @@ def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
     fields' bytes (None: not the simple layout)."""
     n, pos = len(buf), 0
     tracks, features, light = [], [], []
-    light_start = light_end = 0  # the run of light fields being collected
+    light_start = 0  # where the light bytes not yet collected begin
     try:
         while pos < n:
-            start, key = pos, buf[pos]
+            key = buf[pos]
             if key & 0x80:
                 return None
             wire_type = key & 7
             if wire_type == 2:
-                # lengths of one or two bytes inline (a field under 16 KB), longer ones by the loop
-                length, pos = buf[pos + 1], pos + 2
-                if length & 0x80:
-                    if buf[pos] & 0x80:
-                        length, pos = wire._varint(buf, pos - 1)
-                    else:
-                        length, pos = (length & 0x7F) | (buf[pos] << 7), pos + 1
-                end = pos + length
-                if key == 0x12 or key == 0x42:
-                    (tracks if key == 0x12 else features).extend((pos, end))
-                    pos = end
-                    continue
-                pos = end
+                heavy = key == 0x12 or key == 0x42
+                if heavy:
+                    if pos > light_start:
+                        light.append(buf[light_start:pos])
+                    add = (tracks if key == 0x12 else features).append
+                # a repeated field's elements are written one after another: walk the run in one loop
+                while True:
+                    # lengths of one or two bytes inline (a field under 16 KB), longer ones by the loop
+                    length, pos = buf[pos + 1], pos + 2
+                    if length & 0x80:
+                        if buf[pos] & 0x80:
+                            length, pos = wire._varint(buf, pos - 1)
+                        else:
+                            length, pos = (length & 0x7F) | (buf[pos] << 7), pos + 1
+                    if heavy:
+                        add(pos)
+                        add(pos + length)
+                    pos += length
+                    if pos >= n or buf[pos] != key:
+                        break
+                if heavy:
+                    light_start = pos
             elif wire_type == 0:
                 pos += 1
                 while buf[pos] & 0x80:
@@ -93,17 +102,12 @@ def _top_fields(buf: bytes) -> tuple[list, list, bytes] | None:
                 pos += 5
             else:
                 return None
-            if light_end != start:
-                if light_end > light_start:
-                    light.append(buf[light_start:light_end])
-                light_start = start
-            light_end = pos
     except IndexError:
         return None
     if pos != n:
         return None
-    if light_end > light_start:
-        light.append(buf[light_start:light_end])
+    if n > light_start:
+        light.append(buf[light_start:n])
     return tracks, features, b"".join(light)
 
 
@@ -113,38 +117,64 @@ def _int32(value: int) -> int:
     return value - (1 << 32) if value >> 31 else value
 
 
-def _track_headers(buf: bytes, tracks: list) -> tuple[list, list, list] | None:
-    """Per track (payload ranges, flat): id, object type and the offset of its first state record (None: another layout)."""
-    ids, types, firsts = [], [], []
-    for start, end in zip(tracks[::2], tracks[1::2], strict=True):
-        pos, tid, otype = start, 0, 0
-        while pos < end and buf[pos] != 0x1A:
-            key = buf[pos]
-            if key not in (0x08, 0x10):
-                return None
-            value, pos = buf[pos + 1], pos + 2
-            if value & 0x80:
-                value, pos = wire._varint(buf, pos - 1)
-            if key == 0x08:
-                tid = _int32(value)
-            else:
-                otype = value
-        if pos >= end or otype >= _NUM_OBJECT_TYPES:
+def _track_header(buf: bytes, start: int, end: int) -> tuple[int, int, int] | None:
+    """Id, object type and the offset of the first state record of the track at buf[start:end], field by field."""
+    pos, tid, otype = start, 0, 0
+    while pos < end and buf[pos] != 0x1A:
+        key = buf[pos]
+        if key not in (0x08, 0x10):
             return None
-        ids.append(tid)
-        types.append(otype)
-        firsts.append(pos)
+        value, pos = buf[pos + 1], pos + 2
+        if value & 0x80:
+            value, pos = wire._varint(buf, pos - 1)
+        if key == 0x08:
+            tid = _int32(value)
+        else:
+            otype = value
+    if pos >= end or otype >= _NUM_OBJECT_TYPES:
+        return None
+    return tid, otype, pos
+
+
+def _track_headers(buf: bytes, u8: np.ndarray, tracks: list) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Per track (payload ranges, flat): id, object type and the offset of its first state record [T] int64 (None: another layout).
+
+    The layout protobuf writes (id, then type, then the states) is read for all tracks at once; any
+    other track is walked field by field."""
+    fr = np.array(tracks, dtype=np.int64)
+    s, e = fr[0::2], fr[1::2]
+    ids = np.zeros(len(s), dtype=np.int64)
+    types = np.zeros(len(s), dtype=np.int64)
+    firsts = np.zeros(len(s), dtype=np.int64)
+    last = len(u8) - 1
+    iv = _varints(u8, np.minimum(s + 1, last), 10)
+    if iv is not None:
+        p = s + 1 + iv[1]  # the type's tag
+        fast = ((p + 2 < e) & (u8[np.minimum(s, last)] == 0x08) & (u8[np.minimum(p, last)] == 0x10)
+                & (u8[np.minimum(p + 1, last)] < _NUM_OBJECT_TYPES) & (u8[np.minimum(p + 2, last)] == 0x1A))
+        # an int32 field reads the low 32 bits of its varint, two's complement
+        ids[fast] = (iv[0][fast] & np.uint64(0xFFFFFFFF)).astype(np.uint32).view(np.int32)
+        types[fast] = u8[p[fast] + 1]
+        firsts[fast] = p[fast] + 2
+    else:
+        fast = np.zeros(len(s), dtype=bool)
+    for k in np.flatnonzero(~fast).tolist():
+        header = _track_header(buf, int(s[k]), int(e[k]))
+        if header is None:
+            return None
+        ids[k], types[k], firsts[k] = header
     return ids, types, firsts
 
 
 def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> tuple | None:
     """Track ids [T], object types [T], states [T, S, 10] when every track (flat payload ranges) holds exactly
     `num_steps` states."""
-    headers = _track_headers(buf, tracks)
-    if headers is None or not tracks or num_steps < 1:
+    if not tracks or num_steps < 1:
         return None
-    ids, types, firsts = headers
-    first = np.array(firsts, dtype=np.int64)
+    headers = _track_headers(buf, u8, tracks)
+    if headers is None:
+        return None
+    ids, types, first = headers
     bounds = wire.record_bounds(u8, first, np.full(len(first), num_steps), 0x1A)
     if bounds is None:
         return None
@@ -154,8 +184,7 @@ def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> t
     values = wire.decode_records(u8, bounds[0], bounds[1], wire.STATE_FIELDS, wire._STATE_TABLES)
     if values is None:
         return None
-    return (np.array(ids, dtype=np.int64), np.array(types, dtype=np.int64),
-            values.reshape(len(first), num_steps, 10))
+    return ids, types, values.reshape(len(first), num_steps, 10)
 
 
 def _varints(u8: np.ndarray, pos: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -291,6 +320,8 @@ def _map_arrays(buf: bytes, u8: np.ndarray, features: list) -> tuple | None:
         return None
     ids = iv[0].view(np.int64)
     c = s + 1 + iv[1]
+    if (c > e).any():
+        return None  # an id running past its feature (protobuf: truncated)
     has = c < e  # False: a feature without geometry
     tag = u8[np.minimum(c, size - 1)]
     kind = np.where(has, _KIND_OF_TAG[tag], 0)
@@ -366,7 +397,8 @@ def _points(buf: bytes, first: np.ndarray, counts: np.ndarray, rec_tag: np.ndarr
     if int((first + _POINT_BYTES * counts).max()) > len(buf):
         return None
     # one slice per feature: the runs are contiguous, so joining them is one pass over the bytes
-    runs = b"".join(buf[f : f + _POINT_BYTES * c] for f, c in zip(first.tolist(), counts.tolist(), strict=True))
+    # (slices of a memoryview: no intermediate bytes object per run)
+    runs = b"".join(map(memoryview(buf).__getitem__, map(slice, first.tolist(), (first + _POINT_BYTES * counts).tolist())))
     rec = np.frombuffer(runs, dtype=np.uint8).reshape(total, _POINT_BYTES)
     if not ((rec[:, _POINT_HEADER_AT] == _POINT_HEADER).all()
             and (rec[:, 0] == np.repeat(rec_tag, counts)).all()):
@@ -375,24 +407,73 @@ def _points(buf: bytes, first: np.ndarray, counts: np.ndarray, rec_tag: np.ndarr
     return np.ascontiguousarray(np.ndarray(shape=(total, 3), dtype="<f8", buffer=runs, offset=3, strides=(_POINT_BYTES, 9)))
 
 
-def decode_scenario(raw: bytes) -> WireScenario | None:
-    """The scenario in `raw`, its tracks and map as arrays (None: a layout or value this reader leaves to protobuf)."""
+def _light(raw: bytes) -> tuple[list, list, scenario_pb2.Scenario] | None:
+    """The track and map feature payload ranges of `raw` and its light fields parsed (None: not the simple layout)."""
     top = _top_fields(raw)
     if top is None:
         return None
     tracks, features, light_bytes = top
     try:
-        light = scenario_pb2.Scenario.FromString(light_bytes)
+        return tracks, features, scenario_pb2.Scenario.FromString(light_bytes)
     except DecodeError:
         return None  # the full parse reports it
-    u8 = np.frombuffer(raw, dtype=np.uint8)
+
+
+def _arrays(buf: bytes, tracks: list, features: list, num_steps: int) -> tuple | None:
+    """`_track_arrays` and `_map_arrays` of the ranges of `buf` (None: a layout left to protobuf)."""
+    u8 = np.frombuffer(buf, dtype=np.uint8)
     try:
-        track = _track_arrays(raw, u8, tracks, len(light.timestamps_seconds))
+        track = _track_arrays(buf, u8, tracks, num_steps)
         if track is None:
             return None
-        geometry = _map_arrays(raw, u8, features)
+        geometry = _map_arrays(buf, u8, features)
     except (IndexError, ValueError):
         return None  # truncated or inconsistent bytes (a read past the end, a negative count)
-    if geometry is None:
+    return None if geometry is None else (track, geometry)
+
+
+def decode_scenario(raw: bytes) -> WireScenario | None:
+    """The scenario in `raw`, its tracks and map as arrays (None: a layout or value this reader leaves to protobuf)."""
+    top = _light(raw)
+    if top is None:
         return None
-    return WireScenario(light, *track, *geometry)
+    tracks, features, light = top
+    arrays = _arrays(raw, tracks, features, len(light.timestamps_seconds))
+    return None if arrays is None else WireScenario(light, *arrays[0], *arrays[1])
+
+
+def decode_scenarios(raws: list[bytes]) -> list[WireScenario | None]:
+    """`decode_scenario` of each of `raws`, the tracks and maps of scenes with equal step counts decoded together.
+
+    The numpy steps cost about as much for one scene as for many (~200 calls on arrays of a few
+    hundred to 20,000 elements), so the scenes' bytes are joined and their ranges decoded at once.
+    Every check of the decoders bounds a record by its own track or feature, so a joined decode
+    that succeeds gives each scene the arrays of its own; where it does not (a scene of another
+    layout), each scene is decoded alone, and the results are always `decode_scenario`'s."""
+    out: list[WireScenario | None] = [None] * len(raws)
+    groups: dict[int, list] = {}
+    for k, raw in enumerate(raws):
+        top = _light(raw)
+        if top is not None:
+            groups.setdefault(len(top[2].timestamps_seconds), []).append((k, top))
+    for num_steps, members in groups.items():
+        if len(members) == 1:
+            out[members[0][0]] = decode_scenario(raws[members[0][0]])
+            continue
+        bases = np.cumsum([0] + [len(raws[k]) for k, _ in members[:-1]]).tolist()
+        tracks = np.concatenate([np.array(t, dtype=np.int64) + b for b, (_, (t, _, _)) in zip(bases, members, strict=True)])
+        features = np.concatenate([np.array(f, dtype=np.int64) + b for b, (_, (_, f, _)) in zip(bases, members, strict=True)])
+        arrays = _arrays(b"".join(raws[k] for k, _ in members), tracks.tolist(), features.tolist(), num_steps)
+        if arrays is None:
+            for k, _ in members:
+                out[k] = decode_scenario(raws[k])
+            continue
+        (ids, types, states), (xyz, counts, mtypes, mids, poly) = arrays
+        t0 = f0 = p0 = 0
+        for k, (t, f, light) in members:
+            t1, f1 = t0 + len(t) // 2, f0 + len(f) // 2
+            p1 = p0 + int(counts[f0:f1].sum())
+            out[k] = WireScenario(light, ids[t0:t1], types[t0:t1], states[t0:t1], xyz[p0:p1], counts[f0:f1],
+                                  mtypes[f0:f1], mids[f0:f1], poly[f0:f1])
+            t0, f0, p0 = t1, f1, p1
+    return out

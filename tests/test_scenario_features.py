@@ -85,6 +85,20 @@ def test_segmenting_rules():
     assert not pts[~valid].any()  # padding is zeros
 
 
+def test_traffic_light_state_is_the_lane_ids_last_listed_state():
+    s = _tiny_scenario()
+    now = s.dynamic_map_states[10].lane_states
+    now.add(lane=8, state=3)  # a road edge: never a lane's light
+    now.add(lane=7, state=4)  # lane 7 again: its last state counts
+    now.add(lane=123456789, state=2)  # no such feature
+    s.dynamic_map_states[9].lane_states.add(lane=7, state=1)  # another step
+    scene = sf.extract_scene(s, "val")
+    fid, tl = scene["map_feature_ids"], scene["map_tl_state"]
+    expect = {7: 4}  # by definition: a dict of the current step's lane states, last one wins, lanes only
+    np.testing.assert_array_equal(tl, [expect.get(int(i), 0) for i in fid])
+    assert tl.dtype == np.int8
+
+
 def test_long_polyline_segments_share_end_points():
     pts = [np.stack([np.arange(0, 100.5, 0.5), np.zeros(201), np.zeros(201)], 1)]
     seg, valid, feat = sf.segment_map(pts, np.array([2]), np.array([1]), np.array([True]))

@@ -16,8 +16,8 @@ from data_prep.prep import run_prep
 from data_prep.proto import map_pb2, scenario_pb2
 from data_prep.shards import ShardWriter, quantize_xy
 from data_prep.synth.generate import generate_scenario_bytes
-from data_prep.tfrecord import iter_records
-from data_prep.wire_scenario import decode_scenario
+from data_prep.tfrecord import iter_records, write_records
+from data_prep.wire_scenario import WireScenario, decode_scenario, decode_scenarios
 from data_prep.womd import CROSSWALK, DRIVEWAY, ROAD_EDGE_BASE, ROAD_LINE_BASE, SPEED_BUMP, STOP_SIGN
 
 # ---------------------------------------------------------------- references (message attributes)
@@ -118,8 +118,9 @@ def _assert_same_scene(a: dict, b: dict) -> None:
 
 
 def _edge_scenario() -> scenario_pb2.Scenario:
-    """Every layout the decoder takes: short invalid states, negative ids, each map feature kind,
-    optional fields set to zero, lane tails of every field, stop-sign lanes, no-geometry features."""
+    """Every layout the decoder takes: short invalid states, negative ids, tracks without an id or a type,
+    each map feature kind, optional fields set to zero, lane tails of every field, stop-sign lanes,
+    no-geometry features."""
     s = scenario_pb2.Scenario(scenario_id="edges", current_time_index=10, sdc_track_index=1)
     s.timestamps_seconds.extend(np.arange(91) * 0.1)
     rng = np.random.default_rng(3)
@@ -132,6 +133,12 @@ def _edge_scenario() -> scenario_pb2.Scenario:
                 x, y = rng.normal(size=2) * 30
                 t.states.add(center_x=x, center_y=y, center_z=0.5, length=4.5, width=2.0, height=1.5,
                              heading=float(rng.uniform(-3, 3)), velocity_x=1.0, velocity_y=-0.5, valid=True)
+    # tracks whose id or type is left out (protobuf's default: 0): their headers are walked field by field
+    for header in ({"object_type": 2}, {"id": 7}):
+        t = s.tracks.add(**header)
+        for k in range(91):
+            t.states.add(center_x=float(k), center_y=2.0, center_z=0.0, length=1.0, width=1.0, height=1.0,
+                         heading=0.0, velocity_x=1.0, velocity_y=0.0, valid=k > 3)
     s.tracks_to_predict.add(track_index=1, difficulty=1)
     s.tracks_to_predict.add(track_index=2)
     s.objects_of_interest.append(200_000)
@@ -320,6 +327,85 @@ def test_truncated_or_foreign_bytes_never_decode():
         with pytest.raises(DecodeError):
             sf.scene_from_bytes(raw[:cut], "val")
     assert decode_scenario(b"\xff" * 64) is None
+    # a map feature whose id varint is cut by the feature's end (once read as an id-only feature)
+    for truncated in (_with_feature(raw, b"\x08"), _with_feature(raw, b"\x08\x96")):
+        with pytest.raises(DecodeError):
+            scenario_pb2.Scenario.FromString(truncated)
+        assert decode_scenario(truncated) is None
+
+
+def _short_scenario() -> bytes:
+    """A test-split scenario of 11 steps (another step count than the others: decoded in its own group)."""
+    s = scenario_pb2.Scenario(scenario_id="short", current_time_index=10, sdc_track_index=0)
+    s.timestamps_seconds.extend(np.arange(11) * 0.1)
+    t = s.tracks.add(id=4, object_type=1)
+    for k in range(11):
+        t.states.add(center_x=float(k), center_y=1.0, center_z=0.0, length=4.0, width=2.0, height=1.5,
+                     heading=0.1, velocity_x=10.0, velocity_y=0.0, valid=True)
+    s.tracks_to_predict.add(track_index=0)
+    s.map_features.add(id=3).road_edge.polyline.add(x=1.0, y=2.0, z=0.0)
+    return s.SerializeToString()
+
+
+def _assert_same_decoded(a: WireScenario | None, b: WireScenario | None, name: str) -> None:
+    assert (a is None) == (b is None), name
+    if a is None:
+        return
+    assert a.light == b.light, name
+    for field in ("track_ids", "object_types", "states", "map_xyz", "map_counts", "map_types", "map_ids",
+                  "map_is_polyline"):
+        x, y = getattr(a, field), getattr(b, field)
+        assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), (name, field)
+
+
+def test_scenes_decoded_together_are_each_decoded_alone(real_payload):
+    edge = _edge_scenario().SerializeToString()
+    variants = _layouts_left_to_protobuf(edge)
+    pool = {"real": real_payload, "edge": edge, "short": _short_scenario(), "truncated": edge[: len(edge) // 3],
+            "foreign": b"\xff" * 64, **{f"synthetic {k}": b for k, b in enumerate(generate_scenario_bytes(3, 1))},
+            **variants}
+    batches = [
+        ["real", "edge", "synthetic 0", "real", "synthetic 1", "synthetic 2"],  # one joined decode
+        ["short", "real", "short", "edge"],  # two step counts: two groups
+        ["edge", "merged lane", "real", "truncated", "point without z", "foreign"],  # a layout for protobuf: one by one
+        list(variants),  # none decodes
+        ["real"], [],
+    ]
+    for names in batches:
+        got = decode_scenarios([pool[n] for n in names])
+        assert len(got) == len(names)
+        for name, d in zip(names, got, strict=True):
+            _assert_same_decoded(d, decode_scenario(pool[name]), name)
+    # the joined arrays are split at each scene's own tracks, features and points
+    got = decode_scenarios([real_payload, edge])
+    assert len(got[1].track_ids) == len(_edge_scenario().tracks) and got[1].map_xyz.shape[0] == got[1].map_counts.sum()
+
+
+def test_prep_decodes_records_in_batches_with_the_per_record_result(real_payload, tmp_path):
+    """A file of more records than one decode batch, some of them left to protobuf or bad: the shard holds
+    each good record's `extract_scene` of its full parse, in record order, and the bad ones are skipped."""
+    from data_prep import prep
+
+    renamed = []
+    for k in range(prep.DECODE_BATCH + 3):
+        s = scenario_pb2.Scenario.FromString(real_payload)
+        s.scenario_id = f"real-{k}"
+        renamed.append(s.SerializeToString())
+    bad = b"\x0a\x05ab"  # a scenario_id cut short: not a Scenario
+    other = _edge_scenario()
+    other.scenario_id = "edges-merged-lane"
+    records = [*renamed[:3], _merged_lane(other.SerializeToString()), bad, *renamed[3:], _edge_scenario().SerializeToString()]
+    assert decode_scenario(records[3]) is None  # left to protobuf
+    write_records(tmp_path / "in.tfrecord", records)
+    summary = run_prep(str(tmp_path / "in.tfrecord"), tmp_path / "prep", "val", progress=False, on_error="skip")
+    assert [e["record"] for e in summary["manifest"]["skipped"]] == [4]
+    (shard,) = sorted((tmp_path / "prep").glob("shard-*"))
+    writer = ShardWriter(tmp_path / shard.name)
+    for raw in records:
+        if raw is not bad:
+            writer.add(sf.extract_scene(scenario_pb2.Scenario.FromString(raw), "val"))
+    writer.close()
+    assert shard.read_bytes() == (tmp_path / shard.name).read_bytes()
 
 
 def test_prep_shard_is_the_full_parse_shard_byte_for_byte(womd_sample_file, real_payload, tmp_path):
