@@ -14,7 +14,9 @@ bench/results/gpu.json and prints it. Parts, each timed after device synchronisa
 Without --data, the validation split is the real WOMD sample (../shared/womd_sample) prepared
 `--val-scenes` times (bench/real_size.py). Weights are random (timing only). `--device cpu` with a
 tiny config (`--config configs/demo.yaml --batch-sizes 1,4 ...`) is the tested path; on CPU there
-are no CUDA graphs. Parts past `--budget-s` are skipped and say so.
+are no CUDA graphs. Order: eager inference (always), the fp32 eager protocol, training, ensembles,
+then the compiled modes and the fastest mode's protocol; parts (and compiled cells) that would start
+past `--budget-s` are skipped and say so.
 """
 
 from __future__ import annotations
@@ -116,20 +118,26 @@ def in_mode(model, mode: str):
     return m
 
 
-def inference(model, device, batches: dict[int, dict], dtypes, modes, repeats: int, warmup: int, budget: Budget) -> dict:
-    """ms/scene of predict per dtype, mode and batch size."""
+def inference(model, device, batches: dict[int, dict], dtypes, modes, repeats: int, warmup: int,
+              budget: Budget | None) -> dict:
+    """ms/scene of predict per dtype, mode and batch size (budget None: every cell runs).
+
+    A compiled mode compiles again for each autocast state and, with static shapes, each batch
+    size, so the budget is checked before every cell: a run overruns it by one cell at most."""
     out: dict = {}
     for mode in modes:
         if mode == "cudagraphs" and device.type != "cuda":
             out[mode] = {"skipped": "CUDA graphs apply on CUDA only"}
             continue
-        if budget.skip(out, mode, 30.0):
+        if budget is not None and budget.skip(out, mode, 30.0):
             continue
         m = in_mode(model, mode)
         res: dict = {}
         for dtype in dtypes:
             res[dtype] = {}
             for B, batch in batches.items():
+                if budget is not None and budget.skip(res[dtype], str(B), 15.0):
+                    continue
                 t0 = time.perf_counter()
                 with autocast(device, dtype):
                     ms = timed_ms(lambda m=m, batch=batch: m.predict(batch), device, repeats, warmup)
@@ -280,18 +288,21 @@ def main() -> int:
                           "scenes": len(dataset)}
         report["parameters"] = sum(p.numel() for p in model.parameters())
         batches = {B: batches_of(dataset, B, 1, device)[0] for B in sizes}
-        modes = ["eager"] if args.no_compile else ["eager", "compiled", "cudagraphs"]
-        report["inference"] = inference(model, device, batches, ("fp32", "bf16"), modes, args.repeats, args.warmup, budget)
-        best = min(((mode, dtype) for mode, r in report["inference"].items() if "skipped" not in r for dtype in r),
-                   key=lambda md: report["inference"][md[0]][md[1]][str(max(sizes))]["ms_per_scene"])
-        report["protocol"] = {}
-        for label, (mode, dtype) in (("fp32_eager", ("eager", "fp32")), ("fastest", best)):
+        dtypes = ("fp32", "bf16")
+
+        def run_protocol(label: str, mode: str, dtype: str) -> None:
             if budget.skip(report["protocol"], label, 20.0):
-                continue
+                return
             m = in_mode(model, mode)
             report["protocol"][label] = {"mode": mode, **protocol(m, device, dataset, args.protocol_batch_size,
                                                                    args.num_workers, dtype)}
             print(f"protocol {label} ({mode}, {dtype}): {report['protocol'][label]['ms_per_scene']:.3f} ms/scene", flush=True)
+
+        # the cheap parts first, the compiled modes (minutes of compilation each) last: a slow
+        # compiler costs the compiled figures, never the others
+        report["inference"] = inference(model, device, batches, dtypes, ["eager"], args.repeats, args.warmup, None)
+        report["protocol"] = {}
+        run_protocol("fp32_eager", "eager", "fp32")
         if not budget.skip(report, "training", 30.0):
             report["training"] = training(cfg, normalization, device, dataset, args.train_batch_size,
                                           args.train_steps, min(args.warmup, 2))
@@ -299,8 +310,15 @@ def main() -> int:
         if not budget.skip(report, "ensemble", 30.0):
             report["ensemble"] = ensembles(model, device, batches[max(sizes)], [int(m) for m in args.members.split(",")],
                                            max(2, args.repeats // 2), 1)
-    if "fp32_eager" in report["protocol"]:
-        report["batch1_ms_per_scene_fp32_eager"] = report["inference"]["eager"]["fp32"][str(min(sizes))]["ms_per_scene"]
+        if not args.no_compile:
+            report["inference"].update(inference(model, device, batches, dtypes, ["compiled", "cudagraphs"],
+                                                 args.repeats, args.warmup, budget))
+        cells = [(mode, dtype) for mode, r in report["inference"].items() if "skipped" not in r for dtype in r
+                 if "ms_per_scene" in r[dtype].get(str(max(sizes)), {})]
+        best = min(cells, key=lambda md: report["inference"][md[0]][md[1]][str(max(sizes))]["ms_per_scene"])
+        run_protocol("fastest", *best)
+    # the batch-1 latency beside the protocol (eager inference always runs)
+    report["batch1_ms_per_scene_fp32_eager"] = report["inference"]["eager"]["fp32"][str(min(sizes))]["ms_per_scene"]
     report["wall_s"] = round(time.perf_counter() - start, 1)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out, json.dumps(report, indent=1) + "\n")
