@@ -4,7 +4,8 @@ The full `Scenario.FromString` of a real scene costs ~1.2 ms, most of it creatin
 `ObjectState` and 20,000 `MapPoint` messages that prep only reads back into arrays. Here the
 top-level fields are walked once in Python; the light ones (id, timestamps, traffic lights, targets:
 ~40 KB) are parsed by protobuf as a Scenario without tracks and map features; track states and map
-points are decoded from the bytes with numpy (`data_prep.wire`), feature headers all at once.
+points are decoded from the bytes with numpy (`data_prep.wire`), feature headers all at once;
+`decode_scenarios` decodes several scenes' tracks and maps in one pass of those numpy steps.
 
 Only the layout protobuf writers produce is accepted (one-byte tags, fields in number order,
 29-byte map points, enum values inside their enums); `decode_scenario` returns None for anything
