@@ -254,6 +254,8 @@ def main() -> int:
     p.add_argument("--no-compile", action="store_true", help="skip the compiled and CUDA-graph modes")
     p.add_argument("--budget-s", type=float, default=280.0, help="parts that would start past this are skipped")
     p.add_argument("--out", type=Path, default=RESULTS)
+    p.add_argument("--commit", default=None,
+                   help="the commit this tree is, where it travelled without .git (bench/gpu_kit.sh device)")
     args = p.parse_args()
     start = time.perf_counter()
     budget = Budget(args.budget_s)
@@ -270,7 +272,9 @@ def main() -> int:
     cfg = load_config(args.config, args.override)
     sizes = [int(x) for x in args.batch_sizes.split(",")]
     report: dict = {
-        "benchmark": "gpu", "commit": git_head(), "config": args.config, "overrides": args.override,
+        "benchmark": "gpu", "config": args.config, "overrides": args.override,
+        "commit": git_head() if args.commit is None else {"commit": args.commit, "clean": True,
+                                                          "source": "--commit (a clean checkout's HEAD, sent without .git)"},
         "machine": {"platform": platform.platform(), "torch": torch.__version__, "device": str(device),
                     "device_name": torch.cuda.get_device_name(device) if device.type == "cuda" else platform.processor(),
                     "cuda": torch.version.cuda, "threads": torch.get_num_threads()},

@@ -45,7 +45,8 @@ def test_gpu_bench_cpu_path_tiny(tmp_path):
 def test_gpu_bench_out_of_budget_keeps_eager_inference_and_says_what_it_skipped(tmp_path):
     """With no time left every part but eager inference is skipped (the compiled modes never start
     compiling), each with its reason, and the JSON is still written."""
-    r = _run_tiny(tmp_path, "--budget-s", "0")
+    r = _run_tiny(tmp_path, "--budget-s", "0", "--commit", "0123abc")
+    assert r["commit"]["commit"] == "0123abc"  # as bench/gpu_kit.sh states it on a machine without .git
     assert all(r["inference"]["eager"][dtype][B]["ms_per_scene"] > 0 for dtype in ("fp32", "bf16") for B in ("1", "3"))
     assert "time budget" in r["inference"]["compiled"]["skipped"]
     assert "CUDA only" in r["inference"]["cudagraphs"]["skipped"]
