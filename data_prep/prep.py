@@ -66,11 +66,11 @@ STATE_DIR = ".prep"
 JOB_PATTERN = "job-{job:03d}-of-{num:03d}.json"
 FILE_PATTERN = "file-{index:05d}.json"
 LOCK_PATTERN = "job-{job:03d}-of-{num:03d}.lock"
-# Every name prep writes in a split directory (shards, their temp names, old and new, the manifest's
-# temp name): nothing else there is ever deleted, and a directory holding anything else is refused.
 # Records decoded together (`decode_scenarios`): its numpy steps cost about as much for one scene as
 # for a few; past ~8 real scenes (~8 MB of bytes) the arrays outgrow the caches (bench/prep.py).
 DECODE_BATCH = 8
+# Every name prep writes in a split directory (shards, their temp names, old and new, the manifest's
+# temp name): nothing else there is ever deleted, and a directory holding anything else is refused.
 OWN_NAMES = re.compile(
     r"^(manifest\.json|\.manifest\.json\.\d+\.tmp|" + re.escape(STATE_DIR) + r"|"
     r"shard-\d{5}-\d{3}\.shard(\.tmp)?|\.shard-\d{5}-\d{3}\.shard\.\d+\.tmp)$"
@@ -232,19 +232,18 @@ def _read_scene(path: str, item: Record | TFRecordError, split: str, max_map_seg
         raise item
     t0 = time.perf_counter()
     # tracks and map straight from the bytes where they allow; else the whole message (same record)
-    if decoded is None:
-        decoded = decode_scenarios([item.data])[0], 0.0
-    decoded, t0 = decoded[0], t0 - decoded[1]
-    if decoded is None:
+    wire, share = (decode_scenarios([item.data])[0], 0.0) if decoded is None else decoded
+    t0 -= share  # this record's part of the batch's decode
+    if wire is None:
         scenario = parse_scenario(path, item, split)
     else:
-        check_scenario(path, item, decoded.light, split, num_tracks=len(decoded.track_ids))
+        check_scenario(path, item, wire.light, split, num_tracks=len(wire.track_ids))
     t1 = time.perf_counter()
     try:
-        if decoded is None:
+        if wire is None:
             scene = extract_scene(scenario, split, max_map_segments=max_map_segments, raw=item.data)
         else:
-            scene = extract_wire_scene(decoded, split, max_map_segments=max_map_segments)
+            scene = extract_wire_scene(wire, split, max_map_segments=max_map_segments)
     except (SceneError, ValueError, IndexError) as exc:
         # a malformed scenario (inconsistent arrays, out-of-range indices) is a bad record
         raise TFRecordError(path, item.index, item.offset, f"{type(exc).__name__}: {exc}") from exc

@@ -433,14 +433,17 @@ def _arrays(buf: bytes, tracks: list, features: list, num_steps: int) -> tuple |
     return None if geometry is None else (track, geometry)
 
 
-def decode_scenario(raw: bytes) -> WireScenario | None:
-    """The scenario in `raw`, its tracks and map as arrays (None: a layout or value this reader leaves to protobuf)."""
-    top = _light(raw)
-    if top is None:
-        return None
+def _alone(raw: bytes, top: tuple[list, list, scenario_pb2.Scenario]) -> WireScenario | None:
+    """The scenario in `raw` from its `_light` result `top` (None: a layout left to protobuf)."""
     tracks, features, light = top
     arrays = _arrays(raw, tracks, features, len(light.timestamps_seconds))
     return None if arrays is None else WireScenario(light, *arrays[0], *arrays[1])
+
+
+def decode_scenario(raw: bytes) -> WireScenario | None:
+    """The scenario in `raw`, its tracks and map as arrays (None: a layout or value this reader leaves to protobuf)."""
+    top = _light(raw)
+    return None if top is None else _alone(raw, top)
 
 
 def decode_scenarios(raws: list[bytes]) -> list[WireScenario | None]:
@@ -459,15 +462,16 @@ def decode_scenarios(raws: list[bytes]) -> list[WireScenario | None]:
             groups.setdefault(len(top[2].timestamps_seconds), []).append((k, top))
     for num_steps, members in groups.items():
         if len(members) == 1:
-            out[members[0][0]] = decode_scenario(raws[members[0][0]])
+            k, top = members[0]
+            out[k] = _alone(raws[k], top)
             continue
         bases = np.cumsum([0] + [len(raws[k]) for k, _ in members[:-1]]).tolist()
         tracks = np.concatenate([np.array(t, dtype=np.int64) + b for b, (_, (t, _, _)) in zip(bases, members, strict=True)])
         features = np.concatenate([np.array(f, dtype=np.int64) + b for b, (_, (_, f, _)) in zip(bases, members, strict=True)])
         arrays = _arrays(b"".join(raws[k] for k, _ in members), tracks.tolist(), features.tolist(), num_steps)
         if arrays is None:
-            for k, _ in members:
-                out[k] = decode_scenario(raws[k])
+            for k, top in members:
+                out[k] = _alone(raws[k], top)
             continue
         (ids, types, states), (xyz, counts, mtypes, mids, poly) = arrays
         t0 = f0 = p0 = 0
