@@ -128,3 +128,35 @@ def test_endpoint_loss_weight_turns_displacement_error_into_endpoint_error():
     lhs = field.loss_weight(t)[..., None, None] * (s - (y - a)) ** 2
     assert torch.allclose(lhs, (end - y) ** 2, atol=1e-4)
     assert torch.equal(_model().field.loss_weight(t), torch.ones_like(t))  # displacement form: unweighted
+
+
+def test_cross_attention_over_shared_and_own_keys_equals_the_materialised_keys():
+    """A row's memory keys projected once for its Q queries give what each query attending over its own copy of
+    [memory, path keys] gives (the materialised form through scaled_dot_product_attention): values and gradients,
+    with rows whose memory or whose every key is padding."""
+    from flows.model.displacement_field import CrossAttentionBlock, memory_attention_mask
+
+    torch.manual_seed(0)
+    R, Q, H, D, Km, W = 5, 3, 16, 12, 4, 6
+    block = CrossAttentionBlock(H, D, num_heads=4).double().train()
+    x = torch.randn(R, Q, H, dtype=torch.float64, requires_grad=True)
+    memory = torch.randn(R, Km, D, dtype=torch.float64, requires_grad=True)
+    path = torch.randn(R * Q, W, D, dtype=torch.float64, requires_grad=True)
+    memory_mask, path_mask = torch.rand(R, Km) > 0.3, torch.rand(R * Q, W) > 0.4
+    memory_mask[1], memory_mask[2] = False, False  # row 1: memory padded, its path keys valid
+    path_mask[1 * Q:2 * Q], path_mask[2 * Q:3 * Q] = True, False  # row 2: no valid key at all
+    path_mask[2 * Q + 1, 0] = True  # ... except one candidate's one path key
+
+    def materialised(x, memory, path):
+        keys = torch.cat([memory[:, None].expand(R, Q, Km, D).reshape(R * Q, Km, D), path], dim=1)
+        allowed = memory_attention_mask(torch.cat([memory_mask[:, None].expand(R, Q, Km).reshape(R * Q, Km), path_mask], 1))
+        return block._shared_keys(x.reshape(R * Q, 1, H), keys, allowed).reshape(R, Q, H)
+
+    out, ref = block(x, memory, memory_mask, path, path_mask), materialised(x, memory, path)
+    torch.testing.assert_close(out, ref, rtol=1e-12, atol=1e-12)
+    w = torch.randn_like(out)
+    inputs = [x, memory, path, *block.parameters()]
+    got = torch.autograd.grad((out * w).sum(), inputs)
+    expect = torch.autograd.grad((ref * w).sum(), inputs)
+    for a, b in zip(got, expect, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)

@@ -41,15 +41,50 @@ class CrossAttentionBlock(nn.Module):
         self.ffn = nn.Sequential(nn.LayerNorm(dim), Linear(dim, 2 * dim), nn.GELU(), Dropout(dropout), Linear(2 * dim, dim))
         self.dropout = dropout
 
-    def forward(self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor) -> torch.Tensor:
-        """x [R, Q, H], memory [R, Km, Dm], memory_mask [R, Km] -> [R, Q, H]."""
+    def forward(
+        self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor,
+        path: torch.Tensor | None = None, path_mask: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """x [R, Q, H], memory [R, Km, Dm] shared by a row's Q queries, memory_mask [R, Km] -> [R, Q, H].
+
+        With path [R * Q, W, Dm] and path_mask [R * Q, W], query q of row r also attends to its own
+        W path keys: one softmax over [its row's Km keys, its W keys] (rows where no key is valid
+        attend to all of them, as memory_attention_mask).
+        """
+        if path is None:
+            return self._shared_keys(x, memory, memory_attention_mask(memory_mask))
+        return self._shared_and_own_keys(x, memory, memory_mask, path, path_mask)
+
+    def _shared_keys(self, x: torch.Tensor, memory: torch.Tensor, allowed: torch.Tensor) -> torch.Tensor:
         R, Q, H = x.shape
         h = self.num_heads
         q = self.q(self.norm_q(x)).reshape(R, Q, h, H // h).transpose(1, 2)
         k, v = self.kv(self.norm_m(memory)).reshape(R, -1, 2, h, H // h).permute(2, 0, 3, 1, 4)
         attn = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=memory_mask[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
+            q, k, v, attn_mask=allowed[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
         )
+        x = x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
+        return x + self.ffn(x)
+
+    def _shared_and_own_keys(
+        self, x: torch.Tensor, memory: torch.Tensor, memory_mask: torch.Tensor, path: torch.Tensor, path_mask: torch.Tensor,
+    ) -> torch.Tensor:
+        # The row's memory keys and values are projected once for its Q queries, not once per query
+        # (they are the same tokens): the scores and the value sum are taken over the two key sets apart.
+        R, Q, H = x.shape
+        h, Km, W = self.num_heads, memory.shape[1], path.shape[1]
+        dh = H // h
+        q = self.q(self.norm_q(x)).reshape(R, Q, h, dh).transpose(1, 2)  # [R, h, Q, dh]
+        k_mem, v_mem = self.kv(self.norm_m(memory)).reshape(R, Km, 2, h, dh).permute(2, 0, 3, 1, 4)  # [R, h, Km, dh]
+        k_own, v_own = self.kv(self.norm_m(path)).reshape(R, Q, W, 2, h, dh).permute(3, 0, 4, 1, 2, 5)  # [R, h, Q, W, dh]
+        scale = dh ** -0.5
+        scores = torch.cat([torch.matmul(q, k_mem.transpose(-1, -2)),  # [R, h, Q, Km]
+                            (q[..., None, :] * k_own).sum(-1)], dim=-1).mul_(scale)  # [R, h, Q, Km + W]
+        allowed = memory_attention_mask(torch.cat([memory_mask[:, None].expand(R, Q, Km), path_mask.reshape(R, Q, W)], -1))
+        weights = scores.masked_fill_(~allowed[:, None], float("-inf")).softmax(-1)
+        if self.training and self.dropout > 0:
+            weights = F.dropout(weights, self.dropout)
+        attn = torch.matmul(weights[..., :Km], v_mem) + (weights[..., Km:, None] * v_own).sum(-2)  # [R, h, Q, dh]
         x = x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
         return x + self.ffn(x)
 
@@ -151,22 +186,23 @@ class DisplacementField(nn.Module):
         remaining = (1.0 - t).clamp_min(MIN_REMAINING)[..., None, None]
         return (end - x_t) / remaining
 
-    def _memory(self, x_t: torch.Tensor, ctx: SceneContext) -> tuple[torch.Tensor, torch.Tensor]:
-        """Keys of each query row: without path memory the target memory [B*N, Km, D], shared by its Q
-        candidates; with it, per candidate the target memory then its path memory [B*N*Q, Km + W*k, D]."""
+    def _memory(
+        self, x_t: torch.Tensor, ctx: SceneContext
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Keys of each target row: its memory [B*N, Km, D] and mask [B*N, Km], shared by its Q candidates;
+        with path memory also each candidate's own [B*N*Q, W*k, D] and mask [B*N*Q, W*k] (else None)."""
         B, N, Q = x_t.shape[:3]
+        memory = ctx.memory.reshape(B * N, ctx.memory.shape[2], -1)
+        memory_mask = ctx.memory_mask.reshape(B * N, -1)
         if self.path is None:
-            mask = memory_attention_mask(ctx.memory_mask).reshape(B * N, -1)
-            return ctx.memory.reshape(B * N, ctx.memory.shape[2], -1), mask
+            return memory, memory_mask, None, None
         if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:
             raise ValueError("DisplacementField: path memory needs the encoder's pool (model.encoder.pool_size > 0) "
                              "and the trajectory normalisation in the context")
         traj_m = x_t * ctx.traj_std[:, :, None] + ctx.traj_mean[:, :, None]  # [B, N, Q, T, 2] metres
         path, path_mask = self.path(traj_m, ctx.pool, ctx.pool_pose, ctx.pool_mask)  # [B, N, Q, W*k, D]
-        mem = torch.cat([ctx.memory[:, :, None].expand(-1, -1, Q, -1, -1), path], dim=3)
-        mask = torch.cat([ctx.memory_mask[:, :, None].expand(-1, -1, Q, -1), path_mask], dim=3)
-        M = mem.shape[3]
-        return mem.reshape(B * N * Q, M, -1), memory_attention_mask(mask.reshape(B * N * Q, M))
+        W = path.shape[3]
+        return memory, memory_mask, path.reshape(B * N * Q, W, -1), path_mask.reshape(B * N * Q, W)
 
     def forward(
         self, x_t: torch.Tensor, t: torch.Tensor, d: torch.Tensor, slot: torch.Tensor, ctx: SceneContext,
@@ -184,11 +220,9 @@ class DisplacementField(nn.Module):
         feats = torch.cat(
             [*parts, c, sinusoidal_embedding(t, self.time_embed_dim), sinusoidal_embedding(d, self.time_embed_dim)], dim=-1
         )
-        memory, mask = self._memory(x_t, ctx)
-        # Q queries over a target's shared keys, or one query per row when each candidate has its own.
-        h = self.cond_in(feats)
-        h = h.reshape(memory.shape[0], -1, h.shape[-1])
+        memory, memory_mask, path, path_mask = self._memory(x_t, ctx)
+        h = self.cond_in(feats).reshape(B * N, Q, -1)  # the Q queries of a target row
         for block in self.blocks:
-            h = block(h, memory, mask)
+            h = block(h, memory, memory_mask, path, path_mask)
         out = self.out(self.out_norm(h)).reshape(B, N, Q, T, 2)
         return self._displacement(out, x_t, t, start)

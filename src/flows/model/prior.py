@@ -64,6 +64,30 @@ class TemporalRefiner(nn.Module):
             out = out.add_(shift[..., None, None])  # in place: no backward reads a convolution's output
         return out.permute(0, 2, 3, 1)
 
+    def _narrow_conv(self, h: torch.Tensor, conv: nn.Conv1d) -> torch.Tensor:
+        """conv(h) for h [R, 1, T, C] time-major -> [R, T', C_out], for a convolution with few output channels.
+
+        oneDNN's direct convolution ran at ~10 GFLOP/s with 2 output channels (the refiner's last). Here
+        one product gives every tap's output for all rows and steps, channel-major [kernel, C_out, R, T],
+        and the output is their sum shifted by the tap's offset: the padding of h becomes that of the
+        taps' outputs (the product is per step), and the shifted slices are contiguous runs of steps.
+        """
+        R, _, T, C = h.shape
+        weight = conv.weight  # [C_out, C, kernel]
+        c_out, _, kernel = weight.shape
+        pad = conv.kernel_size[0] // 2
+        taps = torch.mm(weight.permute(2, 0, 1).reshape(kernel * c_out, C), h.reshape(R * T, C).t())
+        taps = taps.reshape(kernel, c_out, R, T)
+        if conv.padding_mode == "replicate":
+            taps = torch.cat([taps[..., :1].expand(-1, -1, -1, pad), taps, taps[..., -1:].expand(-1, -1, -1, pad)], dim=-1)
+        else:
+            taps = F.pad(taps, (pad, pad))
+        steps = T + 2 * pad - kernel + 1
+        out = taps[0, :, :, :steps] + (0.0 if conv.bias is None else conv.bias[:, None, None])  # a fresh tensor
+        for j in range(1, kernel):
+            out = out.add_(taps[j, :, :, j:j + steps])
+        return out.permute(1, 2, 0)  # [R, T', C_out]
+
     def forward(self, coarse: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """coarse [R, T, 2], z [R, H] -> refined [R, T, 2]."""
         steps = coarse.shape[1]
@@ -79,7 +103,7 @@ class TemporalRefiner(nn.Module):
             h = self._conv(torch.cat([x, cond[:, None, None].expand(-1, 1, steps, -1)], dim=-1), self.conv_in)
         h = F.gelu(h)  # [R, 1, T, C]
         h = F.gelu(self._conv(h, self.conv_mid)).add_(h)  # in place: no backward reads a GELU's output
-        return coarse + self._conv(h, self.conv_out)[:, 0]
+        return coarse + self._narrow_conv(h, self.conv_out)
 
 
 class LearnedPrior(nn.Module):
