@@ -59,8 +59,9 @@ def test_moved_run_alone_keeps_its_data(project, tmp_path, monkeypatch, capsys):
     assert f"on {project / 'data' / 'val'}" in capsys.readouterr().out
 
 
-def test_relative_paths_of_older_runs_follow_the_run(tmp_path):
+def test_relative_paths_of_older_runs_follow_the_run(tmp_path, monkeypatch):
     """A config written with launch-relative paths: data.root keeps its relation to run.dir."""
+    monkeypatch.chdir(tmp_path)  # from a checkout holding a `make demo` output, runs/demo/data would be found as stored
     new = tmp_path / "moved"
     (new / "run" / "export").mkdir(parents=True)
     (new / "data" / "val").mkdir(parents=True)
