@@ -160,3 +160,20 @@ def test_cross_attention_over_shared_and_own_keys_equals_the_materialised_keys()
     expect = torch.autograd.grad((ref * w).sum(), inputs)
     for a, b in zip(got, expect, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_field_under_no_grad_on_a_context_with_gradients_runs_inside_flop_counting():
+    """The objective's one-step candidates (no_grad over a context that records gradients), as bench/train.py
+    counts them with FlopCounterMode, whose module tracker hooks every module's tensor inputs."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    model, batch = _model(), random_batch()
+    ctx = model.encode(batch)
+    assert ctx.memory.requires_grad
+    base = model.base(ctx, tau=0.0)
+    with torch.no_grad():
+        plain = model.refine(base.anchors.detach(), base.slot, ctx, steps=1)
+        with FlopCounterMode(display=False) as counter:
+            counted = model.refine(base.anchors.detach(), base.slot, ctx, steps=1)
+    assert counter.get_total_flops() > 0
+    torch.testing.assert_close(counted, plain, rtol=0, atol=0)

@@ -193,6 +193,10 @@ class DisplacementField(nn.Module):
         with path memory also each candidate's own [B*N*Q, W*k, D] and mask [B*N*Q, W*k] (else None)."""
         B, N, Q = x_t.shape[:3]
         memory = ctx.memory.reshape(B * N, ctx.memory.shape[2], -1)
+        if not torch.is_grad_enabled():
+            # a view taken under no_grad of a context that records gradients says requires_grad with no
+            # grad_fn, which module-input hooks (FlopCounterMode's module tracker) cannot handle
+            memory = memory.detach()
         memory_mask = ctx.memory_mask.reshape(B * N, -1)
         if self.path is None:
             return memory, memory_mask, None, None
