@@ -308,3 +308,31 @@ def test_anchor_tau_moves_paired_starts_by_smooth_scaled_noise():
     white = FlowsObjective(pairing="uniform", anchor_tau=1.0, anchor_noise_control_points=0)
     pa_w, _, _ = white._pair(model, base, nll, dist, None, torch.Generator().manual_seed(0))
     assert pa_w.shape == base.anchors.shape and not torch.equal(pa_w, base.anchors)
+
+
+def test_ade_is_the_mean_distance_over_valid_steps_in_any_layout_and_keeps_its_gradient():
+    """ade against a per-element loop; the same values for a coordinate-major tensor (as the field emits) and with
+    autograd, where d = 0 has a zero gradient."""
+    from flows.losses.masking import ade
+
+    torch.manual_seed(0)
+    a = torch.randn(2, 3, 4, 7, 2, dtype=torch.float64) * 10
+    b = torch.randn(2, 3, 1, 7, 2, dtype=torch.float64) * 10
+    valid = torch.rand(2, 3, 1, 7) > 0.3
+    valid[0, 0] = False  # no valid step: 0
+    want = torch.zeros(2, 3, 4, dtype=torch.float64)
+    for i, j, q in itertools.product(range(2), range(3), range(4)):
+        steps = [t for t in range(7) if valid[i, j, 0, t]]
+        if steps:
+            want[i, j, q] = sum(math.hypot(*(a[i, j, q, t] - b[i, j, 0, t]).tolist()) for t in steps) / len(steps)
+    torch.testing.assert_close(ade(a, b, valid), want, rtol=1e-12, atol=1e-12)
+    coordinate_major = a.transpose(-1, -2).contiguous().transpose(-1, -2)
+    assert not coordinate_major.is_contiguous()
+    torch.testing.assert_close(ade(coordinate_major, b, valid), want, rtol=1e-12, atol=1e-12)
+    x = a.clone().requires_grad_(True)
+    with torch.no_grad():
+        x[1, 1, 0] = b[1, 1, 0]  # distance 0 at every step of one candidate
+    out = ade(x, b, valid)
+    torch.testing.assert_close(out.detach(), ade(x.detach(), b, valid), rtol=1e-12, atol=1e-12)
+    (grad,) = torch.autograd.grad(out.sum(), x)
+    assert torch.isfinite(grad).all() and (grad[1, 1, 0] == 0).all()

@@ -20,4 +20,12 @@ def per_step_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
 def ade(a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """a, b [..., T, 2], valid [..., T] -> mean L2 distance over valid steps [...]."""
     v = valid.to(a.dtype)
-    return ((a - b).norm(dim=-1) * v).sum(-1) / v.sum(-1).clamp(min=1.0)
+    d = a - b
+    if torch.is_grad_enabled() and d.requires_grad:
+        dist = d.norm(dim=-1)  # its gradient is defined at d = 0, sqrt's is not
+    else:
+        # x and y apart: the field's trajectories are coordinate-major in memory, where a norm over the
+        # size-2 axis is a strided reduction (~14x slower than these elementwise passes on the objective's
+        # [B, N, Q, T, 2] candidates); the same sum of squares, rounded once more or less than the norm's
+        dist = torch.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+    return (dist * v).sum(-1) / v.sum(-1).clamp(min=1.0)
