@@ -17,6 +17,13 @@ def per_step_mean(x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     return (x * v[..., None]).sum((-1, -2)) / (2.0 * v.sum(-1)).clamp(min=1.0)
 
 
+def squared_norm(d: torch.Tensor) -> torch.Tensor:
+    """x^2 + y^2 of d [..., 2] -> [...] (the values of d.pow(2).sum(-1)), the two coordinates apart."""
+    # the field's and the prior's trajectories are coordinate-major in memory, where a reduction over the
+    # size-2 axis is strided: ~14x slower than these elementwise passes on the objective's [B, N, Q, T, 2]
+    return d[..., 0].square() + d[..., 1].square()
+
+
 def ade(a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """a, b [..., T, 2], valid [..., T] -> mean L2 distance over valid steps [...]."""
     v = valid.to(a.dtype)
@@ -24,8 +31,5 @@ def ade(a: torch.Tensor, b: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     if torch.is_grad_enabled() and d.requires_grad:
         dist = d.norm(dim=-1)  # its gradient is defined at d = 0, sqrt's is not
     else:
-        # x and y apart: the field's trajectories are coordinate-major in memory, where a norm over the
-        # size-2 axis is a strided reduction (~14x slower than these elementwise passes on the objective's
-        # [B, N, Q, T, 2] candidates); the same sum of squares, rounded once more or less than the norm's
-        dist = torch.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
+        dist = squared_norm(d).sqrt()  # the norm's sum of squares, rounded once more or less than the norm
     return (dist * v).sum(-1) / v.sum(-1).clamp(min=1.0)

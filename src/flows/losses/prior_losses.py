@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from flows.losses.masking import per_step_mean
+from flows.losses.masking import per_step_mean, squared_norm
 
 _HALF_LOG_2PI_E = 0.5 * math.log(2 * math.pi * math.e)
 
@@ -44,13 +44,6 @@ def negative_entropy(log_sigma: torch.Tensor, valid: torch.Tensor, weights: torc
     return -(weights * entropy).sum(-1)
 
 
-def _squared_norm(d: torch.Tensor) -> torch.Tensor:
-    """x^2 + y^2 of d [..., 2] -> [...], the two coordinates apart (the values of d.pow(2).sum(-1))."""
-    # the prior's means are coordinate-major in memory: a reduction over the size-2 axis is strided and
-    # several times slower than two elementwise squares, forward and backward
-    return d[..., 0].square() + d[..., 1].square()
-
-
 def diversity_hinge(mu_metres: torch.Tensor, margin: float) -> torch.Tensor:
     """Bounded hinge repulsion between mode means: mean over pairs of relu(m - ADE_ij) / m, in [0, 1]. [B, N].
 
@@ -60,7 +53,7 @@ def diversity_hinge(mu_metres: torch.Tensor, margin: float) -> torch.Tensor:
     if K < 2:
         return mu_metres.new_zeros(mu_metres.shape[:2])
     diff = mu_metres[:, :, :, None] - mu_metres[:, :, None, :]  # [B, N, K, K, T, 2]
-    dist = (_squared_norm(diff) + 1e-9).sqrt().mean(-1)  # [B, N, K, K]
+    dist = (squared_norm(diff) + 1e-9).sqrt().mean(-1)  # [B, N, K, K]
     hinge = torch.relu(margin - dist) / margin
     off_diag = ~torch.eye(K, dtype=torch.bool, device=mu_metres.device)
     return (hinge * off_diag).sum((-1, -2)) / (K * (K - 1))
@@ -73,6 +66,6 @@ def mean_roughness(mu_metres: torch.Tensor, mask: torch.Tensor, power: int = 1) 
     size: it flattens the sharp corners far more than the gentle curvature of a real turn.
     """
     second = mu_metres[..., 2:, :] - 2 * mu_metres[..., 1:-1, :] + mu_metres[..., :-2, :]  # [B, N, K, T-2, 2]
-    sq = _squared_norm(second)
+    sq = squared_norm(second)
     rough = (sq + 1e-12).sqrt() if power == 1 else sq
     return rough.mean((-1, -2)) * mask.to(rough.dtype)

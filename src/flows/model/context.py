@@ -36,6 +36,16 @@ class SceneContext:
                 out[name] = select(out[name])
         return SceneContext(**out)
 
+    def memory_rows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The memory as one row per target: (memory [B*N, Km, D], memory_mask [B*N, Km])."""
+        B, N, Km = self.memory_mask.shape
+        memory = self.memory.reshape(B * N, Km, -1)
+        if not torch.is_grad_enabled():
+            # a view taken under no_grad of a context that records gradients says requires_grad with no
+            # grad_fn, which module-input hooks (FlopCounterMode's module tracker) cannot handle
+            memory = memory.detach()
+        return memory, self.memory_mask.reshape(B * N, Km)
+
     def map(self, fn) -> SceneContext:
         """Every tensor field through `fn` (e.g. detach)."""
         return SceneContext(**{f.name: None if getattr(self, f.name) is None else fn(getattr(self, f.name)) for f in fields(self)})

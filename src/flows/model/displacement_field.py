@@ -192,12 +192,7 @@ class DisplacementField(nn.Module):
         """Keys of each target row: its memory [B*N, Km, D] and mask [B*N, Km], shared by its Q candidates;
         with path memory also each candidate's own [B*N*Q, W*k, D] and mask [B*N*Q, W*k] (else None)."""
         B, N, Q = x_t.shape[:3]
-        memory = ctx.memory.reshape(B * N, ctx.memory.shape[2], -1)
-        if not torch.is_grad_enabled():
-            # a view taken under no_grad of a context that records gradients says requires_grad with no
-            # grad_fn, which module-input hooks (FlopCounterMode's module tracker) cannot handle
-            memory = memory.detach()
-        memory_mask = ctx.memory_mask.reshape(B * N, -1)
+        memory, memory_mask = ctx.memory_rows()
         if self.path is None:
             return memory, memory_mask, None, None
         if ctx.pool is None or ctx.traj_std is None or ctx.pool.shape[2] == 0:

@@ -59,8 +59,8 @@ class ScoringHead(nn.Module):
         x = torch.cat([candidates.reshape(B, N, Q, T * 2), init_logit[..., None]], dim=-1)
         h = self.traj_in(x) + self.ctx_in(ctx.target_context)[:, :, None, :]
         h = h.reshape(B * N, Q, -1)
-        memory = ctx.memory.reshape(B * N, ctx.memory.shape[2], -1)
-        mask = memory_attention_mask(ctx.memory_mask).reshape(B * N, -1)
+        memory, mask = ctx.memory_rows()
+        mask = memory_attention_mask(mask)
         for self_block, cross_block in zip(self.self_blocks, self.cross_blocks, strict=True):
             h = cross_block(self_block(h), memory, mask)
         h = self.norm(h)
