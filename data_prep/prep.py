@@ -224,16 +224,15 @@ def _decoded(batch: list[Record | TFRecordError]) -> list[tuple[Record | TFRecor
 
 
 def _read_scene(path: str, item: Record | TFRecordError, split: str, max_map_segments: int,
-                timing: dict[str, float], decoded: tuple[WireScenario | None, float] | None = None) -> dict[str, Any]:
+                timing: dict[str, float], decoded: tuple[WireScenario | None, float] | None) -> dict[str, Any]:
     """Scene record of one read record, timed into `timing`; TFRecordError for a bad record or rejected scenario.
 
-    `decoded`: the record's `decode_scenarios` result and its share of that call's seconds (None: decoded here)."""
+    `decoded`: the record's `decode_scenarios` result and its share of that call's seconds (None for a read error)."""
     if isinstance(item, TFRecordError):
         raise item
-    t0 = time.perf_counter()
     # tracks and map straight from the bytes where they allow; else the whole message (same record)
-    wire, share = (decode_scenarios([item.data])[0], 0.0) if decoded is None else decoded
-    t0 -= share  # this record's part of the batch's decode
+    wire, share = decoded
+    t0 = time.perf_counter() - share  # this record's part of the batch's decode
     if wire is None:
         scenario = parse_scenario(path, item, split)
     else:
