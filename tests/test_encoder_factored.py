@@ -51,8 +51,10 @@ def _inputs(B=3, L=11, k=5, D=16, P=6, seed=0):
 
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
 @pytest.mark.parametrize("backend", ["factored", "sdpa", "math"])
-def test_layer_matches_reference_forward_and_gradient(backend, chunk, monkeypatch):
+@pytest.mark.parametrize("bmm_below", [0, 400])  # weighted sums by bmm; by broadcast product and sum (k dh = 20 here)
+def test_layer_matches_reference_forward_and_gradient(backend, chunk, bmm_below, monkeypatch):
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", chunk)
+    monkeypatch.setattr(local_attention, "_BMM_SCALAR_LOOP_BELOW", bmm_below)
     torch.manual_seed(0)
     layer = LocalAttentionLayer(16, 4, 24, 0.0, 6, attention_backend=backend).double().train()
     inputs = _inputs()
