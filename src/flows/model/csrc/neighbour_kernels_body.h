@@ -1,0 +1,165 @@
+/* The factored local attention's per-neighbour work for one REAL type (neighbour_kernels.c includes
+ * this once per type); flows.model.native_kernels calls it.
+ *
+ * Shapes (all C-contiguous unless a stride is given): n query tokens, each with k neighbours
+ * flat [n, k] (rows of `table`), H heads of dh channels, pose features [n, k, P]. `table` has one
+ * row per token, [2, H, dh]: its keys (part 0), then its values (part 1). Every function does the
+ * queries [c0, c1) only, so callers can split the queries between threads; neighbour_scatter writes
+ * the table's rows, so threads must not share its table. */
+
+/* out[c, h, j] = a[c, h, :] . table[flat[c, j], part, h, :] + b[c, h, :P] . pose[c, j, :]
+ * a [n, H, dh], b rows of b_stride >= P floats ([n, H, b_stride]), out [n, H, k].
+ * Four neighbours at a time: four independent sums per pass over a row keep the FMA units busy
+ * (one dot product at a time waits on its own additions). */
+void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_stride,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict flat,
+                            REAL *restrict out, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh,
+                            int64_t P, int64_t part) {
+    const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
+    for (int64_t c = c0; c < c1; ++c) {
+        const REAL *ac = a + c * H * dh, *bc = b + c * H * b_stride, *pc = pose + c * k * P;
+        const int64_t *fc = flat + c * k;
+        REAL *oc = out + c * H * k;
+        int64_t j = 0;
+        for (; j + 4 <= k; j += 4) {
+            const REAL *r0 = table + fc[j] * row_stride + part_offset, *r1 = table + fc[j + 1] * row_stride + part_offset;
+            const REAL *r2 = table + fc[j + 2] * row_stride + part_offset, *r3 = table + fc[j + 3] * row_stride + part_offset;
+            const REAL *p0 = pc + j * P, *p1 = p0 + P, *p2 = p1 + P, *p3 = p2 + P;
+            for (int64_t h = 0; h < H; ++h) {
+                const REAL *x = ac + h * dh, *bh = bc + h * b_stride;
+                const int64_t o = h * dh;
+                REAL s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+#pragma omp simd reduction(+ : s0, s1, s2, s3)
+                for (int64_t d = 0; d < dh; ++d) {
+                    s0 += x[d] * r0[o + d];
+                    s1 += x[d] * r1[o + d];
+                    s2 += x[d] * r2[o + d];
+                    s3 += x[d] * r3[o + d];
+                }
+#pragma omp simd reduction(+ : s0, s1, s2, s3)
+                for (int64_t p = 0; p < P; ++p) {
+                    s0 += bh[p] * p0[p];
+                    s1 += bh[p] * p1[p];
+                    s2 += bh[p] * p2[p];
+                    s3 += bh[p] * p3[p];
+                }
+                REAL *oh = oc + h * k + j;
+                oh[0] = s0, oh[1] = s1, oh[2] = s2, oh[3] = s3;
+            }
+        }
+        for (; j < k; ++j) {
+            const REAL *row = table + fc[j] * row_stride + part_offset, *pj = pc + j * P;
+            for (int64_t h = 0; h < H; ++h) {
+                const REAL *x = ac + h * dh, *y = row + h * dh, *bh = bc + h * b_stride;
+                REAL acc = 0;
+#pragma omp simd reduction(+ : acc)
+                for (int64_t d = 0; d < dh; ++d) acc += x[d] * y[d];
+#pragma omp simd reduction(+ : acc)
+                for (int64_t p = 0; p < P; ++p) acc += bh[p] * pj[p];
+                oc[h * k + j] = acc;
+            }
+        }
+    }
+}
+
+#define MIX_BLOCK 16 /* pose features summed per pass: two AVX registers of floats stay in registers */
+
+/* out[c, h, :] = sum_j w[c, h, j] table[flat[c, j], part, h, :]      out [n, H, dh]
+ * mix[c, h, :P] = sum_j w[c, h, j] pose[c, j, :], and with mix_stride = P + 1 also
+ * mix[c, h, P] = sum_j w[c, h, j]                                     mix [n, H, mix_stride]
+ * w [n, H, k]. */
+void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
+                         const int64_t *restrict flat, REAL *restrict out, REAL *restrict mix, int64_t mix_stride,
+                         int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+    const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
+    for (int64_t c = c0; c < c1; ++c) {
+        const REAL *wc = w + c * H * k, *pc = pose + c * k * P;
+        const int64_t *fc = flat + c * k;
+        REAL *oc = out + c * H * dh, *mc = mix + c * H * mix_stride;
+        for (int64_t i = 0; i < H * dh; ++i) oc[i] = 0;
+        for (int64_t j = 0; j < k; ++j) {
+            const REAL *row = table + fc[j] * row_stride + part_offset;
+            for (int64_t h = 0; h < H; ++h) {
+                const REAL wv = wc[h * k + j];
+                REAL *o = oc + h * dh;
+                const REAL *y = row + h * dh;
+#pragma omp simd
+                for (int64_t d = 0; d < dh; ++d) o[d] += wv * y[d];
+            }
+        }
+        for (int64_t h = 0; h < H; ++h) {
+            const REAL *wh = wc + h * k;
+            REAL *m = mc + h * mix_stride;
+            int64_t p0 = 0;
+            for (; p0 + MIX_BLOCK <= P; p0 += MIX_BLOCK) {
+                REAL acc[MIX_BLOCK] = {0};
+                for (int64_t j = 0; j < k; ++j) {
+                    const REAL wv = wh[j], *pj = pc + j * P + p0;
+#pragma omp simd
+                    for (int64_t i = 0; i < MIX_BLOCK; ++i) acc[i] += wv * pj[i];
+                }
+                for (int64_t i = 0; i < MIX_BLOCK; ++i) m[p0 + i] = acc[i];
+            }
+            for (int64_t p = p0; p < P; ++p) {
+                REAL acc = 0;
+                for (int64_t j = 0; j < k; ++j) acc += wh[j] * pc[j * P + p];
+                m[p] = acc;
+            }
+            if (mix_stride > P) {
+                REAL total = 0;
+                for (int64_t j = 0; j < k; ++j) total += wh[j];
+                m[P] = total;
+            }
+        }
+    }
+}
+
+/* grad_pose[c, j, :] = sum_h w1[c, h, j] b1[c, h, :P] + w2[c, h, j] b2[c, h, :P]
+ * w1, w2 [n, H, k]; b1, b2 rows of b1_stride, b2_stride >= P floats; grad_pose [n, k, P]. */
+void NAME(neighbour_pose_grad)(const REAL *restrict w1, const REAL *restrict b1, int64_t b1_stride,
+                               const REAL *restrict w2, const REAL *restrict b2, int64_t b2_stride,
+                               REAL *restrict grad_pose, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t P) {
+    for (int64_t c = c0; c < c1; ++c) {
+        const REAL *w1c = w1 + c * H * k, *w2c = w2 + c * H * k;
+        const REAL *b1c = b1 + c * H * b1_stride, *b2c = b2 + c * H * b2_stride;
+        for (int64_t j = 0; j < k; ++j) {
+            REAL *g = grad_pose + (c * k + j) * P;
+            int64_t p0 = 0;
+            for (; p0 + MIX_BLOCK <= P; p0 += MIX_BLOCK) {
+                REAL acc[MIX_BLOCK] = {0};
+                for (int64_t h = 0; h < H; ++h) {
+                    const REAL u = w1c[h * k + j], v = w2c[h * k + j];
+                    const REAL *x = b1c + h * b1_stride + p0, *y = b2c + h * b2_stride + p0;
+#pragma omp simd
+                    for (int64_t i = 0; i < MIX_BLOCK; ++i) acc[i] += u * x[i] + v * y[i];
+                }
+                for (int64_t i = 0; i < MIX_BLOCK; ++i) g[p0 + i] = acc[i];
+            }
+            for (int64_t p = p0; p < P; ++p) {
+                REAL acc = 0;
+                for (int64_t h = 0; h < H; ++h) acc += w1c[h * k + j] * b1c[h * b1_stride + p] + w2c[h * k + j] * b2c[h * b2_stride + p];
+                g[p] = acc;
+            }
+        }
+    }
+}
+
+/* table[flat[c, j], part, h, :] += w[c, h, j] a[c, h, :]      w [n, H, k], a [n, H, dh] */
+void NAME(neighbour_scatter)(const REAL *restrict w, const REAL *restrict a, const int64_t *restrict flat,
+                             REAL *restrict table, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh,
+                             int64_t part) {
+    const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
+    for (int64_t c = c0; c < c1; ++c) {
+        const REAL *wc = w + c * H * k, *ac = a + c * H * dh;
+        for (int64_t j = 0; j < k; ++j) {
+            REAL *row = table + flat[c * k + j] * row_stride + part_offset;
+            for (int64_t h = 0; h < H; ++h) {
+                const REAL wv = wc[h * k + j];
+                REAL *y = row + h * dh;
+                const REAL *x = ac + h * dh;
+#pragma omp simd
+                for (int64_t d = 0; d < dh; ++d) y[d] += wv * x[d];
+            }
+        }
+    }
+}

@@ -1,0 +1,187 @@
+"""The C kernels of the factored local attention's per-neighbour work (csrc/), built on first use.
+
+On CPU the attention core spent most of its time outside arithmetic: gathering [2, c * H, k, dh]
+blocks of neighbour keys and values by index_select, then 1-row batched products over them
+(docs/decisions.md, "C kernels for the neighbour attention"). The kernels in csrc/ read each
+neighbour's key and value rows where they lie, in one pass per product, float32 and float64.
+
+They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
+library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`), keyed by the
+sources, the flags and the compiler, written to a temp name and renamed into place. Where no
+compiler or cache directory works, `library()` returns None (with one warning naming why) and the
+layers keep their torch ops: the same function, slower. Plain C with no torch headers, so a
+build takes well under a second.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import threading
+import warnings
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import torch
+
+SOURCE_DIR = Path(__file__).with_name("csrc")
+SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h")
+CACHE_ENV = "FLOWS_KERNEL_CACHE"
+DTYPES = {torch.float32: "f32", torch.float64: "f64"}
+# queries per thread below which a split across threads costs more than it saves
+_MIN_ROWS_PER_THREAD = 256
+
+_P, _I = ctypes.c_void_p, ctypes.c_int64
+_SIGNATURES = {
+    # a, b, b_stride, table, pose, flat, out, c0, c1, k, H, dh, P, part
+    "neighbour_scores": [_P, _P, _I, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I],
+    # w, table, pose, flat, out, mix, mix_stride, c0, c1, k, H, dh, P, part
+    "neighbour_mix": [_P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I],
+    # w1, b1, b1_stride, w2, b2, b2_stride, grad_pose, c0, c1, k, H, P
+    "neighbour_pose_grad": [_P, _P, _I, _P, _P, _I, _P, _I, _I, _I, _I, _I],
+    # w, a, flat, table, c0, c1, k, H, dh, part
+    "neighbour_scatter": [_P, _P, _P, _P, _I, _I, _I, _I, _I, _I],
+}
+
+_lock = threading.Lock()
+_state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
+
+
+def cache_dir() -> Path:
+    """Where built libraries are kept: `$FLOWS_KERNEL_CACHE`, else `$XDG_CACHE_HOME/flows/kernels` (~/.cache)."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "flows" / "kernels"
+
+
+def compiler() -> str | None:
+    """The C compiler to build with: `$CC`, else the first of cc, gcc, clang on PATH (None: none)."""
+    if os.environ.get("CC"):
+        return shutil.which(os.environ["CC"]) or os.environ["CC"]
+    for name in ("cc", "gcc", "clang"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def compile_flags() -> list[str]:
+    """Flags of the build: -O3 with OpenMP's simd pragmas; AVX2 + FMA where torch itself runs its AVX2 kernels."""
+    flags = ["-O3", "-std=c11", "-fopenmp-simd", "-fPIC", "-shared", "-Wall"]
+    # x86-64-v3 = AVX2, FMA, BMI: only where the CPU has them (torch's dispatch reports what it uses)
+    if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
+        flags.append("-march=x86-64-v3")
+    return flags
+
+
+def _build(cc: str, flags: list[str], target: Path) -> None:
+    """Compile the sources into `target` (temp name, then rename); RuntimeError with the compiler's message."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    cmd = [cc, *flags, "-I", str(SOURCE_DIR), str(SOURCE_DIR / SOURCES[0]), "-o", str(tmp), "-lm"]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+        if done.returncode != 0:
+            raise RuntimeError(f"`{' '.join(cmd)}` failed ({done.returncode}): {done.stderr.strip()[-500:]}")
+        os.replace(tmp, target)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _load(path: Path) -> ctypes.CDLL:
+    lib = ctypes.CDLL(str(path))
+    for name, argtypes in _SIGNATURES.items():
+        for suffix in DTYPES.values():
+            fn = getattr(lib, f"{name}_{suffix}")
+            fn.argtypes, fn.restype = argtypes, None
+    return lib
+
+
+def library() -> ctypes.CDLL | None:
+    """The built kernels (built and cached on first call), or None where they cannot be built (warned once)."""
+    if _state["tried"]:
+        return _state["lib"]
+    with _lock:
+        if _state["tried"]:
+            return _state["lib"]
+        try:
+            cc = compiler()
+            if cc is None:
+                raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
+            flags = compile_flags()
+            key = hashlib.sha256()
+            for part in (os.path.realpath(cc), " ".join(flags)):
+                key.update(part.encode() + b"\0")
+            for name in SOURCES:
+                key.update((SOURCE_DIR / name).read_bytes())
+            target = cache_dir() / f"neighbour_kernels-{key.hexdigest()[:20]}.so"
+            if not target.exists():
+                _build(cc, flags, target)
+            _state["lib"] = _load(target)
+        except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as exc:
+            _state["reason"] = str(exc)
+            warnings.warn(f"flows: the C attention kernels are unavailable ({exc}); the local attention runs "
+                          "on torch ops instead (same values, slower on CPU)", RuntimeWarning, stacklevel=2)
+        _state["tried"] = True
+        return _state["lib"]
+
+
+def unavailable_reason() -> str | None:
+    """Why `library()` returned None (None when it built or was not tried)."""
+    return _state["reason"]
+
+
+def applies(*tensors: torch.Tensor) -> bool:
+    """Whether the kernels can take these tensors: CPU, one dtype of float32 / float64, not under torch.compile."""
+    first = tensors[0]
+    return (first.device.type == "cpu" and first.dtype in DTYPES and not torch.compiler.is_compiling()
+            and all(t.device.type == "cpu" and t.dtype == first.dtype for t in tensors)
+            and library() is not None)
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    # a pool made before a fork (DataLoader workers) has no threads in the child: make another there
+    if _state["pool"] is None or _state["pool_pid"] != os.getpid() or _state["pool_size"] < threads:
+        _state["pool"] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="flows-kernels")
+        _state["pool_pid"], _state["pool_size"] = os.getpid(), threads
+    return _state["pool"]
+
+
+def thread_ranges(n: int) -> list[tuple[int, int]]:
+    """[c0, c1) ranges splitting n queries between torch's intra-op threads (one range when small)."""
+    parts = max(1, min(torch.get_num_threads(), n // _MIN_ROWS_PER_THREAD))
+    bounds = [n * i // parts for i in range(parts + 1)]
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def parallel(fn: Callable[[int], None], count: int) -> None:
+    """fn(0), ..., fn(count - 1), on threads when count > 1 (the kernels' ctypes calls free the GIL)."""
+    if count == 1:
+        fn(0)
+        return
+    for f in [_pool(count).submit(fn, i) for i in range(count)]:
+        f.result()
+
+
+def run(name: str, dtype: torch.dtype, ranges: list[tuple[int, int]], *before: int | None,
+        after: tuple[int, ...] = ()) -> None:
+    """Call kernel `name` once per query range [c0, c1): fn(*before, c0, c1, *after), the ranges on threads."""
+    fn: Callable = getattr(library(), f"{name}_{DTYPES[dtype]}")
+    parallel(lambda i: fn(*before, *ranges[i], *after), len(ranges))
+
+
+def ptr(t: torch.Tensor) -> int:
+    """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
+    if not t.is_contiguous():
+        raise ValueError(f"native_kernels: expected a contiguous tensor, got strides {t.stride()} for {tuple(t.shape)}")
+    return t.data_ptr()
+
+
+__all__ = ["CACHE_ENV", "DTYPES", "applies", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
+           "thread_ranges", "unavailable_reason"]
