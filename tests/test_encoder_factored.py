@@ -52,11 +52,13 @@ def _inputs(B=3, L=11, k=5, D=16, P=6, seed=0):
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
 @pytest.mark.parametrize("backend", ["factored", "sdpa", "math"])
 @pytest.mark.parametrize("bmm_below", [0, 400])  # weighted sums by bmm; by broadcast product and sum (k dh = 20 here)
-def test_layer_matches_reference_forward_and_gradient(backend, chunk, bmm_below, monkeypatch):
+@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
+def test_layer_matches_reference_forward_and_gradient(backend, chunk, bmm_below, cpu_attention, monkeypatch):
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", chunk)
     monkeypatch.setattr(local_attention, "_BMM_SCALAR_LOOP_BELOW", bmm_below)
     torch.manual_seed(0)
     layer = LocalAttentionLayer(16, 4, 24, 0.0, 6, attention_backend=backend).double().train()
+    layer.cpu_attention = cpu_attention
     inputs = _inputs()
     x = inputs[0].clone().requires_grad_(True)
     out = layer(x, *inputs[1:])
@@ -85,9 +87,11 @@ def _layer_under_fixed_mask(weight_seed: int, input_seed: int, mask_seed: int):
     return layer, inputs, keep
 
 
-def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
+@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
+def test_factored_dropout_matches_reference_under_the_same_mask(cpu_attention, monkeypatch):
     # A fixed multiplicative mask in place of dropout makes sum_j w_j != 1, exercising the b_v term.
     layer, (x, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(1, 3, 5)
+    layer.cpu_attention = cpu_attention
     H, k = keep.shape[2:]
 
     def factored_dropout(t, p=0.5, training=True, inplace=False):  # t [c, H, k] token-major
@@ -102,9 +106,11 @@ def test_factored_dropout_matches_reference_under_the_same_mask(monkeypatch):
 
 
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
-def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, monkeypatch):
-    """The hand-written backward of the attention core (local_attention._NeighbourMix) with a dropout mask."""
+@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
+def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, cpu_attention, monkeypatch):
+    """The hand-written backwards of the attention core (local_attention._NeighbourMix, the C kernels') with a dropout mask."""
     layer, (x0, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(2, 4, 6)
+    layer.cpu_attention = cpu_attention
     H, k = keep.shape[2:]
     flat_keep = keep.reshape(-1, H, k)
     calls = []

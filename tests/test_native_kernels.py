@@ -1,0 +1,116 @@
+"""The C kernels of the local attention core (flows.model.native_kernels / native_attention) against the torch core."""
+
+from __future__ import annotations
+
+import warnings
+
+import pytest
+import torch
+
+from flows.model import local_attention, native_attention
+from flows.model import native_kernels as nk
+
+pytestmark = pytest.mark.skipif(nk.library() is None, reason=f"C kernels unavailable: {nk.unavailable_reason()}")
+
+
+def _core_inputs(n, k, H, dh, P, seed=0, dtype=torch.float64):
+    g = torch.Generator().manual_seed(seed)
+    q = torch.randn(n, H, dh, generator=g, dtype=dtype)
+    q_pose = torch.randn(n, H, P, generator=g, dtype=dtype)
+    kv = torch.randn(n * 2 * H, dh, generator=g, dtype=dtype)
+    pose = torch.randn(n, k, P, generator=g, dtype=dtype)
+    flat = torch.randint(0, n, (n, k), generator=g)
+    mask = torch.rand(n, k, generator=g) > 0.4
+    mask[:, 0] |= ~mask.any(-1)  # every row with one allowed neighbour, as the layer builds it
+    mask[3] = False
+    mask[3, 0] = True  # a row that only sees slot 0
+    return [q, q_pose, kv, pose], flat, mask
+
+
+# k = 5, P = 6: the kernels' tails (4 neighbours and 16 pose features at a time); k = 8, P = 32: whole blocks only
+@pytest.mark.parametrize("shape", [(37, 5, 4, 8, 6), (300, 8, 2, 16, 32)])
+@pytest.mark.parametrize("p", [0.0, 0.5])
+@pytest.mark.parametrize("threads", [1, 3])
+def test_native_core_equals_torch_core_values_and_gradients(shape, p, threads, monkeypatch):
+    tensors, flat, mask = _core_inputs(*shape)
+    n, k, H = shape[0], shape[1], shape[2]
+    keep = (torch.rand(n, H, k, generator=torch.Generator().manual_seed(9)) > p).double() / (1 - p)
+    fixed = lambda t, p_, training=True: t * keep if training and p_ > 0 else t  # noqa: E731 (same mask both ways)
+    monkeypatch.setattr(native_attention, "dropout", fixed)
+    monkeypatch.setattr(local_attention, "dropout", fixed)
+    monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 1 << 30)  # one chunk: the mask applies whole
+    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        assert len(nk.thread_ranges(n)) == threads
+        xs = [t.clone().requires_grad_(True) for t in tensors]
+        ys = [t.clone().requires_grad_(True) for t in tensors]
+        got = local_attention.neighbour_mix(*xs, flat, mask, p, cpu_attention="native")
+        want = local_attention.neighbour_mix(*ys, flat, mask, p, cpu_attention="torch")
+        weights = [torch.randn_like(t) for t in want]
+        g_got = torch.autograd.grad(sum((a * w).sum() for a, w in zip(got, weights, strict=True)), xs)
+        g_want = torch.autograd.grad(sum((a * w).sum() for a, w in zip(want, weights, strict=True)), ys)
+        with torch.no_grad():
+            no_grad = local_attention.neighbour_mix(*tensors, flat, mask, p, p > 0, cpu_attention="native")
+    finally:
+        torch.set_num_threads(old_threads)
+    for a, b in zip([*got, *g_got, *no_grad], [*want, *g_want, *want], strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+
+
+def test_native_core_float32_matches_float64():
+    tensors, flat, mask = _core_inputs(200, 16, 8, 32, 64, seed=1)
+    with torch.no_grad():
+        out32, mix32 = native_attention.mix_forward(*[t.float() for t in tensors], flat, mask, 0.0, False)
+        out64, mix64 = local_attention.neighbour_mix(*tensors, flat, mask, cpu_attention="torch")
+    torch.testing.assert_close(out32.double(), out64, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(mix32.double(), mix64, atol=1e-4, rtol=1e-4)
+
+
+def test_neighbour_rows_outside_the_table_are_refused():
+    tensors, flat, mask = _core_inputs(20, 4, 2, 8, 6)
+    flat[5, 2] = 20  # one past the last token
+    with torch.no_grad(), pytest.raises(ValueError, match=r"neighbour rows must lie in \[0, 20\)"):
+        native_attention.mix_forward(*tensors, flat, mask, 0.0, False)
+
+
+@pytest.fixture
+def fresh_build_state(monkeypatch, tmp_path):
+    """native_kernels as before its first build, with its cache in tmp_path; the real state comes back after."""
+    monkeypatch.setattr(nk, "_state", {**nk._state, "tried": False, "lib": None, "reason": None})
+    monkeypatch.setenv(nk.CACHE_ENV, str(tmp_path / "kernels"))
+    return tmp_path / "kernels"
+
+
+def test_build_is_cached_and_leaves_no_temp_files(fresh_build_state):
+    assert nk.library() is not None
+    built = sorted(fresh_build_state.iterdir())
+    assert [p.suffix for p in built] == [".so"] and not any(p.name.startswith(".") for p in built)
+    mtime = built[0].stat().st_mtime_ns
+    nk._state.update(tried=False, lib=None)
+    assert nk.library() is not None and built[0].stat().st_mtime_ns == mtime  # loaded, not rebuilt
+
+
+def test_without_a_compiler_the_layer_falls_back_to_torch_ops(fresh_build_state, monkeypatch):
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with pytest.warns(RuntimeWarning, match="C attention kernels are unavailable"):
+        assert nk.library() is None
+    assert "nonexistent" in nk.unavailable_reason()
+    tensors, flat, mask = _core_inputs(30, 5, 2, 8, 6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # warned once only
+        assert not nk.applies(*tensors)
+        with torch.no_grad():
+            got = local_attention.neighbour_mix(*tensors, flat, mask, cpu_attention="native")
+    with torch.no_grad():
+        want = local_attention._mix_forward(*tensors, flat, mask, 0.0, keep_weights=False)[:2]
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, atol=0.0, rtol=0.0)
+
+
+def test_cpu_attention_is_validated():
+    layer = local_attention.LocalAttentionLayer(16, 4, 24, 0.0, 6)
+    assert local_attention.set_cpu_attention(layer, "torch") == 1 and layer.cpu_attention == "torch"
+    with pytest.raises(ValueError, match="model.cpu_attention"):
+        local_attention.set_cpu_attention(layer, "cuda")
