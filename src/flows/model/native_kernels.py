@@ -84,7 +84,7 @@ def _build(cc: str, flags: list[str], target: Path) -> None:
     """Compile the sources into `target` (temp name, then rename); RuntimeError with the compiler's message."""
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    cmd = [cc, *flags, "-I", str(SOURCE_DIR), str(SOURCE_DIR / SOURCES[0]), "-o", str(tmp), "-lm"]
+    cmd = [cc, *flags, "-I", str(SOURCE_DIR), str(SOURCE_DIR / SOURCES[0]), "-o", str(tmp)]
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:

@@ -62,7 +62,39 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
     }
 }
 
-#define MIX_BLOCK 16 /* pose features summed per pass: two AVX registers of floats stay in registers */
+/* The sums over neighbours below keep two vectors of outputs in registers through all k
+ * neighbours (VEC: 32 bytes, GCC / clang vector extensions; a plain loop kept them in memory and
+ * waited on each store). Outputs past the last whole pair of vectors are summed one by one. */
+#define VLEN ((int64_t)(32 / sizeof(REAL)))
+
+static inline VEC NAME(load)(const REAL *p) {
+    VEC v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+
+static inline void NAME(store)(REAL *p, VEC v) { __builtin_memcpy(p, &v, sizeof v); }
+
+/* out[i] = sum_j w[j] src_j[i] for i < len, src_j = base + offset[j] (offset NULL: j * stride) */
+static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
+                                       int64_t stride, int64_t k, int64_t len, REAL *restrict out) {
+    int64_t i = 0;
+    for (; i + 2 * VLEN <= len; i += 2 * VLEN) {
+        VEC a0 = {0}, a1 = {0};
+        for (int64_t j = 0; j < k; ++j) {
+            const REAL *src = base + (offset ? offset[j] : j * stride) + i;
+            a0 += w[j] * NAME(load)(src);
+            a1 += w[j] * NAME(load)(src + VLEN);
+        }
+        NAME(store)(out + i, a0);
+        NAME(store)(out + i + VLEN, a1);
+    }
+    for (; i < len; ++i) {
+        REAL acc = 0;
+        for (int64_t j = 0; j < k; ++j) acc += w[j] * base[(offset ? offset[j] : j * stride) + i];
+        out[i] = acc;
+    }
+}
 
 /* out[c, h, :] = sum_j w[c, h, j] table[flat[c, j], part, h, :]      out [n, H, dh]
  * mix[c, h, :P] = sum_j w[c, h, j] pose[c, j, :], and with mix_stride = P + 1 also
@@ -71,40 +103,17 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
 void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
                          const int64_t *restrict flat, REAL *restrict out, REAL *restrict mix, int64_t mix_stride,
                          int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
-    const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
+    const int64_t row_stride = 2 * H * dh;
+    int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c) {
         const REAL *wc = w + c * H * k, *pc = pose + c * k * P;
-        const int64_t *fc = flat + c * k;
         REAL *oc = out + c * H * dh, *mc = mix + c * H * mix_stride;
-        for (int64_t i = 0; i < H * dh; ++i) oc[i] = 0;
-        for (int64_t j = 0; j < k; ++j) {
-            const REAL *row = table + fc[j] * row_stride + part_offset;
-            for (int64_t h = 0; h < H; ++h) {
-                const REAL wv = wc[h * k + j];
-                REAL *o = oc + h * dh;
-                const REAL *y = row + h * dh;
-#pragma omp simd
-                for (int64_t d = 0; d < dh; ++d) o[d] += wv * y[d];
-            }
-        }
+        for (int64_t j = 0; j < k; ++j) offset[j] = flat[c * k + j] * row_stride;
         for (int64_t h = 0; h < H; ++h) {
             const REAL *wh = wc + h * k;
             REAL *m = mc + h * mix_stride;
-            int64_t p0 = 0;
-            for (; p0 + MIX_BLOCK <= P; p0 += MIX_BLOCK) {
-                REAL acc[MIX_BLOCK] = {0};
-                for (int64_t j = 0; j < k; ++j) {
-                    const REAL wv = wh[j], *pj = pc + j * P + p0;
-#pragma omp simd
-                    for (int64_t i = 0; i < MIX_BLOCK; ++i) acc[i] += wv * pj[i];
-                }
-                for (int64_t i = 0; i < MIX_BLOCK; ++i) m[p0 + i] = acc[i];
-            }
-            for (int64_t p = p0; p < P; ++p) {
-                REAL acc = 0;
-                for (int64_t j = 0; j < k; ++j) acc += wh[j] * pc[j * P + p];
-                m[p] = acc;
-            }
+            NAME(weighted_rows)(wh, table + (part * H + h) * dh, offset, 0, k, dh, oc + h * dh);
+            NAME(weighted_rows)(wh, pc, 0, P, k, P, m);
             if (mix_stride > P) {
                 REAL total = 0;
                 for (int64_t j = 0; j < k; ++j) total += wh[j];
@@ -119,30 +128,33 @@ void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, con
 void NAME(neighbour_pose_grad)(const REAL *restrict w1, const REAL *restrict b1, int64_t b1_stride,
                                const REAL *restrict w2, const REAL *restrict b2, int64_t b2_stride,
                                REAL *restrict grad_pose, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t P) {
+    REAL u[H], v[H];
     for (int64_t c = c0; c < c1; ++c) {
-        const REAL *w1c = w1 + c * H * k, *w2c = w2 + c * H * k;
         const REAL *b1c = b1 + c * H * b1_stride, *b2c = b2 + c * H * b2_stride;
         for (int64_t j = 0; j < k; ++j) {
+            for (int64_t h = 0; h < H; ++h) u[h] = w1[(c * H + h) * k + j], v[h] = w2[(c * H + h) * k + j];
             REAL *g = grad_pose + (c * k + j) * P;
-            int64_t p0 = 0;
-            for (; p0 + MIX_BLOCK <= P; p0 += MIX_BLOCK) {
-                REAL acc[MIX_BLOCK] = {0};
+            int64_t p = 0;
+            for (; p + 2 * VLEN <= P; p += 2 * VLEN) {
+                VEC a0 = {0}, a1 = {0};
                 for (int64_t h = 0; h < H; ++h) {
-                    const REAL u = w1c[h * k + j], v = w2c[h * k + j];
-                    const REAL *x = b1c + h * b1_stride + p0, *y = b2c + h * b2_stride + p0;
-#pragma omp simd
-                    for (int64_t i = 0; i < MIX_BLOCK; ++i) acc[i] += u * x[i] + v * y[i];
+                    const REAL *x = b1c + h * b1_stride + p, *y = b2c + h * b2_stride + p;
+                    a0 += u[h] * NAME(load)(x) + v[h] * NAME(load)(y);
+                    a1 += u[h] * NAME(load)(x + VLEN) + v[h] * NAME(load)(y + VLEN);
                 }
-                for (int64_t i = 0; i < MIX_BLOCK; ++i) g[p0 + i] = acc[i];
+                NAME(store)(g + p, a0);
+                NAME(store)(g + p + VLEN, a1);
             }
-            for (int64_t p = p0; p < P; ++p) {
+            for (; p < P; ++p) {
                 REAL acc = 0;
-                for (int64_t h = 0; h < H; ++h) acc += w1c[h * k + j] * b1c[h * b1_stride + p] + w2c[h * k + j] * b2c[h * b2_stride + p];
+                for (int64_t h = 0; h < H; ++h) acc += u[h] * b1c[h * b1_stride + p] + v[h] * b2c[h * b2_stride + p];
                 g[p] = acc;
             }
         }
     }
 }
+
+#undef VLEN
 
 /* table[flat[c, j], part, h, :] += w[c, h, j] a[c, h, :]      w [n, H, k], a [n, H, dh] */
 void NAME(neighbour_scatter)(const REAL *restrict w, const REAL *restrict a, const int64_t *restrict flat,
