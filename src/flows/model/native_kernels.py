@@ -74,9 +74,10 @@ def compiler() -> str | None:
 def compile_flags() -> list[str]:
     """Flags of the build: -O3 with OpenMP's simd pragmas; AVX2 + FMA where torch itself runs its AVX2 kernels."""
     flags = ["-O3", "-std=c11", "-fopenmp-simd", "-fPIC", "-shared", "-Wall"]
-    # x86-64-v3 = AVX2, FMA, BMI: only where the CPU has them (torch's dispatch reports what it uses)
+    # only where the CPU has them (torch's own dispatch reports what it uses); not -march=native, so a
+    # cache shared by several machines never holds code one of them cannot run
     if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
-        flags.append("-march=x86-64-v3")
+        flags += ["-mavx2", "-mfma"]
     return flags
 
 
