@@ -52,13 +52,13 @@ def _inputs(B=3, L=11, k=5, D=16, P=6, seed=0):
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
 @pytest.mark.parametrize("backend", ["factored", "sdpa", "math"])
 @pytest.mark.parametrize("bmm_below", [0, 400])  # weighted sums by bmm; by broadcast product and sum (k dh = 20 here)
-@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
-def test_layer_matches_reference_forward_and_gradient(backend, chunk, bmm_below, cpu_attention, monkeypatch):
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
+def test_layer_matches_reference_forward_and_gradient(backend, chunk, bmm_below, cpu_kernels, monkeypatch):
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", chunk)
     monkeypatch.setattr(local_attention, "_BMM_SCALAR_LOOP_BELOW", bmm_below)
     torch.manual_seed(0)
     layer = LocalAttentionLayer(16, 4, 24, 0.0, 6, attention_backend=backend).double().train()
-    layer.cpu_attention = cpu_attention
+    layer.cpu_kernels = cpu_kernels
     inputs = _inputs()
     x = inputs[0].clone().requires_grad_(True)
     out = layer(x, *inputs[1:])
@@ -87,11 +87,11 @@ def _layer_under_fixed_mask(weight_seed: int, input_seed: int, mask_seed: int):
     return layer, inputs, keep
 
 
-@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
-def test_factored_dropout_matches_reference_under_the_same_mask(cpu_attention, monkeypatch):
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
+def test_factored_dropout_matches_reference_under_the_same_mask(cpu_kernels, monkeypatch):
     # A fixed multiplicative mask in place of dropout makes sum_j w_j != 1, exercising the b_v term.
     layer, (x, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(1, 3, 5)
-    layer.cpu_attention = cpu_attention
+    layer.cpu_kernels = cpu_kernels
     H, k = keep.shape[2:]
 
     def factored_dropout(t, p=0.5, training=True, inplace=False):  # t [c, H, k] token-major
@@ -106,11 +106,11 @@ def test_factored_dropout_matches_reference_under_the_same_mask(cpu_attention, m
 
 
 @pytest.mark.parametrize("chunk", [1 << 20, 7 * 5 * 2 * 16])  # one chunk; several uneven chunks
-@pytest.mark.parametrize("cpu_attention", ["native", "torch"])
-def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, cpu_attention, monkeypatch):
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
+def test_factored_dropout_gradient_matches_reference_under_the_same_mask(chunk, cpu_kernels, monkeypatch):
     """The hand-written backwards of the attention core (local_attention._NeighbourMix, the C kernels') with a dropout mask."""
     layer, (x0, nbr_index, nbr_valid, pose_feat, token_mask), keep = _layer_under_fixed_mask(2, 4, 6)
-    layer.cpu_attention = cpu_attention
+    layer.cpu_kernels = cpu_kernels
     H, k = keep.shape[2:]
     flat_keep = keep.reshape(-1, H, k)
     calls = []
@@ -167,6 +167,7 @@ def test_polyline_encoder_inference_path_equals_the_autograd_path(dtype):
     garbage in padding and polylines with no valid element included."""
     torch.manual_seed(0)
     enc = PolylineEncoder(7, 12, 10, num_layers=4).to(dtype)
+    enc.cpu_kernels = "torch"  # torch's LayerNorm both ways (the C one: tests/test_native_kernels.py)
     g = torch.Generator().manual_seed(2)
     feats = torch.randn(3, 9, 6, 7, generator=g).to(dtype)
     valid = torch.rand(3, 9, 6, generator=g) > 0.4

@@ -9,6 +9,7 @@ import torch
 
 from flows.model import local_attention, native_attention
 from flows.model import native_kernels as nk
+from flows.model.polyline_encoder import PolylineEncoder
 
 pytestmark = pytest.mark.skipif(nk.library() is None, reason=f"C kernels unavailable: {nk.unavailable_reason()}")
 
@@ -46,13 +47,13 @@ def test_native_core_equals_torch_core_values_and_gradients(shape, p, threads, m
         assert len(nk.thread_ranges(n)) == threads
         xs = [t.clone().requires_grad_(True) for t in tensors]
         ys = [t.clone().requires_grad_(True) for t in tensors]
-        got = local_attention.neighbour_mix(*xs, flat, mask, p, cpu_attention="native")
-        want = local_attention.neighbour_mix(*ys, flat, mask, p, cpu_attention="torch")
+        got = local_attention.neighbour_mix(*xs, flat, mask, p, cpu_kernels="native")
+        want = local_attention.neighbour_mix(*ys, flat, mask, p, cpu_kernels="torch")
         weights = [torch.randn_like(t) for t in want]
         g_got = torch.autograd.grad(sum((a * w).sum() for a, w in zip(got, weights, strict=True)), xs)
         g_want = torch.autograd.grad(sum((a * w).sum() for a, w in zip(want, weights, strict=True)), ys)
         with torch.no_grad():
-            no_grad = local_attention.neighbour_mix(*tensors, flat, mask, p, p > 0, cpu_attention="native")
+            no_grad = local_attention.neighbour_mix(*tensors, flat, mask, p, p > 0, cpu_kernels="native")
     finally:
         torch.set_num_threads(old_threads)
     for a, b in zip([*got, *g_got, *no_grad], [*want, *g_want, *want], strict=True):
@@ -63,7 +64,7 @@ def test_native_core_float32_matches_float64():
     tensors, flat, mask = _core_inputs(200, 16, 8, 32, 64, seed=1)
     with torch.no_grad():
         out32, mix32 = native_attention.mix_forward(*[t.float() for t in tensors], flat, mask, 0.0, False)
-        out64, mix64 = local_attention.neighbour_mix(*tensors, flat, mask, cpu_attention="torch")
+        out64, mix64 = local_attention.neighbour_mix(*tensors, flat, mask, cpu_kernels="torch")
     torch.testing.assert_close(out32.double(), out64, atol=1e-4, rtol=1e-4)
     torch.testing.assert_close(mix32.double(), mix64, atol=1e-4, rtol=1e-4)
 
@@ -94,7 +95,7 @@ def test_build_is_cached_and_leaves_no_temp_files(fresh_build_state):
 
 def test_without_a_compiler_the_layer_falls_back_to_torch_ops(fresh_build_state, monkeypatch):
     monkeypatch.setenv("CC", "/nonexistent/cc")
-    with pytest.warns(RuntimeWarning, match="C attention kernels are unavailable"):
+    with pytest.warns(RuntimeWarning, match="C kernels are unavailable"):
         assert nk.library() is None
     assert "nonexistent" in nk.unavailable_reason()
     tensors, flat, mask = _core_inputs(30, 5, 2, 8, 6)
@@ -102,15 +103,58 @@ def test_without_a_compiler_the_layer_falls_back_to_torch_ops(fresh_build_state,
         warnings.simplefilter("error")  # warned once only
         assert not nk.applies(*tensors)
         with torch.no_grad():
-            got = local_attention.neighbour_mix(*tensors, flat, mask, cpu_attention="native")
+            got = local_attention.neighbour_mix(*tensors, flat, mask, cpu_kernels="native")
     with torch.no_grad():
         want = local_attention._mix_forward(*tensors, flat, mask, 0.0, keep_weights=False)[:2]
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, atol=0.0, rtol=0.0)
 
 
-def test_cpu_attention_is_validated():
-    layer = local_attention.LocalAttentionLayer(16, 4, 24, 0.0, 6)
-    assert local_attention.set_cpu_attention(layer, "torch") == 1 and layer.cpu_attention == "torch"
-    with pytest.raises(ValueError, match="model.cpu_attention"):
-        local_attention.set_cpu_attention(layer, "cuda")
+def test_cpu_kernels_is_set_on_every_layer_that_has_it_and_validated():
+    enc = torch.nn.ModuleDict({"attn": local_attention.LocalAttentionLayer(16, 4, 24, 0.0, 6),
+                               "poly": PolylineEncoder(7, 12, 10), "other": torch.nn.Linear(2, 2)})
+    assert nk.set_cpu_kernels(enc, "torch") == 2
+    assert enc["attn"].cpu_kernels == enc["poly"].cpu_kernels == "torch"
+    with pytest.raises(ValueError, match="model.cpu_kernels"):
+        nk.set_cpu_kernels(enc, "cuda")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("relu", [True, False])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_layer_norm_relu_equals_torch(dtype, relu, threads, monkeypatch):
+    g = torch.Generator().manual_seed(3)
+    norm = torch.nn.LayerNorm(64).to(dtype)
+    with torch.no_grad():
+        norm.weight.copy_(torch.randn(64, generator=g)), norm.bias.copy_(torch.randn(64, generator=g))
+    x = (torch.randn(5, 301, 64, generator=g) * 3 + 1).to(dtype)
+    x[0, 0] = 7.0  # a constant row: variance 0, the output is the bias
+    want = torch.relu(norm(x)) if relu else norm(x)
+    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            got = nk.layer_norm_relu_(x, norm, relu)
+    finally:
+        torch.set_num_threads(old)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol)
+    assert got.data_ptr() == x.data_ptr()
+
+
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
+def test_polyline_encoder_inference_with_c_layer_norm_equals_the_autograd_path(cpu_kernels):
+    torch.manual_seed(0)
+    enc = PolylineEncoder(7, 64, 10, num_layers=4)
+    enc.cpu_kernels = cpu_kernels
+    g = torch.Generator().manual_seed(2)
+    feats = torch.randn(3, 9, 6, 7, generator=g)
+    valid = torch.rand(3, 9, 6, generator=g) > 0.4
+    valid[0, 1] = False
+    expect = enc(feats, valid)
+    with torch.no_grad():
+        got = enc(feats, valid)
+    torch.testing.assert_close(got, expect.detach(), atol=1e-5, rtol=1e-5)
+    if cpu_kernels == "torch":
+        assert torch.equal(got, expect.detach())  # torch's own LayerNorm both ways

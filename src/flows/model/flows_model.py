@@ -10,7 +10,7 @@ from torch import nn
 from flows.model.context import SceneContext
 from flows.model.displacement_field import DisplacementField
 from flows.model.linear import set_cpu_gemm
-from flows.model.local_attention import set_cpu_attention
+from flows.model.native_kernels import set_cpu_kernels
 from flows.model.nms import nms
 from flows.model.normalizer import TrajectoryNormalizer
 from flows.model.prior import LearnedPrior, PriorOutput, anchors
@@ -52,7 +52,7 @@ class FlowsModel(nn.Module):
         nms_args: dict | None = None,
         step_tokens: tuple[float, ...] | list[float] | None = None,
         cpu_gemm: str = "onednn",
-        cpu_attention: str = "native",
+        cpu_kernels: str = "native",
     ) -> None:
         super().__init__()
         # A disabled part is None (no unused parameters under DDP).
@@ -73,8 +73,8 @@ class FlowsModel(nn.Module):
         self.set_step_tokens(VELOCITY_TOKENS if step_tokens is None else step_tokens)
         # float32 CPU products by oneDNN or the BLAS (flows.model.linear; held by the layers, not in the state dict)
         set_cpu_gemm(self, cpu_gemm)
-        # the local attention's CPU core: C kernels or torch ops (flows.model.native_kernels; also not in the state dict)
-        set_cpu_attention(self, cpu_attention)
+        # C kernels or torch ops on CPU (flows.model.native_kernels; also not in the state dict)
+        set_cpu_kernels(self, cpu_kernels)
 
     def set_step_tokens(self, tokens) -> None:
         """Record the step tokens the field is trained on (0 = velocity; d > 0 = a step-consistent jump)."""
@@ -132,9 +132,9 @@ class FlowsModel(nn.Module):
         from flows.model.encoder import SceneEncoder
 
         cfg = {k: dict(model.get(k) or {}) for k in ("encoder", "prior", "field", "scoring", "nms", "normalizer")}
-        unknown = set(model) - set(cfg) - {"cpu_gemm", "cpu_attention"}
+        unknown = set(model) - set(cfg) - {"cpu_gemm", "cpu_kernels"}
         if unknown:
-            raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted([*cfg, 'cpu_gemm', 'cpu_attention'])})")
+            raise ValueError(f"model: unknown keys {sorted(unknown)} (expected {sorted([*cfg, 'cpu_gemm', 'cpu_kernels'])})")
         encoder = SceneEncoder(**cfg["encoder"])
         d = encoder.d_model
         prior_cfg, field_cfg = cfg["prior"], cfg["field"]
@@ -158,7 +158,7 @@ class FlowsModel(nn.Module):
             encoder, prior, field, scoring, TrajectoryNormalizer.from_manifest(normalization, future_steps, **cfg["normalizer"]),
             num_modes=num_modes, future_steps=future_steps, samples=samples,
             nms_args=cfg["nms"], cpu_gemm=str(model.get("cpu_gemm", "onednn")),
-            cpu_attention=str(model.get("cpu_attention", "native")),
+            cpu_kernels=str(model.get("cpu_kernels", "native")),
         )
 
     def geometry(self, batch: dict) -> SceneGeometry:

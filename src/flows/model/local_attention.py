@@ -13,9 +13,6 @@ from flows.model.dropout import Dropout, ReLUDropout, dropout
 from flows.model.linear import Linear
 
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
-# How the factored attention core runs on CPU: "native", the C kernels of flows.model.native_kernels
-# where they build (torch ops otherwise); "torch", chunked torch ops. The same function.
-CPU_ATTENTIONS = ("native", "torch")
 
 # The CUDA fused SDPA kernels have been limited to a batch dimension below 2**16; every query
 # token is its own attention batch here, so long inputs are split into chunks of this size.
@@ -291,20 +288,21 @@ class _NeighbourMix(torch.autograd.Function):
 
 def neighbour_mix(
     q: torch.Tensor, q_pose: torch.Tensor, kv: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
-    mask: torch.Tensor, dropout_p: float = 0.0, train: bool | None = None, cpu_attention: str = "native",
+    mask: torch.Tensor, dropout_p: float = 0.0, train: bool | None = None, cpu_kernels: str = "native",
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The factored attention core: each token's softmax over its k neighbours.
 
     q [n, H, dh] (scaled), q_pose [n, H, P] (W_k^T q), kv [n * 2H, dh] rows (token, key/value,
     head), pose [n, k, P], flat [n, k] neighbour rows into the n tokens, mask [n, k] (every row
     with one True) -> (sum_j w_j v_j [n, H, dh], sum_j w_j p_j [n, H, P], with sum_j w_j appended
-    [n, H, P + 1] when dropout_p > 0). `cpu_attention` (CPU_ATTENTIONS) picks the CPU implementation.
+    [n, H, P + 1] when dropout_p > 0). `cpu_kernels` (native_kernels.CPU_KERNELS) picks the CPU implementation:
+    the C kernels (native_attention) or chunked torch ops.
     """
     if torch.compiler.is_compiling():
         # one block, autograd through plain ops: the compiler fuses and plans memory itself
         return _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p, keep_weights=False, chunk=q.shape[0], train=train)[:2]
     grad = torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose))
-    if cpu_attention == "native" and native_kernels.applies(q, q_pose, kv, pose):
+    if cpu_kernels == "native" and native_kernels.applies(q, q_pose, kv, pose):
         if grad:
             return native_attention.NativeNeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
         return native_attention.mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), dropout_p > 0.0)
@@ -313,16 +311,6 @@ def neighbour_mix(
     if grad:
         return _NeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
     return _mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), keep_weights=False)[:2]
-
-
-def set_cpu_attention(model: nn.Module, cpu_attention: str) -> int:
-    """Set `cpu_attention` on every LocalAttentionLayer of `model` -> how many layers it set."""
-    if cpu_attention not in CPU_ATTENTIONS:
-        raise ValueError(f"model.cpu_attention: expected one of {CPU_ATTENTIONS}, got {cpu_attention!r}")
-    layers = [m for m in model.modules() if isinstance(m, LocalAttentionLayer)]
-    for m in layers:
-        m.cpu_attention = cpu_attention
-    return len(layers)
 
 
 class PoseProjection(Linear):
@@ -352,7 +340,7 @@ class LocalAttentionLayer(nn.Module):
     the keys and the values, so the layer sees only relative geometry.
     """
 
-    cpu_attention: str = "native"  # CPU_ATTENTIONS, per instance through set_cpu_attention
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS, per instance through native_kernels.set_cpu_kernels
 
     def __init__(
         self,
@@ -448,7 +436,7 @@ class LocalAttentionLayer(nn.Module):
             mask = valid[s:e].clone()
             mask[:, 0] |= ~any_valid  # as in _factored_attention
             mixed, mix = neighbour_mix(q, projection.query_pose(q), kv, pose[s:e], flat[s:e], mask, 0.0, False,
-                                       self.cpu_attention)
+                                       self.cpu_kernels)
             attn = (mixed + projection.pose_value(mix)).reshape(e - s, D) * any_valid[:, None].to(xb.dtype)
             y = xb + self.out_proj(attn)
             y = y + self.ffn(self.norm_ffn(y))
@@ -504,7 +492,7 @@ class LocalAttentionLayer(nn.Module):
         train = self.training and self.has_dropout
         dropout_p = self.dropout if train else 0.0
         out, mix = neighbour_mix(q, q_pose, kv, pose, flat, mask, dropout_p, train,
-                                 self.cpu_attention)  # [n, H, dh], [n, H, P (+1)]
+                                 self.cpu_kernels)  # [n, H, dh], [n, H, P (+1)]
         pose_value = projection.pose_value(mix[..., :P], mix[..., P:] if train else None)  # [n, H, dh]
         out = (out + pose_value).reshape(B, L, D)
         return out * any_valid.reshape(B, L, 1).to(out.dtype)

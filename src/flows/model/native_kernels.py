@@ -1,9 +1,11 @@
-"""The C kernels of the factored local attention's per-neighbour work (csrc/), built on first use.
+"""The model's C kernels for CPU (csrc/), built on first use; `model.cpu_kernels` says whether layers use them.
 
-On CPU the attention core spent most of its time outside arithmetic: gathering [2, c * H, k, dh]
-blocks of neighbour keys and values by index_select, then 1-row batched products over them
-(docs/decisions.md, "C kernels for the neighbour attention"). The kernels in csrc/ read each
-neighbour's key and value rows where they lie, in one pass per product, float32 and float64.
+On CPU the local attention's core spent most of its time outside arithmetic: gathering
+[2, c * H, k, dh] blocks of neighbour keys and values by index_select, then 1-row batched products
+over them (docs/decisions.md, "C kernels for the neighbour attention"). The kernels in
+csrc/neighbour_kernels* read each neighbour's key and value rows where they lie, in one pass per
+product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU in place (torch's
+LayerNorm over 64 channels ran at a tenth of an elementwise op's speed). float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`), keyed by the
@@ -30,7 +32,9 @@ from pathlib import Path
 import torch
 
 SOURCE_DIR = Path(__file__).with_name("csrc")
-SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h")
+SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h")
+# "native": the C kernels where they build and apply (torch ops otherwise); "torch": torch ops. The same functions.
+CPU_KERNELS = ("native", "torch")
 CACHE_ENV = "FLOWS_KERNEL_CACHE"
 DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 # queries per thread below which a split across threads costs more than it saves
@@ -46,6 +50,8 @@ _SIGNATURES = {
     "neighbour_pose_grad": [_P, _P, _I, _P, _P, _I, _P, _I, _I, _I, _I, _I],
     # w, a, flat, table, c0, c1, k, H, dh, part
     "neighbour_scatter": [_P, _P, _P, _P, _I, _I, _I, _I, _I, _I],
+    # x, weight, bias, r0, r1, C, eps, relu
+    "layer_norm_relu": [_P, _P, _P, _I, _I, _I, ctypes.c_double, ctypes.c_int],
 }
 
 _lock = threading.Lock()
@@ -73,7 +79,7 @@ def compiler() -> str | None:
 
 def compile_flags() -> list[str]:
     """Flags of the build: -O3 with OpenMP's simd pragmas; AVX2 + FMA where torch itself runs its AVX2 kernels."""
-    flags = ["-O3", "-std=c11", "-fopenmp-simd", "-fPIC", "-shared", "-Wall"]
+    flags = ["-O3", "-std=c11", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-Wall"]
     # only where the CPU has them (torch's own dispatch reports what it uses); not -march=native, so a
     # cache shared by several machines never holds code one of them cannot run
     if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
@@ -85,7 +91,8 @@ def _build(cc: str, flags: list[str], target: Path) -> None:
     """Compile the sources into `target` (temp name, then rename); RuntimeError with the compiler's message."""
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    cmd = [cc, *flags, "-I", str(SOURCE_DIR), str(SOURCE_DIR / SOURCES[0]), "-o", str(tmp)]
+    units = [str(SOURCE_DIR / name) for name in SOURCES if name.endswith(".c")]
+    cmd = [cc, *flags, "-I", str(SOURCE_DIR), *units, "-o", str(tmp), "-lm"]
     try:
         done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
         if done.returncode != 0:
@@ -121,14 +128,14 @@ def library() -> ctypes.CDLL | None:
                 key.update(part.encode() + b"\0")
             for name in SOURCES:
                 key.update((SOURCE_DIR / name).read_bytes())
-            target = cache_dir() / f"neighbour_kernels-{key.hexdigest()[:20]}.so"
+            target = cache_dir() / f"flows_kernels-{key.hexdigest()[:20]}.so"
             if not target.exists():
                 _build(cc, flags, target)
             _state["lib"] = _load(target)
         except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as exc:
             _state["reason"] = str(exc)
-            warnings.warn(f"flows: the C attention kernels are unavailable ({exc}); the local attention runs "
-                          "on torch ops instead (same values, slower on CPU)", RuntimeWarning, stacklevel=2)
+            warnings.warn(f"flows: the C kernels are unavailable ({exc}); the layers run on torch ops instead "
+                          "(same values, slower on CPU)", RuntimeWarning, stacklevel=2)
         _state["tried"] = True
         return _state["lib"]
 
@@ -177,6 +184,27 @@ def run(name: str, dtype: torch.dtype, ranges: list[tuple[int, int]], *before: i
     parallel(lambda i: fn(*before, *ranges[i], *after), len(ranges))
 
 
+def set_cpu_kernels(model: torch.nn.Module, cpu_kernels: str) -> int:
+    """Set `cpu_kernels` on every module of `model` that has the attribute (CPU_KERNELS) -> how many it set."""
+    if cpu_kernels not in CPU_KERNELS:
+        raise ValueError(f"model.cpu_kernels: expected one of {CPU_KERNELS}, got {cpu_kernels!r}")
+    modules = [m for m in model.modules() if hasattr(type(m), "cpu_kernels")]
+    for m in modules:
+        m.cpu_kernels = cpu_kernels
+    return len(modules)
+
+
+def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = True) -> torch.Tensor:
+    """relu(norm(x)) (relu: else norm(x)) written into x [..., C] (contiguous; no autograd): x."""
+    C = x.shape[-1]
+    if norm.weight is None or norm.bias is None or tuple(norm.normalized_shape) != (C,):
+        raise ValueError(f"layer_norm_relu_: needs an affine LayerNorm over the last axis ({C}), got {norm}")
+    rows = x.numel() // C
+    weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
+    run("layer_norm_relu", x.dtype, thread_ranges(rows), ptr(x), ptr(weight), ptr(bias), after=(C, float(norm.eps), int(relu)))
+    return x
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -184,5 +212,5 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CACHE_ENV", "DTYPES", "applies", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
+__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "layer_norm_relu_", "set_cpu_kernels", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
            "thread_ranges", "unavailable_reason"]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from flows.model import native_kernels
 from flows.model.linear import Linear, linear, linear_relu
 
 
@@ -70,6 +71,8 @@ class PolylineEncoder(nn.Module):
     final max-pool over valid elements plus an MLP gives the token.
     """
 
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the inference LayerNorm + ReLU by a C kernel or torch
+
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 3) -> None:
         super().__init__()
         if num_layers < 1:
@@ -115,15 +118,21 @@ class PolylineEncoder(nn.Module):
             # broadcast masked_fill does not (~10x slower on CPU)
             return x.mul_(keep).amax(dim=-2)  # [B, S, H]
 
+        native = self.cpu_kernels == "native" and native_kernels.applies(x)
+
+        def norm_relu(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+            # in place by the C kernel: torch's LayerNorm over 64 channels ran at ~1/10 of an elementwise op
+            return native_kernels.layer_norm_relu_(x, norm) if native and x.is_contiguous() else torch.relu_(norm(x))
+
         def point_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
             for product, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
-                x = torch.relu_(norm(product(x)))
+                x = norm_relu(norm, product(x))
             return x
 
         x = point_layers(self.pre, x)  # [B, S, P, H]
         if len(self.post) > 0:
             first = self.post[0]
-            x = torch.relu_(first[1](first[0].forward_pooled(x, pool(x))))
+            x = norm_relu(first[1], first[0].forward_pooled(x, pool(x)))
             x = point_layers(self.post[1:], x)
         first, _, last = self.out  # Linear, ReLU, Linear
         token = last(linear_relu(first, pool(x)))  # [B, S, out_dim]
