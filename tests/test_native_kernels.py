@@ -158,3 +158,24 @@ def test_polyline_encoder_inference_with_c_layer_norm_equals_the_autograd_path(c
     torch.testing.assert_close(got, expect.detach(), atol=1e-5, rtol=1e-5)
     if cpu_kernels == "torch":
         assert torch.equal(got, expect.detach())  # torch's own LayerNorm both ways
+
+
+def test_flop_counter_counts_the_native_core_as_the_torch_core(monkeypatch):
+    """The C kernels run as torch operators with FLOP formulas: the forward counts what the torch core's
+    batched products count; the backward adds the key / value gradient scatter (elementwise ops there)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    monkeypatch.setattr(local_attention, "_BMM_SCALAR_LOOP_BELOW", 0)  # torch's weighted sums by bmm (counted)
+    n, k, H, dh, P = 40, 5, 2, 8, 6
+    tensors, flat, mask = _core_inputs(n, k, H, dh, P, dtype=torch.float32)
+    counts = {}
+    for impl in ("native", "torch"):
+        xs = [t.clone().requires_grad_(True) for t in tensors]
+        with FlopCounterMode(display=False) as forward:
+            out, mix = local_attention.neighbour_mix(*xs, flat, mask, cpu_kernels=impl)
+        with FlopCounterMode(display=False) as backward:
+            (out.sum() + mix.sum()).backward()
+        counts[impl] = forward.get_total_flops(), backward.get_total_flops()
+    products = 2 * n * H * k * (dh + P)  # the scores, and the weighted sums of values and poses
+    assert counts["torch"][0] == counts["native"][0] == 2 * products
+    assert counts["native"][1] == counts["torch"][1] + 2 * 2 * n * H * k * dh

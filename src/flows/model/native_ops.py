@@ -1,0 +1,99 @@
+"""The attention kernels of native_kernels as torch operators (torch.library), with their FLOPs for the flop counter.
+
+As operators they pass through torch's dispatcher, so `torch.utils.flop_counter.FlopCounterMode`
+sees them and counts their products as it counts the batched products they replace (2 FLOPs per
+multiply-add; bench/ reports FLOPs per scene and the fraction of the matmul rate from that count).
+Each allocates its outputs and splits the queries between torch's threads (native_kernels.run).
+Inputs must be C-contiguous; no autograd of their own (native_attention.NativeNeighbourMix holds it).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.flop_counter import register_flop_formula
+
+from flows.model import native_kernels as nk
+
+
+@torch.library.custom_op("flows::neighbour_scores", mutates_args=())
+def neighbour_scores(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
+                     part: int) -> torch.Tensor:
+    """a [n, H, dh], b [n, H, >= P], table [T, 2, H, dh], pose [n, k, P], flat [n, k] -> [n, H, k]:
+    a[c, h] . table[flat[c, j], part, h] + b[c, h, :P] . pose[c, j]."""
+    n, H, dh = a.shape
+    k, P = flat.shape[1], pose.shape[-1]
+    out = a.new_empty(n, H, k)
+    nk.run("neighbour_scores", a.dtype, nk.thread_ranges(n), nk.ptr(a), nk.ptr(b), b.shape[-1], nk.ptr(table),
+           nk.ptr(pose), nk.ptr(flat), nk.ptr(out), after=(k, H, dh, P, part))
+    return out
+
+
+@torch.library.custom_op("flows::neighbour_mix", mutates_args=())
+def neighbour_mix(w: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor, part: int,
+                  with_sum: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """w [n, H, k] -> (sum_j w_j table[flat[c, j], part] [n, H, dh], sum_j w_j pose[c, j] [n, H, P], with
+    sum_j w_j appended [n, H, P + 1] when with_sum)."""
+    n, H, k = w.shape
+    dh, P = table.shape[-1], pose.shape[-1]
+    out = w.new_empty(n, H, dh)
+    mix = w.new_empty(n, H, P + int(with_sum))
+    nk.run("neighbour_mix", w.dtype, nk.thread_ranges(n), nk.ptr(w), nk.ptr(table), nk.ptr(pose), nk.ptr(flat),
+           nk.ptr(out), nk.ptr(mix), mix.shape[-1], after=(k, H, dh, P, part))
+    return out, mix
+
+
+@torch.library.custom_op("flows::neighbour_pose_grad", mutates_args=())
+def neighbour_pose_grad(w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor, P: int) -> torch.Tensor:
+    """w1, w2 [n, H, k], b1, b2 [n, H, >= P] -> [n, k, P]: sum_h w1[c, h, j] b1[c, h, :P] + w2[c, h, j] b2[c, h, :P]."""
+    n, H, k = w1.shape
+    out = w1.new_empty(n, k, P)
+    nk.run("neighbour_pose_grad", w1.dtype, nk.thread_ranges(n), nk.ptr(w1), nk.ptr(b1), b1.shape[-1], nk.ptr(w2),
+           nk.ptr(b2), b2.shape[-1], nk.ptr(out), after=(k, H, P))
+    return out
+
+
+@torch.library.custom_op("flows::neighbour_scatter", mutates_args=())
+def neighbour_scatter(w_key: torch.Tensor, a_key: torch.Tensor, w_value: torch.Tensor, a_value: torch.Tensor,
+                      flat: torch.Tensor, num_tokens: int) -> torch.Tensor:
+    """-> table [num_tokens, 2, H, dh]: table[flat[c, j], 0, h] += w_key[c, h, j] a_key[c, h], and the values
+    (part 1) alike, over every query's neighbours."""
+    n, H, dh = a_key.shape
+    k = flat.shape[1]
+    ranges = nk.thread_ranges(n)
+    # threads scatter into tables of their own (two queries may share a neighbour), summed after
+    tables = a_key.new_zeros(len(ranges), num_tokens, 2, H, dh)
+
+    def scatter(i: int) -> None:
+        for w, a, part in ((w_key, a_key, 0), (w_value, a_value, 1)):
+            nk.run("neighbour_scatter", a.dtype, ranges[i:i + 1], nk.ptr(w), nk.ptr(a), nk.ptr(flat), nk.ptr(tables[i]),
+                   after=(k, H, dh, part))
+
+    nk.parallel(scatter, len(ranges))
+    return tables[0] if len(ranges) == 1 else tables.sum(0)
+
+
+@register_flop_formula(torch.ops.flows.neighbour_scores)
+def _scores_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
+    n, H, dh = a_shape
+    return 2 * n * H * flat_shape[1] * (dh + pose_shape[-1])
+
+
+@register_flop_formula(torch.ops.flows.neighbour_mix)
+def _mix_flops(w_shape, table_shape, pose_shape, *args, out_shape=None, **kwargs) -> int:
+    n, H, k = w_shape
+    return 2 * n * H * k * (table_shape[-1] + pose_shape[-1])
+
+
+@register_flop_formula(torch.ops.flows.neighbour_pose_grad)
+def _pose_grad_flops(w1_shape, b1_shape, w2_shape, b2_shape, P, *args, out_shape=None, **kwargs) -> int:
+    n, H, k = w1_shape
+    return 4 * n * H * k * P
+
+
+@register_flop_formula(torch.ops.flows.neighbour_scatter)
+def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) -> int:
+    n, H, k = w_key_shape
+    return 2 * 2 * n * H * k * a_key_shape[-1]
+
+
+__all__ = ["neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores"]
