@@ -179,3 +179,19 @@ def test_flop_counter_counts_the_native_core_as_the_torch_core(monkeypatch):
     products = 2 * n * H * k * (dh + P)  # the scores, and the weighted sums of values and poses
     assert counts["torch"][0] == counts["native"][0] == 2 * products
     assert counts["native"][1] == counts["torch"][1] + 2 * 2 * n * H * k * dh
+
+
+def test_layer_norm_kernel_takes_plain_layer_norms_of_their_own_dtype_only():
+    norm = torch.nn.LayerNorm(8)
+    x = torch.randn(4, 8)
+    assert nk.takes_layer_norm(norm, x)
+    assert not nk.takes_layer_norm(norm, x.bfloat16())  # autocast's outputs: torch's LayerNorm
+    assert not nk.takes_layer_norm(norm, torch.randn(8, 4).t())  # not contiguous
+    assert not nk.takes_layer_norm(torch.nn.LayerNorm(8, elementwise_affine=False), x)
+
+    class PerMember(torch.nn.LayerNorm):  # a stacked ensemble's norm has other weights and its own forward
+        pass
+
+    assert not nk.takes_layer_norm(PerMember(8), x)
+    with pytest.raises(ValueError, match="plain affine LayerNorm"):
+        nk.layer_norm_relu_(x.bfloat16(), norm)

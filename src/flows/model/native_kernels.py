@@ -194,11 +194,21 @@ def set_cpu_kernels(model: torch.nn.Module, cpu_kernels: str) -> int:
     return len(modules)
 
 
-def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = True) -> torch.Tensor:
-    """relu(norm(x)) (relu: else norm(x)) written into x [..., C] (contiguous; no autograd): x."""
+def takes_layer_norm(norm: torch.nn.Module, x: torch.Tensor) -> bool:
+    """Whether `layer_norm_relu_` can run `norm` on x: a plain affine nn.LayerNorm over x's last axis, with
+    x contiguous and of its dtype (not a stacked ensemble's, not under autocast), and the kernels built."""
     C = x.shape[-1]
-    if norm.weight is None or norm.bias is None or tuple(norm.normalized_shape) != (C,):
-        raise ValueError(f"layer_norm_relu_: needs an affine LayerNorm over the last axis ({C}), got {norm}")
+    return (type(norm) is torch.nn.LayerNorm and norm.weight is not None and norm.bias is not None
+            and tuple(norm.weight.shape) == (C,) and tuple(norm.bias.shape) == (C,) and x.is_contiguous()
+            and applies(x, norm.weight, norm.bias))
+
+
+def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = True) -> torch.Tensor:
+    """relu(norm(x)) (relu: else norm(x)) written into x [..., C] (no autograd; `takes_layer_norm` must hold): x."""
+    C = x.shape[-1]
+    if not takes_layer_norm(norm, x):
+        raise ValueError(f"layer_norm_relu_: needs a plain affine LayerNorm over the last axis ({C}) of a contiguous "
+                         f"CPU tensor of its dtype, got {norm} for {x.dtype}{tuple(x.shape)}")
     rows = x.numel() // C
     weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
     run("layer_norm_relu", x.dtype, thread_ranges(rows), ptr(x), ptr(weight), ptr(bias), after=(C, float(norm.eps), int(relu)))
@@ -212,5 +222,5 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "layer_norm_relu_", "set_cpu_kernels", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
+__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "layer_norm_relu_", "set_cpu_kernels", "takes_layer_norm", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
            "thread_ranges", "unavailable_reason"]

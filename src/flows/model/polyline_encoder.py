@@ -118,11 +118,13 @@ class PolylineEncoder(nn.Module):
             # broadcast masked_fill does not (~10x slower on CPU)
             return x.mul_(keep).amax(dim=-2)  # [B, S, H]
 
-        native = self.cpu_kernels == "native" and native_kernels.applies(x)
+        native = self.cpu_kernels == "native"
 
-        def norm_relu(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+        def norm_relu(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
             # in place by the C kernel: torch's LayerNorm over 64 channels ran at ~1/10 of an elementwise op
-            return native_kernels.layer_norm_relu_(x, norm) if native and x.is_contiguous() else torch.relu_(norm(x))
+            if native and native_kernels.takes_layer_norm(norm, x):
+                return native_kernels.layer_norm_relu_(x, norm)
+            return torch.relu_(norm(x))
 
         def point_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
             for product, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
