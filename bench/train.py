@@ -180,12 +180,20 @@ def run_config(name: str, data_root: str, steps: int, warmup: int, batch_size: i
     }
 
 
-def _full_step(module, batch, opt, sched) -> None:
+def _draws(seed: int) -> torch.Generator:
+    """The objective's own draws (steps, pairs) from a generator of their own: the same for every checkout at a
+    step, so the teacher encodes the same scenes on both sides of an A/B (torch's global stream, which dropout
+    also draws from, follows each checkout's dropout and would pick other consistency pairs)."""
+    return torch.Generator().manual_seed(seed)
+
+
+def _full_step(module, batch, opt, sched, generator: torch.Generator | None = None) -> None:
     """One training step as FlowsModule.training_step + optimizer_step (teacher, optimiser, LR schedule, EMA)."""
     from flows.model.ema import ema_update, warmup_decay
 
     module.ema_model.eval()
-    losses = module.objective(module.model, batch, teacher=module.ema_model, tau=float(module.inference_cfg["tau"]))
+    losses = module.objective(module.model, batch, teacher=module.ema_model, tau=float(module.inference_cfg["tau"]),
+                              generator=generator)
     losses["total"].backward()
     opt.step()
     sched.step()
@@ -233,9 +241,9 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     mm_before = matmul_rates()
     wall, cpu, faults = [], [], []
     for i, batch in enumerate(batches):
-        torch.manual_seed(seed * 1000 + i)  # the same draws (pairs, dropout) for every checkout at step i
+        torch.manual_seed(seed * 1000 + i)  # the same dropout stream for every checkout at step i
         w0, c0, f0 = time.perf_counter(), time.thread_time(), minor_faults()
-        _full_step(module, batch, opt, sched)
+        _full_step(module, batch, opt, sched, _draws(seed * 1000 + i))
         if i >= warmup:
             wall.append(time.perf_counter() - w0)
             cpu.append(time.thread_time() - c0)
@@ -248,12 +256,12 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
     tau = float(module.inference_cfg["tau"])
     torch.manual_seed(seed)
     with FlopCounterMode(display=False) as fc:
-        module.objective(module.model, probe, teacher=None, tau=tau)
+        module.objective(module.model, probe, teacher=None, tau=tau, generator=_draws(seed))
     flops_student_fwd = fc.get_total_flops()
     module.model.zero_grad(set_to_none=True)
     torch.manual_seed(seed)
     with SavedActivations(module.model.parameters()) as saved, FlopCounterMode(display=False) as fc:
-        losses = module.objective(module.model, probe, teacher=module.ema_model, tau=tau)
+        losses = module.objective(module.model, probe, teacher=module.ema_model, tau=tau, generator=_draws(seed))
     flops_fwd = fc.get_total_flops()
     with FlopCounterMode(display=False) as fc:
         losses["total"].backward()
@@ -286,7 +294,7 @@ def run_real_size(name: str, steps: int, warmup: int, batch_size: int, seed: int
         from torch.profiler import ProfilerActivity, profile
 
         with profile(activities=[ProfilerActivity.CPU]) as prof:
-            _full_step(module, batches[-1], opt, sched)
+            _full_step(module, batches[-1], opt, sched, _draws(seed))
         out["profile_table"] = op_table(prof)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=25), flush=True)
     return out
