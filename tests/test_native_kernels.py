@@ -195,3 +195,12 @@ def test_layer_norm_kernel_takes_plain_layer_norms_of_their_own_dtype_only():
     assert not nk.takes_layer_norm(PerMember(8), x)
     with pytest.raises(ValueError, match="plain affine LayerNorm"):
         nk.layer_norm_relu_(x.bfloat16(), norm)
+
+
+def test_a_larger_thread_pool_replaces_the_smaller_one(monkeypatch):
+    monkeypatch.setattr(nk, "_state", {**nk._state, "pool": None, "pool_pid": None, "pool_size": 0})
+    small = nk._pool(2)
+    assert nk._pool(2) is small
+    large = nk._pool(3)
+    assert large is not small and small._shutdown and nk._pool(2) is large
+    large.shutdown()

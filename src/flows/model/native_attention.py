@@ -18,9 +18,11 @@ KEYS, VALUES = 0, 1  # parts of a token's kv row [2, H, dh]
 
 def _check_index(flat: torch.Tensor, num_tokens: int) -> None:
     # the kernels index the table with these rows unchecked: one bad index would read outside it
-    if flat.numel() and (int(flat.min()) < 0 or int(flat.max()) >= num_tokens):
-        raise ValueError(f"neighbour_mix: neighbour rows must lie in [0, {num_tokens}), got "
-                         f"[{int(flat.min())}, {int(flat.max())}]")
+    if flat.numel() == 0:
+        return
+    low, high = (int(v) for v in torch.aminmax(flat))
+    if low < 0 or high >= num_tokens:
+        raise ValueError(f"neighbour_mix: neighbour rows must lie in [0, {num_tokens}), got [{low}, {high}]")
 
 
 def _weights(q, q_pose, kv, pose, flat, mask) -> torch.Tensor:

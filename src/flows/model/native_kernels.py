@@ -156,6 +156,8 @@ def applies(*tensors: torch.Tensor) -> bool:
 def _pool(threads: int) -> ThreadPoolExecutor:
     # a pool made before a fork (DataLoader workers) has no threads in the child: make another there
     if _state["pool"] is None or _state["pool_pid"] != os.getpid() or _state["pool_size"] < threads:
+        if _state["pool"] is not None and _state["pool_pid"] == os.getpid():
+            _state["pool"].shutdown(wait=False)  # a larger one replaces it: its idle threads would stay for good
         _state["pool"] = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="flows-kernels")
         _state["pool_pid"], _state["pool_size"] = os.getpid(), threads
     return _state["pool"]
@@ -222,5 +224,6 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "layer_norm_relu_", "set_cpu_kernels", "takes_layer_norm", "cache_dir", "compile_flags", "compiler", "library", "parallel", "ptr", "run",
-           "thread_ranges", "unavailable_reason"]
+__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "cache_dir", "compile_flags", "compiler", "layer_norm_relu_",
+           "library", "parallel", "ptr", "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges",
+           "unavailable_reason"]
