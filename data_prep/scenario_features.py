@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from data_prep import shards, wire
+from data_prep import native, shards, wire
 from data_prep.proto import scenario_pb2
 from data_prep.wire_scenario import WireScenario, decode_scenario
 from data_prep.womd import (  # noqa: F401  (NUM_STEPS, HISTORY_STEPS, NUM_MAP_TYPES: read here by callers)
@@ -293,6 +293,8 @@ def _layout(
     spacing_m: float, gap_m: float, P: int,
 ) -> _Layout:
     """The segmentation of `segment_map` (its docstring and the module's) as indices only."""
+    if native.library() is not None:  # the same indices in one pass (data_prep.native)
+        return _Layout(*native.map_segments(x, y, lens, types, is_polyline, spacing_m, gap_m, P))
     lens = np.asarray(lens, dtype=np.int64)
     # distance from the previous point, for the input order (the first point of a feature gets a
     # step too; it starts a piece, so its step is zeroed before use)

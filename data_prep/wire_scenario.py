@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 from google.protobuf.message import DecodeError
 
-from data_prep import wire
+from data_prep import native, wire
 from data_prep.proto import scenario_pb2
 from data_prep.womd import CROSSWALK, DRIVEWAY, ROAD_EDGE_BASE, ROAD_LINE_BASE, SPEED_BUMP, STOP_SIGN
 
@@ -176,6 +176,9 @@ def _track_arrays(buf: bytes, u8: np.ndarray, tracks: list, num_steps: int) -> t
     if headers is None:
         return None
     ids, types, first = headers
+    if native.library() is not None:  # the same checks and values in one pass (data_prep.native)
+        states = native.track_states(u8, first, np.array(tracks[1::2], dtype=np.int64), num_steps)
+        return None if states is None else (ids, types, states)
     bounds = wire.record_bounds(u8, first, np.full(len(first), num_steps), 0x1A)
     if bounds is None:
         return None
@@ -397,6 +400,8 @@ def _points(buf: bytes, first: np.ndarray, counts: np.ndarray, rec_tag: np.ndarr
         return np.zeros((0, 3))
     if int((first + _POINT_BYTES * counts).max()) > len(buf):
         return None
+    if native.library() is not None:  # the same checks and values in one pass (data_prep.native)
+        return native.map_points(np.frombuffer(buf, dtype=np.uint8), first, counts, rec_tag)
     # one slice per feature: the runs are contiguous, so joining them is one pass over the bytes
     # (slices of a memoryview: no intermediate bytes object per run)
     runs = b"".join(map(memoryview(buf).__getitem__, map(slice, first.tolist(), (first + _POINT_BYTES * counts).tolist())))

@@ -7,6 +7,7 @@ import warnings
 import pytest
 import torch
 
+from flows import c_library
 from flows.model import local_attention, native_attention
 from flows.model import native_kernels as nk
 from flows.model.polyline_encoder import PolylineEncoder
@@ -80,7 +81,7 @@ def test_neighbour_rows_outside_the_table_are_refused():
 def fresh_build_state(monkeypatch, tmp_path):
     """native_kernels as before its first build, with its cache in tmp_path; the real state comes back after."""
     monkeypatch.setattr(nk, "_state", {**nk._state, "tried": False, "lib": None, "reason": None})
-    monkeypatch.setenv(nk.CACHE_ENV, str(tmp_path / "kernels"))
+    monkeypatch.setenv(c_library.CACHE_ENV, str(tmp_path / "kernels"))
     return tmp_path / "kernels"
 
 

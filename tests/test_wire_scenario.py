@@ -1,6 +1,7 @@
 """Prep's byte-level Scenario decoder (data_prep.wire_scenario) and the map segmentation, against
 independent references: the proto message's attributes, and a point-by-point Python implementation
-of the segmenting rule; the prep path's scenes and shards are those of the full parse, byte for byte."""
+of the segmenting rule; the prep path's scenes and shards are those of the full parse, byte for byte.
+Every test runs with prep's C decoders and with its numpy ones (data_prep.native)."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 from google.protobuf.message import DecodeError
 
+from data_prep import native
 from data_prep import scenario_features as sf
 from data_prep.prep import run_prep
 from data_prep.proto import map_pb2, scenario_pb2
@@ -200,6 +202,15 @@ def _with_feature(raw: bytes, feature_payload: bytes) -> bytes:
 
 def _point(x: float, y: float, z: float) -> bytes:
     return map_pb2.MapPoint(x=x, y=y, z=z).SerializeToString()
+
+
+@pytest.fixture(autouse=True, params=native.CHOICES)
+def prep_kernels(request, monkeypatch) -> str:
+    """Each test once with the C decoders (`FLOWS_PREP_KERNELS=native`) and once with the numpy ones."""
+    monkeypatch.setenv(native.SWITCH, request.param)
+    if request.param == "native" and native.library() is None:
+        pytest.skip(f"no C decoders here: {native.unavailable_reason()}")
+    return request.param
 
 
 @pytest.fixture(scope="module")

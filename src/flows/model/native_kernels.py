@@ -8,9 +8,8 @@ product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU i
 LayerNorm over 64 channels ran at a tenth of an elementwise op's speed). float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
-library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`), keyed by the
-sources, the flags and the compiler, written to a temp name and renamed into place. Where no
-compiler or cache directory works, `library()` returns None (with one warning naming why) and the
+library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
+Where no compiler or cache directory works, `library()` returns None (with one warning naming why) and the
 layers keep their torch ops: the same function, slower. Plain C with no torch headers, so a
 build takes well under a second.
 """
@@ -18,11 +17,8 @@ build takes well under a second.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import os
 import platform
-import shutil
-import subprocess
 import threading
 import warnings
 from collections.abc import Callable
@@ -31,11 +27,12 @@ from pathlib import Path
 
 import torch
 
+from flows.c_library import BUILD_ERRORS, build
+
 SOURCE_DIR = Path(__file__).with_name("csrc")
 SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h")
 # "native": the C kernels where they build and apply (torch ops otherwise); "torch": torch ops. The same functions.
 CPU_KERNELS = ("native", "torch")
-CACHE_ENV = "FLOWS_KERNEL_CACHE"
 DTYPES = {torch.float32: "f32", torch.float64: "f64"}
 # queries per thread below which a split across threads costs more than it saves
 _MIN_ROWS_PER_THREAD = 256
@@ -58,25 +55,6 @@ _lock = threading.Lock()
 _state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
 
 
-def cache_dir() -> Path:
-    """Where built libraries are kept: `$FLOWS_KERNEL_CACHE`, else `$XDG_CACHE_HOME/flows/kernels` (~/.cache)."""
-    if os.environ.get(CACHE_ENV):
-        return Path(os.environ[CACHE_ENV])
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "flows" / "kernels"
-
-
-def compiler() -> str | None:
-    """The C compiler to build with: `$CC`, else the first of cc, gcc, clang on PATH (None: none)."""
-    if os.environ.get("CC"):
-        return shutil.which(os.environ["CC"]) or os.environ["CC"]
-    for name in ("cc", "gcc", "clang"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
 def compile_flags() -> list[str]:
     """Flags of the build: -O3 with OpenMP's simd pragmas; AVX2 + FMA where torch itself runs its AVX2 kernels."""
     flags = ["-O3", "-std=c11", "-fopenmp-simd", "-fno-math-errno", "-fPIC", "-shared", "-Wall"]
@@ -87,23 +65,7 @@ def compile_flags() -> list[str]:
     return flags
 
 
-def _build(cc: str, flags: list[str], target: Path) -> None:
-    """Compile the sources into `target` (temp name, then rename); RuntimeError with the compiler's message."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    units = [str(SOURCE_DIR / name) for name in SOURCES if name.endswith(".c")]
-    cmd = [cc, *flags, "-I", str(SOURCE_DIR), *units, "-o", str(tmp), "-lm"]
-    try:
-        done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
-        if done.returncode != 0:
-            raise RuntimeError(f"`{' '.join(cmd)}` failed ({done.returncode}): {done.stderr.strip()[-500:]}")
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def _load(path: Path) -> ctypes.CDLL:
-    lib = ctypes.CDLL(str(path))
+def _load(lib: ctypes.CDLL) -> ctypes.CDLL:
     for name, argtypes in _SIGNATURES.items():
         for suffix in DTYPES.values():
             fn = getattr(lib, f"{name}_{suffix}")
@@ -119,20 +81,8 @@ def library() -> ctypes.CDLL | None:
         if _state["tried"]:
             return _state["lib"]
         try:
-            cc = compiler()
-            if cc is None:
-                raise RuntimeError("no C compiler found ($CC, cc, gcc, clang)")
-            flags = compile_flags()
-            key = hashlib.sha256()
-            for part in (os.path.realpath(cc), " ".join(flags)):
-                key.update(part.encode() + b"\0")
-            for name in SOURCES:
-                key.update((SOURCE_DIR / name).read_bytes())
-            target = cache_dir() / f"flows_kernels-{key.hexdigest()[:20]}.so"
-            if not target.exists():
-                _build(cc, flags, target)
-            _state["lib"] = _load(target)
-        except (OSError, RuntimeError, subprocess.SubprocessError, AttributeError) as exc:
+            _state["lib"] = _load(build("flows_kernels", SOURCE_DIR, SOURCES, compile_flags()))
+        except BUILD_ERRORS as exc:
             _state["reason"] = str(exc)
             warnings.warn(f"flows: the C kernels are unavailable ({exc}); the layers run on torch ops instead "
                           "(same values, slower on CPU)", RuntimeWarning, stacklevel=2)
@@ -224,6 +174,5 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CACHE_ENV", "CPU_KERNELS", "DTYPES", "applies", "cache_dir", "compile_flags", "compiler", "layer_norm_relu_",
-           "library", "parallel", "ptr", "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges",
-           "unavailable_reason"]
+__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "parallel", "ptr",
+           "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
