@@ -114,8 +114,9 @@ def map_segments(
     if lib.map_segments(_ptr(x), _ptr(y), n, _ptr(lens), _ptr(types), _ptr(poly), F, float(spacing_m),
                         float(gap_m), int(points_per_segment), _ptr(rows), _ptr(flat), _ptr(dup), _ptr(dup_flat),
                         _ptr(seg_feat), _ptr(step), _ptr(counts)) != 0:
-        raise ValueError(f"map_segments: {int(lens.sum())} points by lens but {n} given, or "
-                         f"points_per_segment {points_per_segment} < 2")
+        raise ValueError(f"map_segments: lens must be >= 0 and add up to the {n} points given (they add up to "
+                         f"{int(lens.sum())}, smallest {int(lens.min(initial=0))}), points_per_segment >= 2 "
+                         f"({points_per_segment})")
     m, d, M = counts.tolist()
     return rows[:m].copy(), flat[:m].copy(), dup[:d].copy(), dup_flat[:d].copy(), M, seg_feat[:M].copy()
 

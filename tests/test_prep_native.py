@@ -86,8 +86,12 @@ def test_segmentation_of_real_and_synthetic_maps(monkeypatch, womd_sample_file):
 
 def test_segmentation_refuses_inconsistent_lengths():
     x = np.zeros(5)
-    with pytest.raises(ValueError, match="6 points by lens but 5 given"):
+    with pytest.raises(ValueError, match="add up to the 5 points given .they add up to 6"):
         native.map_segments(x, x, np.array([6]), np.array([1]), np.array([True]), 1.0, 5.0, 20)
+    with pytest.raises(ValueError, match="smallest -1"):
+        native.map_segments(x, x, np.array([6, -1]), np.array([1, 1]), np.array([True, True]), 1.0, 5.0, 20)
+    with pytest.raises(ValueError, match=r"points_per_segment >= 2 \(1\)"):
+        native.map_segments(x, x, np.array([5]), np.array([1]), np.array([True]), 1.0, 5.0, 1)
     with pytest.raises(ValueError, match="do not match"):
         native.map_segments(x, x[:4], np.array([5]), np.array([1]), np.array([True]), 1.0, 5.0, 20)
 
