@@ -1,4 +1,5 @@
-"""SceneEncoder `pack_tokens`: the packed (valid tokens only) and the padded grid compute the same function."""
+"""SceneEncoder `pack_tokens`: the packed (valid tokens only) and the padded grid compute the same function;
+`final_layer_tokens`: the per-target fields are the same when the last layer computes only the tokens they read."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import pytest
 import torch
 from batch_factory import random_batch
 
-from flows.model.encoder import SceneEncoder
+from flows.model.encoder import FINAL_LAYER_TOKENS, SceneEncoder
 
 TINY = dict(d_model=32, num_layers=2, num_heads=4, ffn_dim=48, dropout=0.0, num_neighbors=6, memory_size=8,
             map_polyline_dim=16, pose_hidden_dim=16, pool_size=5)  # fmt: skip
@@ -23,22 +24,39 @@ def _padded_batch(seed: int) -> dict:
     return {k: (v.double() if torch.is_tensor(v) and v.is_floating_point() else v) for k, v in batch.items()}
 
 
+def _read(ctx_geometry, B: int, L: int) -> torch.Tensor:
+    """[B, L] True at the tokens the per-target fields gather (own token, memory, pool), computed here by loops."""
+    read = torch.zeros(B, L, dtype=torch.bool)
+    for index in (ctx_geometry.target_index[..., None], ctx_geometry.mem_index, ctx_geometry.pool_index):
+        for b in range(B):
+            for row in index[b].reshape(-1).tolist():
+                read[b, row] = True
+    return read
+
+
+@pytest.mark.parametrize("final_layer_tokens", FINAL_LAYER_TOKENS)
 @pytest.mark.parametrize("seed", [0, 1])
-def test_packed_equals_padded_forward_and_gradient(seed):
+def test_packed_equals_padded_forward_and_gradient(seed, final_layer_tokens):
     torch.manual_seed(0)
-    packed = SceneEncoder(**TINY, pack_tokens=True).double().train()
+    packed = SceneEncoder(**TINY, pack_tokens=True, final_layer_tokens=final_layer_tokens).double().train()
     padded = SceneEncoder(**TINY, pack_tokens=False).double().train()
     padded.load_state_dict(packed.state_dict())
     batch = _padded_batch(seed)
     a, b = packed(batch), padded(batch)
-    for name in ("tokens", "target_context", "memory", "pool"):
+    names = ("tokens", "memory", "pool", "target_context") if final_layer_tokens == "all" else ("memory", "pool", "target_context")
+    for name in names:
         torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-12, rtol=1e-12)
     assert torch.all(a.tokens[~a.token_mask] == 0)
+    if final_layer_tokens == "read":  # every token the per-target fields read, and only those
+        read = _read(packed.geometry(batch), *a.token_mask.shape) & a.token_mask
+        assert (a.token_mask & ~read).any()  # some tokens are left out, so the case is tested
+        torch.testing.assert_close(a.tokens[read], b.tokens[read], atol=1e-12, rtol=1e-12)
+        assert torch.all(a.tokens[~read] == 0)
     g = torch.Generator().manual_seed(seed)
-    weights = [torch.randn(getattr(a, n).shape, generator=g, dtype=torch.float64) for n in ("tokens", "memory", "pool")]
+    weights = [torch.randn(getattr(a, n).shape, generator=g, dtype=torch.float64) for n in names]
 
     def loss(ctx):
-        return sum((getattr(ctx, n) * w).sum() for n, w in zip(("tokens", "memory", "pool"), weights, strict=True))
+        return sum((getattr(ctx, n) * w).sum() for n, w in zip(names, weights, strict=True))
 
     ga = torch.autograd.grad(loss(a), list(packed.parameters()), allow_unused=True)
     gb = torch.autograd.grad(loss(b), list(padded.parameters()), allow_unused=True)
@@ -47,6 +65,17 @@ def test_packed_equals_padded_forward_and_gradient(seed):
             assert x is None and y is None, name
             continue
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10, msg=name)
+
+
+def test_final_layer_tokens_is_checked():
+    with pytest.raises(ValueError, match="final_layer_tokens must be one of"):
+        SceneEncoder(**TINY, final_layer_tokens="some")
+    layer = SceneEncoder(**TINY).layers[0]
+    x = torch.zeros(2, 4, TINY["d_model"])
+    with pytest.raises(ValueError, match="query_rows needs one row of packed tokens"):
+        layer(x, torch.zeros(2, 4, 3, dtype=torch.long), torch.ones(2, 4, 3, dtype=torch.bool),
+              torch.zeros(2, 4, 3, TINY["pose_hidden_dim"]), torch.ones(2, 4, dtype=torch.bool),
+              query_rows=torch.tensor([0]))
 
 
 def test_inference_blocks_equal_one_pass(monkeypatch):

@@ -15,6 +15,8 @@ from flows.model.relative_pose import RelativePoseEmbedding
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
+# "read": the last layer computes only the tokens the per-target fields read; "all": every token (SceneEncoder)
+FINAL_LAYER_TOKENS = ("read", "all")
 
 
 _POLYLINE_BLOCK = 256  # polylines per block of inference: 256 x 20 points x 64 channels is 1.3 MiB
@@ -49,7 +51,11 @@ class SceneEncoder(nn.Module):
     the displacement field's path memory (0: none); `pack_tokens` runs the polyline encoders and the
     attention layers on the valid tokens only (packed into one row, padding skipped: batches of
     unequal scenes cost what their scenes do; one host sync), else on the padded [B, L] grid; both
-    compute the same function.
+    compute the same function. `final_layer_tokens` "read" (with packed tokens) runs the last
+    attention layer's queries, attention, output projection and FFN only for the tokens the
+    per-target fields read (each target's own token, memory and path pool: a quarter of a real
+    scene's tokens), every token's keys and values still built; `tokens` is then zero at the
+    others. "all" computes every token's output. The per-target fields are the same either way.
     """
 
     def __init__(
@@ -75,8 +81,12 @@ class SceneEncoder(nn.Module):
         pool_size: int = 64,
         pool_ahead: float = 20.0,
         pack_tokens: bool = True,
+        final_layer_tokens: str = "read",
     ) -> None:
         super().__init__()
+        if final_layer_tokens not in FINAL_LAYER_TOKENS:
+            raise ValueError(f"SceneEncoder: final_layer_tokens must be one of {FINAL_LAYER_TOKENS}, got {final_layer_tokens!r}")
+        self.final_layer_tokens = final_layer_tokens
         if num_neighbors < 1 or memory_size < 1:
             raise ValueError(f"SceneEncoder: num_neighbors ({num_neighbors}) and memory_size ({memory_size}) must be >= 1")
         if pool_size < 0:
@@ -219,11 +229,24 @@ class SceneEncoder(nn.Module):
         else:
             pose_feat = pose_act = self.neighbor_pose(rel, relu=True)  # [1, n, k, H_pose]
         ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
-        for layer in self.layers:
-            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act)
-        tokens = self.final_norm(tokens[0])  # [n, D]
-        out = tokens.new_zeros(B * L, tokens.shape[-1]).index_copy(0, rows, tokens)
-        return out.reshape(B, L, -1)  # [B, L, D], zeros at padding
+        last = len(self.layers) - 1
+        query = self._read_rows(geometry, rows) if self.final_layer_tokens == "read" and last >= 0 else None
+        for i, layer in enumerate(self.layers):
+            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act,
+                           query_rows=query if i == last else None)  # [1, n or m, D]
+        tokens = self.final_norm(tokens[0])  # [n or m, D]
+        out = tokens.new_zeros(B * L, tokens.shape[-1]).index_copy(0, rows if query is None else rows[query], tokens)
+        return out.reshape(B, L, -1)  # [B, L, D], zeros at padding (and at tokens nothing reads, with query)
+
+    @staticmethod
+    def _read_rows(geometry: SceneGeometry, rows: torch.Tensor) -> torch.Tensor:
+        """Packed positions [m] of the tokens forward gathers per target (own token, memory, path pool; any slot, valid
+        or not), of the packed valid rows [n] (flat into [B * L]), ascending."""
+        B, L = geometry.token_mask.shape
+        gathered = torch.cat([geometry.target_index.reshape(B, -1), geometry.mem_index.reshape(B, -1),
+                              geometry.pool_index.reshape(B, -1)], dim=1)  # [B, N (1 + Km + P)] into L
+        read = torch.zeros(B, L, dtype=torch.bool, device=rows.device).scatter_(1, gathered, True)
+        return read.reshape(-1).index_select(0, rows).nonzero().squeeze(1)  # (host sync)
 
     def _pose_blocks(self, rel: torch.Tensor) -> bool:
         """Whether the packed path builds relu(neighbor_pose) in token blocks (CPU inference; any attention backend,

@@ -380,21 +380,36 @@ class LocalAttentionLayer(nn.Module):
         pose_feat: torch.Tensor,
         token_mask: torch.Tensor,
         pose_act: torch.Tensor | None = None,
+        query_rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D].
 
         `pose_act`, if given, must be relu(pose_feat) (the start of pose_proj): callers that share
-        pose_feat across layers compute it once.
+        pose_feat across layers compute it once. `query_rows` [m] (with B = 1) asks for those tokens'
+        outputs only, [1, m, D]: every token's keys and values are built, the rest of the layer
+        (query, attention, output projection, FFN) runs on the m tokens.
         """
         if self.attention_backend == "factored" and pose_act is None:
             pose_act = torch.relu(pose_feat)
+        x_all = x  # [B, L, D]: the tokens whose keys and values the queries read
+        if query_rows is not None:
+            if x.shape[0] != 1:
+                raise ValueError(f"LocalAttentionLayer: query_rows needs one row of packed tokens, got x {tuple(x.shape)}")
+
+            def rows(t: torch.Tensor | None) -> torch.Tensor | None:
+                return None if t is None else t.index_select(1, query_rows)
+
+            x, nbr_index, nbr_valid, token_mask = rows(x), rows(nbr_index), rows(nbr_valid), rows(token_mask)
+            pose_feat, pose_act = rows(pose_feat), rows(pose_act)  # [1, m, ...]
         if self._blocked_inference(x):
-            return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask)
-        h = self.norm_attn(x)
+            return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask,
+                                        None if query_rows is None else x_all)
+        h_all = self.norm_attn(x_all)
+        h = h_all if query_rows is None else h_all.index_select(1, query_rows)  # [B, L or m, D]
         if self.attention_backend == "factored":
-            attn = self._factored_attention(h, nbr_index, nbr_valid, pose_act)
+            attn = self._factored_attention(h, nbr_index, nbr_valid, pose_act, h_all)
         else:
-            attn = self._materialised_attention(h, nbr_index, nbr_valid, pose_feat)
+            attn = self._materialised_attention(h, nbr_index, nbr_valid, pose_feat, h_all)
         x = x + self.drop(self.out_proj(attn))
         x = x + self.drop(row_blocks(lambda t: self.ffn(self.norm_ffn(t)), x))
         # Padded tokens are never read by valid ones; zeroing keeps their garbage out of the outputs.
@@ -409,9 +424,12 @@ class LocalAttentionLayer(nn.Module):
 
     def _forward_blocks(
         self, x: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor,
-        token_mask: torch.Tensor,
+        token_mask: torch.Tensor, x_all: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """forward() without autograd, in blocks of _ROW_BLOCK query tokens (the same values): [B, L, D].
+
+        `x_all` [1, n, D]: the packed tokens whose keys and values the queries x [1, L, D] read, with
+        nbr_index into its rows (None: x itself).
 
         Only the keys/values of all tokens (every block's neighbours) are built whole; the rest of
         the layer (query, attention, output projection, FFN) runs on one block at a time, so its
@@ -424,8 +442,13 @@ class LocalAttentionLayer(nn.Module):
         dh = D // H
         projection = self.pose_proj[1]
         xf = x.reshape(n, D)
-        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), xf).reshape(n * 2 * H, dh)  # row (token, key/value, head)
-        flat = flat_token_index(nbr_index, L).reshape(n, k)
+        if x_all is None:
+            kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), xf)
+            flat = flat_token_index(nbr_index, L).reshape(n, k)
+        else:  # one row of packed tokens: neighbour indices are already rows of x_all
+            kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), x_all[0])
+            flat = nbr_index.reshape(n, k)
+        kv = kv.reshape(-1, dh)  # row (token, key/value, head)
         valid, pose, keep = nbr_valid.reshape(n, k), pose_act.reshape(n, k, P), token_mask.reshape(n)
         out = torch.empty_like(xf)
         for s in range(0, n, _ROW_BLOCK):
@@ -444,13 +467,14 @@ class LocalAttentionLayer(nn.Module):
         return out.reshape(B, L, D)
 
     def _materialised_attention(
-        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_feat: torch.Tensor
+        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_feat: torch.Tensor,
+        h_all: torch.Tensor,
     ) -> torch.Tensor:
-        """Keys/values built per neighbour as gathered projection + projected pose: [B, L, D]."""
+        """Keys/values built per neighbour as gathered projection + projected pose: [B, L, D] (queries h, keys h_all)."""
         B, L, D = h.shape
         H = self.num_heads
         q = self.q_proj(h).reshape(B, L, H, D // H)
-        kv = gather_tokens(self.kv_proj(h), nbr_index) + self.pose_proj(pose_feat)  # [B, L, k, 2D]
+        kv = gather_tokens(self.kv_proj(h_all), nbr_index) + self.pose_proj(pose_feat)  # [B, L, k, 2D]
         key, value = kv.chunk(2, dim=-1)
         n = nbr_index.shape[-1]
         return neighbour_attention(
@@ -463,9 +487,11 @@ class LocalAttentionLayer(nn.Module):
         )
 
     def _factored_attention(
-        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor
+        self, h: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor,
+        h_all: torch.Tensor,
     ) -> torch.Tensor:
-        """The same attention without materialising the [B, L, k, 2D] pose-augmented keys/values: [B, L, D].
+        """The same attention without materialising the [B, L, k, 2D] pose-augmented keys/values: [B, L, D]
+        (queries h [B, L, D], keys and values of h_all [B, L_all, D]).
 
         With p_j = pose_act_j = relu(pose_feat_j) and the pose projection W = [W_k; W_v], b = [b_k; b_v]:
         q . (k_j + W_k p_j + b_k) = q . k_j + (W_k^T q) . p_j + const (the constant q . b_k cancels
@@ -482,8 +508,8 @@ class LocalAttentionLayer(nn.Module):
         pose = pose_act.reshape(n, k, P)  # [n, k, P]
         q = (self.q_proj(h) * (1.0 / math.sqrt(dh))).reshape(n, H, dh)
         q_pose = projection.query_pose(q)  # [n, H, P]: W_k^T q per head
-        kv = self.kv_proj(h).reshape(n * 2 * H, dh)  # row (token, key/value, head)
-        flat = flat_token_index(nbr_index, L).reshape(n, k)  # [n, k] into the n tokens
+        kv = self.kv_proj(h_all).reshape(-1, dh)  # row (token, key/value, head)
+        flat = flat_token_index(nbr_index, h_all.shape[1]).reshape(n, k)  # [n, k] into the B * L_all tokens
         valid = nbr_valid.reshape(n, k)
         any_valid = valid.any(dim=-1)  # [n]
         # An all-False row would give NaN; let it see slot 0 (finite) and zero its output below.
