@@ -1,5 +1,5 @@
 """SceneEncoder `pack_tokens`: the packed (valid tokens only) and the padded grid compute the same function;
-`final_layer_tokens`: the per-target fields are the same when the last layer computes only the tokens they read."""
+`compute_tokens`: the per-target fields are the same when the layers compute only the tokens they depend on."""
 
 from __future__ import annotations
 
@@ -7,10 +7,14 @@ import pytest
 import torch
 from batch_factory import random_batch
 
-from flows.model.encoder import FINAL_LAYER_TOKENS, SceneEncoder
+from flows.model.encoder import SceneEncoder
 
 TINY = dict(d_model=32, num_layers=2, num_heads=4, ffn_dim=48, dropout=0.0, num_neighbors=6, memory_size=8,
             map_polyline_dim=16, pose_hidden_dim=16, pool_size=5)  # fmt: skip
+
+
+# four layers over three neighbours: the tokens the layers need grow layer by layer and stay short of all
+DEEP = dict(num_layers=4, num_neighbors=3, memory_size=3, pool_size=2)
 
 
 def _padded_batch(seed: int) -> dict:
@@ -34,20 +38,20 @@ def _read(ctx_geometry, B: int, L: int) -> torch.Tensor:
     return read
 
 
-@pytest.mark.parametrize("final_layer_tokens", FINAL_LAYER_TOKENS)
+@pytest.mark.parametrize("compute_tokens,depth", [("all", {}), ("read", {}), ("read", DEEP)])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_packed_equals_padded_forward_and_gradient(seed, final_layer_tokens):
+def test_packed_equals_padded_forward_and_gradient(seed, compute_tokens, depth):
     torch.manual_seed(0)
-    packed = SceneEncoder(**TINY, pack_tokens=True, final_layer_tokens=final_layer_tokens).double().train()
-    padded = SceneEncoder(**TINY, pack_tokens=False).double().train()
+    packed = SceneEncoder(**{**TINY, **depth}, pack_tokens=True, compute_tokens=compute_tokens).double().train()
+    padded = SceneEncoder(**{**TINY, **depth}, pack_tokens=False).double().train()
     padded.load_state_dict(packed.state_dict())
     batch = _padded_batch(seed)
     a, b = packed(batch), padded(batch)
-    names = ("tokens", "memory", "pool", "target_context") if final_layer_tokens == "all" else ("memory", "pool", "target_context")
+    names = ("tokens", "memory", "pool", "target_context") if compute_tokens == "all" else ("memory", "pool", "target_context")
     for name in names:
         torch.testing.assert_close(getattr(a, name), getattr(b, name), atol=1e-12, rtol=1e-12)
     assert torch.all(a.tokens[~a.token_mask] == 0)
-    if final_layer_tokens == "read":  # every token the per-target fields read, and only those
+    if compute_tokens == "read":  # every token the per-target fields read, and only those
         read = _read(packed.geometry(batch), *a.token_mask.shape) & a.token_mask
         assert (a.token_mask & ~read).any()  # some tokens are left out, so the case is tested
         torch.testing.assert_close(a.tokens[read], b.tokens[read], atol=1e-12, rtol=1e-12)
@@ -67,12 +71,12 @@ def test_packed_equals_padded_forward_and_gradient(seed, final_layer_tokens):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10, msg=name)
 
 
-def test_final_layer_tokens_is_checked():
-    with pytest.raises(ValueError, match="final_layer_tokens must be one of"):
-        SceneEncoder(**TINY, final_layer_tokens="some")
+def test_compute_tokens_is_checked():
+    with pytest.raises(ValueError, match="compute_tokens must be one of"):
+        SceneEncoder(**TINY, compute_tokens="some")
     layer = SceneEncoder(**TINY).layers[0]
     x = torch.zeros(2, 4, TINY["d_model"])
-    with pytest.raises(ValueError, match="query_rows needs one row of packed tokens"):
+    with pytest.raises(ValueError, match="needs one row of packed tokens and the queries' neighbours"):
         layer(x, torch.zeros(2, 4, 3, dtype=torch.long), torch.ones(2, 4, 3, dtype=torch.bool),
               torch.zeros(2, 4, 3, TINY["pose_hidden_dim"]), torch.ones(2, 4, dtype=torch.bool),
               query_rows=torch.tensor([0]))

@@ -22,7 +22,7 @@ model:
     memory_size: 32
     pool_size: 64          # tokens nearest a point pool_ahead m ahead of each target, searched by the field's path memory
     pool_ahead: 20.0
-    final_layer_tokens: read  # read | all: the last attention layer computes only the tokens the per-target context reads (a quarter of a real scene's; the same context), or every token
+    compute_tokens: read  # read | all: each attention layer computes only the tokens the per-target context depends on (the same context; 28-80 % of a real scene's tokens, layer by layer), or every token
   prior:
     enabled: true          # false: base N(0, I) in normalised space (Gaussian CFM baseline)
     samples: 1             # S anchor samples per mode; Q = num_modes * samples candidates

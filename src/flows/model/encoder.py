@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from torch import nn
 
@@ -15,8 +17,8 @@ from flows.model.relative_pose import RelativePoseEmbedding
 from flows.model.scene_geometry import SceneGeometry, scene_geometry
 
 NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
-# "read": the last layer computes only the tokens the per-target fields read; "all": every token (SceneEncoder)
-FINAL_LAYER_TOKENS = ("read", "all")
+# "read": the layers compute only the tokens the per-target fields depend on; "all": every token (SceneEncoder)
+COMPUTE_TOKENS = ("read", "all")
 
 
 _POLYLINE_BLOCK = 256  # polylines per block of inference: 256 x 20 points x 64 channels is 1.3 MiB
@@ -29,6 +31,50 @@ def polyline_blocks(encoder: PolylineEncoder, features: torch.Tensor, valid: tor
     if torch.is_grad_enabled() or S <= rows or torch.compiler.is_compiling():
         return encoder(features, valid)
     return torch.cat([encoder(features[:, s:s + rows], valid[:, s:s + rows]) for s in range(0, S, rows)], dim=1)
+
+
+@dataclass
+class RowPlan:
+    """Which packed tokens each attention layer computes when only the read ones are wanted (`_row_plan`).
+
+    `inputs` [s]: the tokens to embed (packed positions, ascending); per layer l, `queries[l]` [m_l]:
+    the tokens whose output layer l computes (nested: each layer's are a subset of the one before's),
+    `positions[l]` [m_l]: their rows in layer l's input (`inputs` for l = 0, else `queries[l - 1]`),
+    `neighbours[l]` [m_l, k]: the rows of their neighbours there.
+    """
+
+    inputs: torch.Tensor
+    queries: list[torch.Tensor]
+    positions: list[torch.Tensor]
+    neighbours: list[torch.Tensor]
+
+    def pose_rows(self, query: torch.Tensor) -> torch.Tensor:
+        """Rows of `query` (a subset of queries[0]) in queries[0], whose pose features the encoder builds."""
+        return torch.searchsorted(self.queries[0], query)
+
+
+def _row_plan(read: torch.Tensor, nbr_index: torch.Tensor, num_layers: int) -> RowPlan:
+    """The tokens each layer must compute so that those marked in `read` [n] are exact: layer l's outputs at its
+    queries need its inputs there and at their neighbours (nbr_index [n, k], every slot), which are the
+    queries of layer l - 1. (One host sync per layer.)"""
+    need = [read]
+    for _ in range(num_layers):
+        grown = need[-1].clone()
+        grown[nbr_index[need[-1]].reshape(-1)] = True
+        need.append(grown)
+    need.reverse()  # need[0]: the embedded tokens; need[l + 1]: layer l's queries
+    inputs = need[0].nonzero().squeeze(1)
+    queries, positions, neighbours = [], [], []
+    slot = torch.empty(read.numel(), dtype=nbr_index.dtype, device=read.device)
+    previous = inputs
+    for depth in range(1, num_layers + 1):
+        query = need[depth].nonzero().squeeze(1)  # [m]
+        slot[previous] = torch.arange(previous.numel(), dtype=slot.dtype, device=slot.device)
+        queries.append(query)
+        positions.append(slot[query])
+        neighbours.append(slot[nbr_index.index_select(0, query)])  # [m, k]
+        previous = query
+    return RowPlan(inputs, queries, positions, neighbours)
 
 
 class SceneEncoder(nn.Module):
@@ -51,11 +97,11 @@ class SceneEncoder(nn.Module):
     the displacement field's path memory (0: none); `pack_tokens` runs the polyline encoders and the
     attention layers on the valid tokens only (packed into one row, padding skipped: batches of
     unequal scenes cost what their scenes do; one host sync), else on the padded [B, L] grid; both
-    compute the same function. `final_layer_tokens` "read" (with packed tokens) runs the last
-    attention layer's queries, attention, output projection and FFN only for the tokens the
-    per-target fields read (each target's own token, memory and path pool: a quarter of a real
-    scene's tokens), every token's keys and values still built; `tokens` is then zero at the
-    others. "all" computes every token's output. The per-target fields are the same either way.
+    compute the same function. `compute_tokens` "read" (with packed tokens) has each attention layer
+    compute only the tokens the per-target fields depend on: each target's own token, memory and
+    path pool after the last layer, and before each layer the tokens the next one's queries attend
+    to (a quarter to three quarters of a real scene's tokens, layer by layer); `tokens` is then
+    zero at the others. "all" computes every token. The per-target fields are the same either way.
     """
 
     def __init__(
@@ -81,12 +127,12 @@ class SceneEncoder(nn.Module):
         pool_size: int = 64,
         pool_ahead: float = 20.0,
         pack_tokens: bool = True,
-        final_layer_tokens: str = "read",
+        compute_tokens: str = "read",
     ) -> None:
         super().__init__()
-        if final_layer_tokens not in FINAL_LAYER_TOKENS:
-            raise ValueError(f"SceneEncoder: final_layer_tokens must be one of {FINAL_LAYER_TOKENS}, got {final_layer_tokens!r}")
-        self.final_layer_tokens = final_layer_tokens
+        if compute_tokens not in COMPUTE_TOKENS:
+            raise ValueError(f"SceneEncoder: compute_tokens must be one of {COMPUTE_TOKENS}, got {compute_tokens!r}")
+        self.compute_tokens = compute_tokens
         if num_neighbors < 1 or memory_size < 1:
             raise ValueError(f"SceneEncoder: num_neighbors ({num_neighbors}) and memory_size ({memory_size}) must be >= 1")
         if pool_size < 0:
@@ -200,7 +246,9 @@ class SceneEncoder(nn.Module):
 
         Every token reads only its valid neighbours and every op between the layers is per token,
         so skipping padded tokens changes nothing else; packed rows keep the scene order (the
-        member blocks of a stacked ensemble's folded batch stay contiguous and equal).
+        member blocks of a stacked ensemble's folded batch stay contiguous and equal). With
+        `compute_tokens: read` each layer runs only the tokens the per-target fields depend on
+        (`_row_plan`); the others stay zero in the output.
         """
         token_mask = geometry.token_mask  # [B, L]
         B, L = token_mask.shape
@@ -209,44 +257,58 @@ class SceneEncoder(nn.Module):
         n = rows.numel()
         slot = torch.zeros(B * L, dtype=rows.dtype, device=rows.device)  # packed position of each valid flat row
         slot[rows] = torch.arange(n, dtype=rows.dtype, device=rows.device)
-        scene, pos = rows // L, rows % L
+        k = geometry.nbr_index.shape[-1]
+        nbr_flat = geometry.nbr_index + (torch.arange(B, device=rows.device) * L)[:, None, None]  # [B, L, k]
+        nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)]  # [n, k] packed
+        nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)  # [n, k]
+        rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)  # [n, k, 5]
+        plan = None
+        if self.compute_tokens == "read" and len(self.layers) > 0:
+            plan = _row_plan(self._read_rows(geometry, rows), nbr_index, len(self.layers))
+        tokens = self._packed_embedding(batch, rows if plan is None else rows[plan.inputs], L, A)  # [1, s, D]
+        # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
+        rel = rel if plan is None else rel.index_select(0, plan.queries[0])  # [u, k, 5]: every layer's queries
+        if self._pose_blocks(rel[None]):
+            pose_act = self._pose_act_blocks(rel[None])
+        else:
+            pose_act = self.neighbor_pose(rel[None], relu=True)  # [1, u, k, H_pose]
+        if plan is None:
+            ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
+            for layer in self.layers:
+                tokens = layer(tokens, nbr_index[None], nbr_valid[None], pose_act, ones, pose_act=pose_act)
+        else:
+            for layer, query, at, nbr in zip(self.layers, plan.queries, plan.positions, plan.neighbours, strict=True):
+                # at: the queries' rows of the layer's input; nbr: their neighbours' rows of it
+                pose = pose_act if query is plan.queries[0] else pose_act.index_select(1, plan.pose_rows(query))
+                ones = torch.ones(1, query.numel(), dtype=torch.bool, device=rows.device)
+                tokens = layer(tokens, nbr[None], nbr_valid.index_select(0, query)[None], pose, ones, pose_act=pose,
+                               query_rows=at)  # [1, m, D]: the next layer's input
+        tokens = self.final_norm(tokens[0])  # [n or m, D]
+        out = tokens.new_zeros(B * L, tokens.shape[-1])
+        out = out.index_copy(0, rows if plan is None else rows[plan.queries[-1]], tokens)
+        return out.reshape(B, L, -1)  # [B, L, D], zeros at padding (and at tokens nothing reads, with a plan)
+
+    def _packed_embedding(self, batch: dict, flat: torch.Tensor, L: int, A: int) -> torch.Tensor:
+        """Tokens of the flat rows [s] (into [B * L], scene-major, ascending) by the polyline encoders -> [1, s, D]."""
+        scene, pos = flat // L, flat % L
         is_agent = pos < A
         agent_rows = scene[is_agent] * A + pos[is_agent]  # into [B * A]
         map_rows = scene[~is_agent] * (L - A) + (pos[~is_agent] - A)  # into [B * M]
-        agent_tok, map_tok = self._embedded(batch, agent_rows, map_rows)  # [1, n_a, D], [1, n_m, D]
+        agent_tok, map_tok = self._embedded(batch, agent_rows, map_rows)  # [1, s_a, D], [1, s_m, D]
         # rows are scene-major with each scene's agents first: interleave the two back into that order
-        tokens = agent_tok.new_empty(n, agent_tok.shape[-1])
+        tokens = agent_tok.new_empty(flat.numel(), agent_tok.shape[-1])
         tokens = tokens.index_copy(0, is_agent.nonzero().squeeze(1), agent_tok[0])
-        tokens = tokens.index_copy(0, (~is_agent).nonzero().squeeze(1), map_tok[0])[None]  # [1, n, D]
-        k = geometry.nbr_index.shape[-1]
-        nbr_flat = geometry.nbr_index + (torch.arange(B, device=rows.device) * L)[:, None, None]  # [B, L, k]
-        nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)][None]  # [1, n, k] packed
-        nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)[None]  # [1, n, k]
-        rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)[None]  # [1, n, k, 5]
-        # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
-        if self._pose_blocks(rel):
-            pose_feat = pose_act = self._pose_act_blocks(rel)
-        else:
-            pose_feat = pose_act = self.neighbor_pose(rel, relu=True)  # [1, n, k, H_pose]
-        ones = torch.ones(1, n, dtype=torch.bool, device=rows.device)
-        last = len(self.layers) - 1
-        query = self._read_rows(geometry, rows) if self.final_layer_tokens == "read" and last >= 0 else None
-        for i, layer in enumerate(self.layers):
-            tokens = layer(tokens, nbr_index, nbr_valid, pose_feat, ones, pose_act=pose_act,
-                           query_rows=query if i == last else None)  # [1, n or m, D]
-        tokens = self.final_norm(tokens[0])  # [n or m, D]
-        out = tokens.new_zeros(B * L, tokens.shape[-1]).index_copy(0, rows if query is None else rows[query], tokens)
-        return out.reshape(B, L, -1)  # [B, L, D], zeros at padding (and at tokens nothing reads, with query)
+        return tokens.index_copy(0, (~is_agent).nonzero().squeeze(1), map_tok[0])[None]  # [1, s, D]
 
     @staticmethod
     def _read_rows(geometry: SceneGeometry, rows: torch.Tensor) -> torch.Tensor:
-        """Packed positions [m] of the tokens forward gathers per target (own token, memory, path pool; any slot, valid
-        or not), of the packed valid rows [n] (flat into [B * L]), ascending."""
+        """[n] bool over the packed valid rows (flat into [B * L]): the tokens forward gathers per target (own token,
+        memory, path pool; every slot, valid or not)."""
         B, L = geometry.token_mask.shape
         gathered = torch.cat([geometry.target_index.reshape(B, -1), geometry.mem_index.reshape(B, -1),
                               geometry.pool_index.reshape(B, -1)], dim=1)  # [B, N (1 + Km + P)] into L
         read = torch.zeros(B, L, dtype=torch.bool, device=rows.device).scatter_(1, gathered, True)
-        return read.reshape(-1).index_select(0, rows).nonzero().squeeze(1)  # (host sync)
+        return read.reshape(-1).index_select(0, rows)
 
     def _pose_blocks(self, rel: torch.Tensor) -> bool:
         """Whether the packed path builds relu(neighbor_pose) in token blocks (CPU inference; any attention backend,

@@ -385,22 +385,21 @@ class LocalAttentionLayer(nn.Module):
         """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D].
 
         `pose_act`, if given, must be relu(pose_feat) (the start of pose_proj): callers that share
-        pose_feat across layers compute it once. `query_rows` [m] (with B = 1) asks for those tokens'
-        outputs only, [1, m, D]: every token's keys and values are built, the rest of the layer
-        (query, attention, output projection, FFN) runs on the m tokens.
+        pose_feat across layers compute it once. `query_rows` [m] (with B = 1) asks for the outputs of
+        those rows of x only, [1, m, D]: the neighbour inputs (nbr_index, nbr_valid, pose_feat,
+        pose_act, token_mask) are then the m queries' [1, m, ...], nbr_index into x's rows; the keys
+        and values are built from x, the rest of the layer (query, attention, output projection, FFN)
+        runs on the m queries.
         """
         if self.attention_backend == "factored" and pose_act is None:
             pose_act = torch.relu(pose_feat)
         x_all = x  # [B, L, D]: the tokens whose keys and values the queries read
         if query_rows is not None:
-            if x.shape[0] != 1:
-                raise ValueError(f"LocalAttentionLayer: query_rows needs one row of packed tokens, got x {tuple(x.shape)}")
-
-            def rows(t: torch.Tensor | None) -> torch.Tensor | None:
-                return None if t is None else t.index_select(1, query_rows)
-
-            x, nbr_index, nbr_valid, token_mask = rows(x), rows(nbr_index), rows(nbr_valid), rows(token_mask)
-            pose_feat, pose_act = rows(pose_feat), rows(pose_act)  # [1, m, ...]
+            if x.shape[0] != 1 or nbr_index.shape[:2] != (1, query_rows.shape[0]):
+                raise ValueError(f"LocalAttentionLayer: query_rows [{query_rows.shape[0]}] needs one row of packed "
+                                 f"tokens and the queries' neighbours, got x {tuple(x.shape)}, nbr_index "
+                                 f"{tuple(nbr_index.shape)}")
+            x = x.index_select(1, query_rows)  # [1, m, D]
         if self._blocked_inference(x):
             return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask,
                                         None if query_rows is None else x_all)
