@@ -71,6 +71,25 @@ def test_packed_equals_padded_forward_and_gradient(seed, compute_tokens, depth):
         torch.testing.assert_close(x, y, atol=1e-10, rtol=1e-10, msg=name)
 
 
+def test_a_plan_needing_nearly_every_token_is_not_followed(monkeypatch):
+    # the plan's row copies cost more than they save when nearly every token is needed: all are computed
+    from flows.model import encoder as encoder_module
+
+    torch.manual_seed(0)
+    enc = SceneEncoder(**TINY, compute_tokens="read").double().eval()
+    batch = _padded_batch(0)
+    with torch.no_grad():
+        planned = enc(batch)
+        monkeypatch.setattr(encoder_module, "_PLAN_MAX_ROWS", 0.0)
+        skipped = enc(batch)
+        enc.compute_tokens = "all"
+        every = enc(batch)
+    assert not torch.equal(planned.tokens, every.tokens)  # the plan left tokens out
+    assert torch.equal(skipped.tokens, every.tokens)
+    for name in ("memory", "pool", "target_context"):
+        torch.testing.assert_close(getattr(planned, name), getattr(every, name), atol=1e-12, rtol=1e-12)
+
+
 def test_compute_tokens_is_checked():
     with pytest.raises(ValueError, match="compute_tokens must be one of"):
         SceneEncoder(**TINY, compute_tokens="some")

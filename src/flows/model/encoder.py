@@ -21,6 +21,9 @@ NUM_AGENT_TYPES = 5  # WOMD Track.ObjectType codes 0..4
 COMPUTE_TOKENS = ("read", "all")
 
 
+# compute_tokens "read" follows its row plan only when the layers' queries are at most this share of all
+# layers x tokens (the demo config's small scenes need ~97 % of theirs, the real sample at the paper config ~57 %)
+_PLAN_MAX_ROWS = 0.9
 _POLYLINE_BLOCK = 256  # polylines per block of inference: 256 x 20 points x 64 channels is 1.3 MiB
 
 
@@ -265,6 +268,8 @@ class SceneEncoder(nn.Module):
         plan = None
         if self.compute_tokens == "read" and len(self.layers) > 0:
             plan = _row_plan(self._read_rows(geometry, rows), nbr_index, len(self.layers))
+            if sum(q.numel() for q in plan.queries) > _PLAN_MAX_ROWS * len(self.layers) * n:
+                plan = None  # nearly every token is needed: the plan's row copies would cost more than they save
         tokens = self._packed_embedding(batch, rows if plan is None else rows[plan.inputs], L, A)  # [1, s, D]
         # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
         rel = rel if plan is None else rel.index_select(0, plan.queries[0])  # [u, k, 5]: every layer's queries
@@ -281,8 +286,10 @@ class SceneEncoder(nn.Module):
                 # at: the queries' rows of the layer's input; nbr: their neighbours' rows of it
                 pose = pose_act if query is plan.queries[0] else pose_act.index_select(1, plan.pose_rows(query))
                 ones = torch.ones(1, query.numel(), dtype=torch.bool, device=rows.device)
+                # every input row a query (at is then 0..m-1): the plain call, without copying the rows
+                every = at.numel() == tokens.shape[1]
                 tokens = layer(tokens, nbr[None], nbr_valid.index_select(0, query)[None], pose, ones, pose_act=pose,
-                               query_rows=at)  # [1, m, D]: the next layer's input
+                               query_rows=None if every else at)  # [1, m, D]: the next layer's input
         tokens = self.final_norm(tokens[0])  # [n or m, D]
         out = tokens.new_zeros(B * L, tokens.shape[-1])
         out = out.index_copy(0, rows if plan is None else rows[plan.queries[-1]], tokens)
