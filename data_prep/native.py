@@ -18,12 +18,11 @@ import ctypes
 import os
 import sys
 import threading
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from flows.c_library import BUILD_ERRORS, build
+from flows.c_library import build, load_once
 
 SOURCE_DIR = Path(__file__).with_name("csrc")
 SOURCES = ("map_segments.c", "wire_records.c")
@@ -53,26 +52,20 @@ def _wanted() -> bool:
     return choice == "native" and sys.byteorder == "little"
 
 
+def _load() -> ctypes.CDLL:
+    lib = build("flows_prep", SOURCE_DIR, SOURCES, FLAGS)
+    for name, argtypes in _SIGNATURES.items():
+        fn = getattr(lib, name)
+        fn.argtypes, fn.restype = argtypes, ctypes.c_int
+    return lib
+
+
 def library() -> ctypes.CDLL | None:
     """The built decoders, or None: switched off, a big-endian host, or not buildable here (warned once)."""
     if not _wanted():
         return None
-    if _state["tried"]:
-        return _state["lib"]
-    with _lock:
-        if not _state["tried"]:
-            try:
-                lib = build("flows_prep", SOURCE_DIR, SOURCES, FLAGS)
-                for name, argtypes in _SIGNATURES.items():
-                    fn = getattr(lib, name)
-                    fn.argtypes, fn.restype = argtypes, ctypes.c_int
-                _state["lib"] = lib
-            except BUILD_ERRORS as exc:
-                _state["reason"] = str(exc)
-                warnings.warn(f"flows prep: the C decoders are unavailable ({exc}); prep runs its numpy decoders "
-                              "instead (same shards, slower)", RuntimeWarning, stacklevel=2)
-            _state["tried"] = True
-    return _state["lib"]
+    return load_once(_state, _lock, _load, "flows prep: the C decoders are unavailable ({}); prep runs its numpy "
+                     "decoders instead (same shards, slower)")
 
 
 def unavailable_reason() -> str | None:
@@ -94,7 +87,7 @@ def _ptr(a: np.ndarray) -> int:
 def map_segments(
     x: np.ndarray, y: np.ndarray, lens: np.ndarray, types: np.ndarray, is_polyline: np.ndarray,
     spacing_m: float, gap_m: float, points_per_segment: int,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, np.ndarray] | None:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int, np.ndarray]:
     """`scenario_features._layout`'s (rows, flat, dup, dup_flat, num_segments, seg_feat) (call where `library()` is not None)."""
     lib = _required()
     x = np.ascontiguousarray(x, dtype=np.float64)  # [n]

@@ -14,7 +14,9 @@ import hashlib
 import os
 import shutil
 import subprocess
-from collections.abc import Sequence
+import threading
+import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 CACHE_ENV = "FLOWS_KERNEL_CACHE"
@@ -71,3 +73,21 @@ def build(name: str, source_dir: Path, sources: Sequence[str], flags: Sequence[s
     if not target.exists():
         _compile(cc, flags, source_dir, [str(source_dir / s) for s in sources if s.endswith(".c")], target)
     return ctypes.CDLL(str(target))
+
+
+def load_once(state: dict, lock: threading.Lock, load: Callable[[], ctypes.CDLL], unavailable: str) -> ctypes.CDLL | None:
+    """`load()` on the first call (once across threads), kept in state["lib"]; later calls return it.
+
+    Where it raises one of BUILD_ERRORS: None, the reason in state["reason"] and one RuntimeWarning,
+    `unavailable` formatted with the reason. `state` holds "tried", "lib" and "reason"."""
+    if state["tried"]:
+        return state["lib"]
+    with lock:
+        if not state["tried"]:
+            try:
+                state["lib"] = load()
+            except BUILD_ERRORS as exc:
+                state["reason"] = str(exc)
+                warnings.warn(unavailable.format(exc), RuntimeWarning, stacklevel=3)
+            state["tried"] = True
+    return state["lib"]

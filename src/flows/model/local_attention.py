@@ -441,13 +441,10 @@ class LocalAttentionLayer(nn.Module):
         dh = D // H
         projection = self.pose_proj[1]
         xf = x.reshape(n, D)
-        if x_all is None:
-            kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), xf)
-            flat = flat_token_index(nbr_index, L).reshape(n, k)
-        else:  # one row of packed tokens: neighbour indices are already rows of x_all
-            kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), x_all[0])
-            flat = nbr_index.reshape(n, k)
-        kv = kv.reshape(-1, dh)  # row (token, key/value, head)
+        keys = xf if x_all is None else x_all[0]  # [n or n_all, D]: the tokens whose keys and values are read
+        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), keys).reshape(-1, dh)  # row (token, key/value, head)
+        # one row of packed tokens (x_all): neighbour indices are already rows of it
+        flat = (flat_token_index(nbr_index, L) if x_all is None else nbr_index).reshape(n, k)
         valid, pose, keep = nbr_valid.reshape(n, k), pose_act.reshape(n, k, P), token_mask.reshape(n)
         out = torch.empty_like(xf)
         for s in range(0, n, _ROW_BLOCK):

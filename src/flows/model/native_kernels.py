@@ -20,14 +20,13 @@ import ctypes
 import os
 import platform
 import threading
-import warnings
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
 
-from flows.c_library import BUILD_ERRORS, build
+from flows.c_library import build, load_once
 
 SOURCE_DIR = Path(__file__).with_name("csrc")
 SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h")
@@ -75,19 +74,9 @@ def _load(lib: ctypes.CDLL) -> ctypes.CDLL:
 
 def library() -> ctypes.CDLL | None:
     """The built kernels (built and cached on first call), or None where they cannot be built (warned once)."""
-    if _state["tried"]:
-        return _state["lib"]
-    with _lock:
-        if _state["tried"]:
-            return _state["lib"]
-        try:
-            _state["lib"] = _load(build("flows_kernels", SOURCE_DIR, SOURCES, compile_flags()))
-        except BUILD_ERRORS as exc:
-            _state["reason"] = str(exc)
-            warnings.warn(f"flows: the C kernels are unavailable ({exc}); the layers run on torch ops instead "
-                          "(same values, slower on CPU)", RuntimeWarning, stacklevel=2)
-        _state["tried"] = True
-        return _state["lib"]
+    return load_once(_state, _lock, lambda: _load(build("flows_kernels", SOURCE_DIR, SOURCES, compile_flags())),
+                     "flows: the C kernels are unavailable ({}); the layers run on torch ops instead "
+                     "(same values, slower on CPU)")
 
 
 def unavailable_reason() -> str | None:
