@@ -38,7 +38,7 @@ def polyline_blocks(encoder: PolylineEncoder, features: torch.Tensor, valid: tor
 
 @dataclass
 class RowPlan:
-    """Which packed tokens each attention layer computes when only the read ones are wanted (`_row_plan`).
+    """Which packed tokens each attention layer computes when only the read ones are wanted (`_needed_rows`, `_row_plan`).
 
     `inputs` [s]: the tokens to embed (packed positions, ascending); per layer l, `queries[l]` [m_l]:
     the tokens whose output layer l computes (nested: each layer's are a subset of the one before's),
@@ -56,22 +56,27 @@ class RowPlan:
         return torch.searchsorted(self.queries[0], query)
 
 
-def _row_plan(read: torch.Tensor, nbr_index: torch.Tensor, num_layers: int) -> RowPlan:
-    """The tokens each layer must compute so that those marked in `read` [n] are exact: layer l's outputs at its
-    queries need its inputs there and at their neighbours (nbr_index [n, k], every slot), which are the
-    queries of layer l - 1. (One host sync per layer.)"""
+def _needed_rows(read: torch.Tensor, nbr_index: torch.Tensor, num_layers: int) -> list[torch.Tensor]:
+    """[n] bool masks: [0] the tokens to embed, [l + 1] layer l's queries, so that those marked in `read` are exact.
+
+    Layer l's outputs at its queries need its inputs there and at their neighbours (nbr_index [n, k],
+    every slot), which are the queries of layer l - 1."""
     need = [read]
     for _ in range(num_layers):
         grown = need[-1].clone()
         grown[nbr_index[need[-1]].reshape(-1)] = True
         need.append(grown)
-    need.reverse()  # need[0]: the embedded tokens; need[l + 1]: layer l's queries
+    return need[::-1]
+
+
+def _row_plan(need: list[torch.Tensor], nbr_index: torch.Tensor) -> RowPlan:
+    """The RowPlan of `_needed_rows`' masks (one host sync per layer)."""
     inputs = need[0].nonzero().squeeze(1)
     queries, positions, neighbours = [], [], []
-    slot = torch.empty(read.numel(), dtype=nbr_index.dtype, device=read.device)
+    slot = torch.empty(need[0].numel(), dtype=nbr_index.dtype, device=need[0].device)
     previous = inputs
-    for depth in range(1, num_layers + 1):
-        query = need[depth].nonzero().squeeze(1)  # [m]
+    for mask in need[1:]:
+        query = mask.nonzero().squeeze(1)  # [m]
         slot[previous] = torch.arange(previous.numel(), dtype=slot.dtype, device=slot.device)
         queries.append(query)
         positions.append(slot[query])
@@ -267,9 +272,10 @@ class SceneEncoder(nn.Module):
         rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)  # [n, k, 5]
         plan = None
         if self.compute_tokens == "read" and len(self.layers) > 0:
-            plan = _row_plan(self._read_rows(geometry, rows), nbr_index, len(self.layers))
-            if sum(q.numel() for q in plan.queries) > _PLAN_MAX_ROWS * len(self.layers) * n:
-                plan = None  # nearly every token is needed: the plan's row copies would cost more than they save
+            need = _needed_rows(self._read_rows(geometry, rows), nbr_index, len(self.layers))
+            # nearly every token needed: the plan's row copies would cost more than they save (one host sync)
+            if int(torch.stack([m.sum() for m in need[1:]]).sum()) <= _PLAN_MAX_ROWS * len(self.layers) * n:
+                plan = _row_plan(need, nbr_index)
         tokens = self._packed_embedding(batch, rows if plan is None else rows[plan.inputs], L, A)  # [1, s, D]
         # relu(pose): the first op of every layer's pose_proj (relu of it changes nothing), shared, fused
         rel = rel if plan is None else rel.index_select(0, plan.queries[0])  # [u, k, 5]: every layer's queries
