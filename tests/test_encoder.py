@@ -142,8 +142,9 @@ def _brute_knn(q, keys, mask, k):
     return res
 
 
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
 @pytest.mark.parametrize("k", [1, 5, 40])
-def test_nearest_valid_matches_brute_force(k):
+def test_nearest_valid_matches_brute_force(k, cpu_kernels):
     g = torch.Generator().manual_seed(k)
     B, Lq, Lk = 3, 9, 25
     q = torch.randn(B, Lq, 2, generator=g, dtype=torch.float64) * 10
@@ -151,7 +152,7 @@ def test_nearest_valid_matches_brute_force(k):
     mask = torch.rand(B, Lk, generator=g) > 0.4
     mask[2] = False
     mask[2, 3] = True  # a scene with a single valid key
-    index, valid = nearest_valid(q, keys, mask, k)
+    index, valid = nearest_valid(q, keys, mask, k, cpu_kernels)
     assert index.shape == (B, Lq, k) and valid.shape == (B, Lq, k)
     for b in range(B):
         expect = _brute_knn(q[b], keys[b], mask[b], k)

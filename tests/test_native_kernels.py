@@ -105,10 +105,14 @@ def test_without_a_compiler_the_layer_falls_back_to_torch_ops(fresh_build_state,
         assert not nk.applies(*tensors)
         with torch.no_grad():
             got = local_attention.neighbour_mix(*tensors, flat, mask, cpu_kernels="native")
+        xy, keep = tensors[0][:2, :, :2].reshape(2, -1, 2), torch.ones(2, tensors[0].shape[1], dtype=torch.bool)
+        neighbours = local_attention.nearest_valid(xy, xy, keep, 3, "native")  # the neighbour search falls back too
     with torch.no_grad():
         want = local_attention._mix_forward(*tensors, flat, mask, 0.0, keep_weights=False)[:2]
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, atol=0.0, rtol=0.0)
+    for a, b in zip(neighbours, local_attention.nearest_valid(xy, xy, keep, 3, "torch"), strict=True):
+        assert torch.equal(a, b)
 
 
 def test_cpu_kernels_is_set_on_every_layer_that_has_it_and_validated():

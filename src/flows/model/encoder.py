@@ -112,6 +112,8 @@ class SceneEncoder(nn.Module):
     zero at the others. "all" computes every token. The per-target fields are the same either way.
     """
 
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the neighbour search (`geometry`) by the C kernel or torch
+
     def __init__(
         self,
         d_model: int = 256,
@@ -208,7 +210,7 @@ class SceneEncoder(nn.Module):
 
     def geometry(self, batch: dict) -> SceneGeometry:
         """The weight-free neighbourhoods this encoder attends over (shareable by models of equal k, Km)."""
-        return scene_geometry(batch, *self.geometry_key)
+        return scene_geometry(batch, *self.geometry_key, cpu_kernels=self.cpu_kernels)
 
     @property
     def geometry_key(self) -> tuple[int, int, int, float]:

@@ -54,20 +54,26 @@ def row_blocks(fn, x: torch.Tensor, rows: int | None = None) -> torch.Tensor:
 
 
 def nearest_valid(
-    query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.Tensor, k: int
+    query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.Tensor, k: int, cpu_kernels: str = "native"
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The k nearest valid keys of every query by Euclidean distance, nearest first.
 
     query_xy [B, Lq, 2], key_xy [B, Lk, 2], key_mask [B, Lk] -> (index [B, Lq, k] into the key axis,
     valid [B, Lq, k]). Padding keys are never selected; slots beyond the number of valid keys are
     invalid and their index is 0 (a safe gather target whose value must be masked by the caller).
+    `cpu_kernels` "native" runs the C kernel where it applies (native_kernels.nearest_valid: the same
+    distances, and equal ones in key order); "torch" the distance tensor and topk.
     """
     if k < 1:
         raise ValueError(f"nearest_valid: k must be >= 1, got {k}")
+    if cpu_kernels not in native_kernels.CPU_KERNELS:
+        raise ValueError(f"nearest_valid: cpu_kernels must be one of {native_kernels.CPU_KERNELS}, got {cpu_kernels!r}")
+    if cpu_kernels == "native" and native_kernels.applies(query_xy, key_xy) and key_mask.device.type == "cpu":
+        return native_kernels.nearest_valid(query_xy, key_xy, key_mask.bool(), k)
     B, Lq, Lk = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
     block = max(1, _KNN_BLOCK_ELEMENTS // max(1, B * Lk))  # queries per block: [B, block, Lk] distances of <= 16 MiB
     if Lq > block and not torch.compiler.is_compiling():
-        parts = [nearest_valid(query_xy[:, s:s + block], key_xy, key_mask, k) for s in range(0, Lq, block)]
+        parts = [nearest_valid(query_xy[:, s:s + block], key_xy, key_mask, k, "torch") for s in range(0, Lq, block)]
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
     dx = query_xy[:, :, None, 0] - key_xy[:, None, :, 0]  # [B, Lq, Lk]
     dy = query_xy[:, :, None, 1] - key_xy[:, None, :, 1]

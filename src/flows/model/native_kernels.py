@@ -29,7 +29,8 @@ import torch
 from flows.c_library import build, load_once
 
 SOURCE_DIR = Path(__file__).with_name("csrc")
-SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h")
+SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h", "nearest_valid.c",
+           "nearest_valid_body.h")
 # "native": the C kernels where they build and apply (torch ops otherwise); "torch": torch ops. The same functions.
 CPU_KERNELS = ("native", "torch")
 DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -48,7 +49,10 @@ _SIGNATURES = {
     "neighbour_scatter": [_P, _P, _P, _P, _I, _I, _I, _I, _I, _I],
     # x, weight, bias, r0, r1, C, eps, relu
     "layer_norm_relu": [_P, _P, _P, _I, _I, _I, ctypes.c_double, ctypes.c_int],
+    # query, key, mask, index, valid, r0, r1, Lq, Lk, k (returns 0, or -1 when out of memory)
+    "nearest_valid": [_P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
 }
+_RETURNS_STATUS = ("nearest_valid",)
 
 _lock = threading.Lock()
 _state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
@@ -68,7 +72,7 @@ def _load(lib: ctypes.CDLL) -> ctypes.CDLL:
     for name, argtypes in _SIGNATURES.items():
         for suffix in DTYPES.values():
             fn = getattr(lib, f"{name}_{suffix}")
-            fn.argtypes, fn.restype = argtypes, None
+            fn.argtypes, fn.restype = argtypes, (ctypes.c_int if name in _RETURNS_STATUS else None)
     return lib
 
 
@@ -156,6 +160,31 @@ def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = Tru
     return x
 
 
+def nearest_valid(query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.Tensor,
+                  k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """local_attention.nearest_valid by the C kernel (`applies(query_xy, key_xy)` must hold): (index, valid).
+
+    The same neighbours as torch's distances + topk, without the [B, Lq, Lk] tensors; equal distances
+    keep the lower key index first (torch's topk leaves their order unspecified).
+    """
+    if not applies(query_xy, key_xy) or key_mask.dtype != torch.bool or key_mask.device.type != "cpu":
+        raise ValueError(f"native_kernels.nearest_valid: needs CPU float32 / float64 positions of one dtype and a bool "
+                         f"mask, got {query_xy.dtype} {query_xy.device}, {key_xy.dtype} {key_xy.device}, "
+                         f"{key_mask.dtype} {key_mask.device}")
+    B, Lq, Lk = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
+    query, key, mask = query_xy.contiguous(), key_xy.contiguous(), key_mask.contiguous()
+    index = torch.empty(B, Lq, k, dtype=torch.int64)
+    valid = torch.empty(B, Lq, k, dtype=torch.bool)
+    status: list[int] = []
+    fn = getattr(library(), f"nearest_valid_{DTYPES[query.dtype]}")
+    ranges = thread_ranges(B * Lq)
+    parallel(lambda i: status.append(fn(ptr(query), ptr(key), ptr(mask), ptr(index), ptr(valid), *ranges[i], Lq, Lk, k)),
+             len(ranges))
+    if any(status):
+        raise MemoryError(f"native_kernels.nearest_valid: no memory for a scratch row of {Lk} distances")
+    return index, valid
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -163,5 +192,5 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "parallel", "ptr",
+__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel", "ptr",
            "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

@@ -56,24 +56,28 @@ class SceneGeometry:
 
 
 def scene_geometry(
-    batch: dict, num_neighbors: int, memory_size: int, pool_size: int = 0, pool_ahead: float = 0.0
+    batch: dict, num_neighbors: int, memory_size: int, pool_size: int = 0, pool_ahead: float = 0.0,
+    cpu_kernels: str = "native",
 ) -> SceneGeometry:
-    """Geometry of a collated batch (docs/contracts.md §4): neighbourhoods of k = num_neighbors, Km = memory_size, path pools of P = pool_size."""
+    """Geometry of a collated batch (docs/contracts.md §4): neighbourhoods of k = num_neighbors, Km = memory_size, path pools of P = pool_size.
+
+    `cpu_kernels` picks the neighbour search on CPU (local_attention.nearest_valid).
+    """
     token_mask = torch.cat([batch["agent_mask"], batch["map_mask"]], dim=1)  # [B, L]
     token_pose = torch.cat([batch["agent_pose"], batch["map_pose"]], dim=1)  # [B, L, 3]
-    nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, num_neighbors)
+    nbr_index, nbr_valid = nearest_valid(token_pose[..., :2], token_pose[..., :2], token_mask, num_neighbors, cpu_kernels)
     nbr_rel_pose = relative_pose(token_pose[:, :, None, :], gather_tokens(token_pose, nbr_index))  # [B, L, k, 5]
 
     target_mask = batch["target_mask"]  # [B, N]
     target_index = batch["target_index"].masked_fill(~target_mask, 0)  # [B, N]
     target_pose = gather_tokens(token_pose, target_index[..., None])[:, :, 0]  # [B, N, 3]
-    mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, memory_size)
+    mem_index, mem_valid = nearest_valid(target_pose[..., :2], token_pose[..., :2], token_mask, memory_size, cpu_kernels)
     mem_valid = mem_valid & target_mask[..., None]  # [B, N, Km]
     mem_rel_pose = relative_pose(target_pose[:, :, None, :], gather_tokens(token_pose, mem_index))  # [B, N, Km, 5]
     if pool_size > 0:
         heading = target_pose[..., 2]
         ahead = target_pose[..., :2] + pool_ahead * torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
-        pool_index, pool_valid = nearest_valid(ahead, token_pose[..., :2], token_mask, pool_size)
+        pool_index, pool_valid = nearest_valid(ahead, token_pose[..., :2], token_mask, pool_size, cpu_kernels)
         pool_valid = pool_valid & target_mask[..., None]  # [B, N, P]
         pool_rel_pose = relative_pose(target_pose[:, :, None, :], gather_tokens(token_pose, pool_index))  # [B, N, P, 5]
     else:
