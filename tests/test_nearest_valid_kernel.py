@@ -1,4 +1,4 @@
-"""The C neighbour search (native_kernels.nearest_valid) against torch's distances + topk and a sort by (distance, index)."""
+"""The neighbour search: the C kernel (native_kernels.nearest_valid) and the torch path against a sort by (distance, index)."""
 
 from __future__ import annotations
 
@@ -54,7 +54,7 @@ def _scenes(B, Lq, Lk, dtype, seed, coherent):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("coherent", [False, True])
 @pytest.mark.parametrize("threads", [1, 3])
-def test_kernel_equals_torch_topk_where_no_distances_tie(dtype, coherent, threads, monkeypatch):
+def test_kernel_equals_the_torch_path_on_random_scenes(dtype, coherent, threads, monkeypatch):
     monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
     q, keys, mask = _scenes(4, 70, 90, dtype, seed=1, coherent=coherent)
     mask[1] = False  # a scene without keys
@@ -73,21 +73,21 @@ def test_kernel_equals_torch_topk_where_no_distances_tie(dtype, coherent, thread
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_equal_distances_keep_the_lower_key_index_first(dtype):
+@pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
+def test_equal_distances_keep_the_lower_key_index_first(dtype, cpu_kernels):
     # integer grid positions, keys repeated: many exactly equal distances, inside the k kept and across the k-th
     g = torch.Generator().manual_seed(3)
     keys = torch.randint(-4, 5, (3, 60, 2), generator=g).to(dtype)
     keys[:, 30:] = keys[:, :30]  # every position twice
     q = torch.cumsum(torch.randint(-1, 2, (3, 50, 2), generator=g), dim=1).to(dtype)
     mask = torch.rand(3, 60, generator=g) > 0.2
-    for k in (4, 9, 16):
-        got = nearest_valid(q, keys, mask, k, "native")
+    for k in (4, 9, 16, 70):
+        got = nearest_valid(q, keys, mask, k, cpu_kernels)
         want = _by_distance_then_index(q, keys, mask, k)
         assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1]), k
-        # torch's topk orders ties its own way, but keeps the same distances
-        t_index, t_valid = nearest_valid(q, keys, mask, k, "torch")
-        assert torch.equal(t_valid, got[1])
-        assert torch.equal(_distances(q, keys, got[0])[got[1]], _distances(q, keys, t_index)[t_valid])
+        # the tied keys are really at one distance: the ranking, not the distances, decided between them
+        assert torch.equal(_distances(q, keys, got[0])[got[1]], _distances(q, keys, want[0])[want[1]])
+    assert (_distances(q, keys, got[0])[..., :-1] == _distances(q, keys, got[0])[..., 1:]).any()
 
 
 def test_nan_and_infinite_positions_give_no_neighbour():
@@ -96,13 +96,12 @@ def test_nan_and_infinite_positions_give_no_neighbour():
     keys[1, 3] = math.inf  # a key at infinity: never a neighbour
     keys[1, 6, 0] = math.nan
     mask[1, 3] = mask[1, 6] = True
-    got = nearest_valid(q, keys, mask, 5, "native")
     want = _by_distance_then_index(q, keys, mask, 5)
-    assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
-    assert not got[1][0, 4].any() and (got[0][0, 4] == 0).all()
-    assert not ((got[0][1] == 3) | (got[0][1] == 6))[got[1][1]].any()
-    torch_path = nearest_valid(q, keys, mask, 5, "torch")
-    assert torch.equal(torch_path[1], got[1])
+    for cpu_kernels in ("native", "torch"):
+        got = nearest_valid(q, keys, mask, 5, cpu_kernels)
+        assert torch.equal(got[0], want[0]) and torch.equal(got[1], want[1])
+        assert not got[1][0, 4].any() and (got[0][0, 4] == 0).all()
+        assert not ((got[0][1] == 3) | (got[0][1] == 6))[got[1][1]].any()
 
 
 def test_empty_inputs_and_bad_arguments():
@@ -139,7 +138,9 @@ def test_scene_geometry_of_the_real_scene_is_the_sorted_search(real_batch):
         if name == "mem":
             want_valid = want_valid & batch["target_mask"][..., None]
         assert torch.equal(valid, want_valid) and torch.equal(index[valid], want_index[valid])
-        assert torch.equal(valid, getattr(reference, f"{name}_valid"))
-    assert torch.equal(native.pool_valid, reference.pool_valid)
-    # the scene has equal distances that torch's topk orders otherwise: the tie rule above was exercised
-    assert (native.nbr_index != reference.nbr_index).any()
+    for name in ("nbr", "mem", "pool"):  # both paths, bit for bit
+        for part in ("index", "valid", "rel_pose"):
+            assert torch.equal(getattr(native, f"{name}_{part}"), getattr(reference, f"{name}_{part}")), (name, part)
+    # the scene has equal distances (its map segments share end points), so the tie rule was exercised
+    d = _distances(pose, pose, native.nbr_index)
+    assert ((d[..., :-1] == d[..., 1:]) & native.nbr_valid[..., 1:]).any()

@@ -24,9 +24,10 @@ _SDPA_MAX_BATCH = 32768
 _GATHER_CHUNK_ELEMENTS = 1 << 20
 # The same on CUDA: 16 MiB, fewer chunks and so fewer kernel launches.
 _GATHER_CHUNK_ELEMENTS_CUDA = 1 << 22
-# Elements of one block of kNN distances [B, queries, Lk] (16 MiB of float32: under glibc's largest
-# mmap threshold, 32 MiB, and few blocks, so few small ops on many-thread machines).
-_KNN_BLOCK_ELEMENTS = 1 << 22
+# Elements of one block of kNN distances [B, queries, Lk] for the torch path (8 MiB of float32, and 16 MiB of the
+# int64 ranking keys: under glibc's largest mmap threshold, 32 MiB, and few blocks, so few small ops on many-thread
+# machines).
+_KNN_BLOCK_ELEMENTS = 1 << 21
 # Rows of the per-token blocks of inference (row_blocks): the paper config's FFN hidden of 2048 rows is 8 MiB.
 _ROW_BLOCK = 2048
 # ATen's CPU bmm multiplies matrices with rows x columns x contraction below this in its own scalar loop
@@ -61,8 +62,11 @@ def nearest_valid(
     query_xy [B, Lq, 2], key_xy [B, Lk, 2], key_mask [B, Lk] -> (index [B, Lq, k] into the key axis,
     valid [B, Lq, k]). Padding keys are never selected; slots beyond the number of valid keys are
     invalid and their index is 0 (a safe gather target whose value must be masked by the caller).
-    `cpu_kernels` "native" runs the C kernel where it applies (native_kernels.nearest_valid: the same
-    distances, and equal ones in key order); "torch" the distance tensor and topk.
+    Equal distances come in key order (the k smallest (distance², key index) pairs), on every path:
+    real maps have many (segments share end points), and torch's topk leaves their order
+    unspecified, so the torch path ranks keys that pack the two. `cpu_kernels` "native" runs the C
+    kernel where it applies (native_kernels.nearest_valid, the same arithmetic); "torch" the
+    distance tensor and topk.
     """
     if k < 1:
         raise ValueError(f"nearest_valid: k must be >= 1, got {k}")
@@ -71,20 +75,28 @@ def nearest_valid(
     if cpu_kernels == "native" and native_kernels.applies(query_xy, key_xy) and key_mask.device.type == "cpu":
         return native_kernels.nearest_valid(query_xy, key_xy, key_mask.bool(), k)
     B, Lq, Lk = query_xy.shape[0], query_xy.shape[1], key_xy.shape[1]
-    block = max(1, _KNN_BLOCK_ELEMENTS // max(1, B * Lk))  # queries per block: [B, block, Lk] distances of <= 16 MiB
+    block = max(1, _KNN_BLOCK_ELEMENTS // max(1, B * Lk))  # queries per block
     if Lq > block and not torch.compiler.is_compiling():
         parts = [nearest_valid(query_xy[:, s:s + block], key_xy, key_mask, k, "torch") for s in range(0, Lq, block)]
         return torch.cat([p[0] for p in parts], dim=1), torch.cat([p[1] for p in parts], dim=1)
     dx = query_xy[:, :, None, 0] - key_xy[:, None, :, 0]  # [B, Lq, Lk]
     dy = query_xy[:, :, None, 1] - key_xy[:, None, :, 1]
     d2 = dx * dx + dy * dy
-    d2 = d2.masked_fill(~key_mask[:, None, :], math.inf)
+    # NaN (a garbage padded query pose) is no key, as padding is: both rank last and end up invalid
+    d2 = d2.masked_fill(~key_mask[:, None, :] | torch.isnan(d2), math.inf)
     num_keys = d2.shape[-1]
     if num_keys < k:
         d2 = F.pad(d2, (0, k - num_keys), value=math.inf)
-    # NaN (a garbage padded query pose) compares as not finite and ends up invalid too.
-    dist2, index = torch.topk(d2, k, dim=-1, largest=False, sorted=True)  # [B, Lq, k]
-    valid = torch.isfinite(dist2)
+    if d2.dtype == torch.float32:
+        # d2 >= 0: its bits order as the floats do, so (bits << 32) | key index ranks by (d2, index),
+        # every key distinct; +inf is 0x7F800000
+        rank = d2.view(torch.int32).to(torch.int64).bitwise_left_shift_(32)
+        rank.bitwise_or_(torch.arange(rank.shape[-1], device=rank.device))
+        top, index = torch.topk(rank, k, dim=-1, largest=False, sorted=True)  # [B, Lq, k]
+        valid = top < (0x7F800000 << 32)
+    else:
+        dist2, index = torch.sort(d2, dim=-1, stable=True)  # stable: equal distances in key order
+        index, valid = index[..., :k], torch.isfinite(dist2[..., :k])
     index = torch.where(valid, index, torch.zeros_like(index))
     return index, valid
 
