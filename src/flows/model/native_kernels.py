@@ -5,7 +5,9 @@ On CPU the local attention's core spent most of its time outside arithmetic: gat
 over them (docs/decisions.md, "C kernels for the neighbour attention"). The kernels in
 csrc/neighbour_kernels* read each neighbour's key and value rows where they lie, in one pass per
 product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU in place (torch's
-LayerNorm over 64 channels ran at a tenth of an elementwise op's speed). float32 and float64.
+LayerNorm over 64 channels ran at a tenth of an elementwise op's speed); csrc/nearest_valid* is the
+scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors. float32 and
+float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
@@ -164,8 +166,8 @@ def nearest_valid(query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.
                   k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """local_attention.nearest_valid by the C kernel (`applies(query_xy, key_xy)` must hold): (index, valid).
 
-    The same neighbours as torch's distances + topk, without the [B, Lq, Lk] tensors; equal distances
-    keep the lower key index first (torch's topk leaves their order unspecified).
+    The same neighbours as the torch path (distances, ranking keys, topk), without the [B, Lq, Lk]
+    tensors: the k smallest (distance², key index) pairs, so equal distances in key order.
     """
     if not applies(query_xy, key_xy) or key_mask.dtype != torch.bool or key_mask.device.type != "cpu":
         raise ValueError(f"native_kernels.nearest_valid: needs CPU float32 / float64 positions of one dtype and a bool "
