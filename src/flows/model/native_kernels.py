@@ -115,20 +115,19 @@ def thread_ranges(n: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
-def parallel(fn: Callable[[int], None], count: int) -> None:
-    """fn(0), ..., fn(count - 1), on threads when count > 1 (the kernels' ctypes calls free the GIL)."""
+def parallel(fn: Callable[[int], object], count: int) -> list:
+    """[fn(0), ..., fn(count - 1)], on threads when count > 1 (the kernels' ctypes calls free the GIL)."""
     if count == 1:
-        fn(0)
-        return
-    for f in [_pool(count).submit(fn, i) for i in range(count)]:
-        f.result()
+        return [fn(0)]
+    return [f.result() for f in [_pool(count).submit(fn, i) for i in range(count)]]
 
 
 def run(name: str, dtype: torch.dtype, ranges: list[tuple[int, int]], *before: int | None,
-        after: tuple[int, ...] = ()) -> None:
-    """Call kernel `name` once per query range [c0, c1): fn(*before, c0, c1, *after), the ranges on threads."""
+        after: tuple[int, ...] = ()) -> list:
+    """Call kernel `name` once per query range [c0, c1): fn(*before, c0, c1, *after), the ranges on threads -> their
+    return values (None for the kernels without a status)."""
     fn: Callable = getattr(library(), f"{name}_{DTYPES[dtype]}")
-    parallel(lambda i: fn(*before, *ranges[i], *after), len(ranges))
+    return parallel(lambda i: fn(*before, *ranges[i], *after), len(ranges))
 
 
 def set_cpu_kernels(model: torch.nn.Module, cpu_kernels: str) -> int:
@@ -177,11 +176,8 @@ def nearest_valid(query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.
     query, key, mask = query_xy.contiguous(), key_xy.contiguous(), key_mask.contiguous()
     index = torch.empty(B, Lq, k, dtype=torch.int64)
     valid = torch.empty(B, Lq, k, dtype=torch.bool)
-    status: list[int] = []
-    fn = getattr(library(), f"nearest_valid_{DTYPES[query.dtype]}")
-    ranges = thread_ranges(B * Lq)
-    parallel(lambda i: status.append(fn(ptr(query), ptr(key), ptr(mask), ptr(index), ptr(valid), *ranges[i], Lq, Lk, k)),
-             len(ranges))
+    status = run("nearest_valid", query.dtype, thread_ranges(B * Lq), ptr(query), ptr(key), ptr(mask), ptr(index),
+                 ptr(valid), after=(Lq, Lk, k))
     if any(status):
         raise MemoryError(f"native_kernels.nearest_valid: no memory for a scratch row of {Lk} distances")
     return index, valid
