@@ -70,6 +70,34 @@ def test_native_core_float32_matches_float64():
     torch.testing.assert_close(mix32.double(), mix64, atol=1e-4, rtol=1e-4)
 
 
+# dh = 13, P = 11, k = 7: float32's vector sums (8 lanes) with tails of every kind (channels, pose features,
+# neighbours past the last four); dh = 32, P = 64, k = 16: whole vectors only (the paper config)
+@pytest.mark.parametrize("shape", [(45, 7, 3, 13, 11), (64, 16, 8, 32, 64)])
+def test_native_core_float32_with_tails_matches_float64(shape):
+    tensors, flat, mask = _core_inputs(*shape, seed=2)
+    with torch.no_grad():
+        out32, mix32 = native_attention.mix_forward(*[t.float() for t in tensors], flat, mask, 0.0, False)
+        out64, mix64 = local_attention.neighbour_mix(*[t.float().double() for t in tensors], flat, mask,
+                                                     cpu_kernels="torch")
+    torch.testing.assert_close(out32.double(), out64, atol=2e-5, rtol=2e-5)
+    torch.testing.assert_close(mix32.double(), mix64, atol=2e-5, rtol=2e-5)
+
+
+def test_kernels_built_without_avx_equal_the_torch_core(fresh_build_state, monkeypatch):
+    # the portable C of every kernel (no -mavx2: the vector sums reduce without AVX's horizontal adds), which
+    # machines without AVX2 build; this machine's own build is tested above
+    flags = [f for f in nk.compile_flags() if f not in ("-mavx2", "-mfma")]
+    monkeypatch.setattr(nk, "compile_flags", lambda: flags)
+    assert nk.library() is not None
+    for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 2e-5)):
+        tensors, flat, mask = _core_inputs(45, 7, 3, 13, 11, seed=3, dtype=dtype)
+        with torch.no_grad():
+            got = native_attention.mix_forward(*tensors, flat, mask, 0.0, False)
+            want = local_attention.neighbour_mix(*[t.double() for t in tensors], flat, mask, cpu_kernels="torch")
+        for a, b in zip(got, want, strict=True):
+            torch.testing.assert_close(a.double(), b, atol=tol, rtol=tol)
+
+
 def test_neighbour_rows_outside_the_table_are_refused():
     tensors, flat, mask = _core_inputs(20, 4, 2, 8, 6)
     flat[5, 2] = 20  # one past the last token

@@ -7,15 +7,29 @@
  * queries [c0, c1) only, so callers can split the queries between threads; neighbour_scatter writes
  * the table's rows, so threads must not share its table. */
 
+/* The sums below keep their partial sums in vectors (VEC: 32 bytes, GCC / clang vector extensions) and reduce
+ * them once at the end, four at a time (NAME(sum4), per type in neighbour_kernels.c). */
+#define VLEN ((int64_t)(32 / sizeof(REAL)))
+
+static inline VEC NAME(load)(const REAL *p) {
+    VEC v;
+    __builtin_memcpy(&v, p, sizeof v);
+    return v;
+}
+
+static inline void NAME(store)(REAL *p, VEC v) { __builtin_memcpy(p, &v, sizeof v); }
+
 /* out[c, h, j] = a[c, h, :] . table[flat[c, j], part, h, :] + b[c, h, :P] . pose[c, j, :]
  * a [n, H, dh], b rows of b_stride >= P floats ([n, H, b_stride]), out [n, H, k].
  * Four neighbours at a time: four independent sums per pass over a row keep the FMA units busy
- * (one dot product at a time waits on its own additions). */
+ * (one dot product at a time waits on its own additions), each a vector of partial sums through
+ * both products, reduced once. */
 void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_stride,
                             const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict flat,
                             REAL *restrict out, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh,
                             int64_t P, int64_t part) {
     const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
+    const int64_t dv = dh - dh % VLEN, pv = P - P % VLEN;
     for (int64_t c = c0; c < c1; ++c) {
         const REAL *ac = a + c * H * dh, *bc = b + c * H * b_stride, *pc = pose + c * k * P;
         const int64_t *fc = flat + c * k;
@@ -28,23 +42,30 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
             for (int64_t h = 0; h < H; ++h) {
                 const REAL *x = ac + h * dh, *bh = bc + h * b_stride;
                 const int64_t o = h * dh;
-                REAL s0 = 0, s1 = 0, s2 = 0, s3 = 0;
-#pragma omp simd reduction(+ : s0, s1, s2, s3)
-                for (int64_t d = 0; d < dh; ++d) {
-                    s0 += x[d] * r0[o + d];
-                    s1 += x[d] * r1[o + d];
-                    s2 += x[d] * r2[o + d];
-                    s3 += x[d] * r3[o + d];
+                VEC v0 = {0}, v1 = {0}, v2 = {0}, v3 = {0};
+                for (int64_t d = 0; d < dv; d += VLEN) {
+                    const VEC xd = NAME(load)(x + d);
+                    v0 += xd * NAME(load)(r0 + o + d);
+                    v1 += xd * NAME(load)(r1 + o + d);
+                    v2 += xd * NAME(load)(r2 + o + d);
+                    v3 += xd * NAME(load)(r3 + o + d);
                 }
-#pragma omp simd reduction(+ : s0, s1, s2, s3)
-                for (int64_t p = 0; p < P; ++p) {
-                    s0 += bh[p] * p0[p];
-                    s1 += bh[p] * p1[p];
-                    s2 += bh[p] * p2[p];
-                    s3 += bh[p] * p3[p];
+                for (int64_t p = 0; p < pv; p += VLEN) {
+                    const VEC bp = NAME(load)(bh + p);
+                    v0 += bp * NAME(load)(p0 + p);
+                    v1 += bp * NAME(load)(p1 + p);
+                    v2 += bp * NAME(load)(p2 + p);
+                    v3 += bp * NAME(load)(p3 + p);
                 }
                 REAL *oh = oc + h * k + j;
-                oh[0] = s0, oh[1] = s1, oh[2] = s2, oh[3] = s3;
+                NAME(sum4)(v0, v1, v2, v3, oh);
+                for (int64_t d = dv; d < dh; ++d) {
+                    oh[0] += x[d] * r0[o + d], oh[1] += x[d] * r1[o + d];
+                    oh[2] += x[d] * r2[o + d], oh[3] += x[d] * r3[o + d];
+                }
+                for (int64_t p = pv; p < P; ++p) {
+                    oh[0] += bh[p] * p0[p], oh[1] += bh[p] * p1[p], oh[2] += bh[p] * p2[p], oh[3] += bh[p] * p3[p];
+                }
             }
         }
         for (; j < k; ++j) {
@@ -62,32 +83,43 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
     }
 }
 
-/* The sums over neighbours below keep two vectors of outputs in registers through all k
- * neighbours (VEC: 32 bytes, GCC / clang vector extensions; a plain loop kept them in memory and
- * waited on each store). Outputs past the last whole pair of vectors are summed one by one. */
-#define VLEN ((int64_t)(32 / sizeof(REAL)))
-
-static inline VEC NAME(load)(const REAL *p) {
-    VEC v;
-    __builtin_memcpy(&v, p, sizeof v);
-    return v;
-}
-
-static inline void NAME(store)(REAL *p, VEC v) { __builtin_memcpy(p, &v, sizeof v); }
-
+/* The sums over neighbours below keep up to eight vectors of outputs in registers through all k neighbours (a
+ * plain loop kept them in memory and waited on each store; fewer than about eight independent sums wait on
+ * the FMA latency). Outputs past the last whole vector are summed one by one. */
 /* out[i] = sum_j w[j] src_j[i] for i < len, src_j = base + offset[j] (offset NULL: j * stride) */
 static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
                                        int64_t stride, int64_t k, int64_t len, REAL *restrict out) {
     int64_t i = 0;
-    for (; i + 2 * VLEN <= len; i += 2 * VLEN) {
-        VEC a0 = {0}, a1 = {0};
+    for (; i + 8 * VLEN <= len; i += 8 * VLEN) {
+        VEC a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, a4 = {0}, a5 = {0}, a6 = {0}, a7 = {0};
         for (int64_t j = 0; j < k; ++j) {
             const REAL *src = base + (offset ? offset[j] : j * stride) + i;
-            a0 += w[j] * NAME(load)(src);
-            a1 += w[j] * NAME(load)(src + VLEN);
+            const REAL wj = w[j];
+            a0 += wj * NAME(load)(src), a1 += wj * NAME(load)(src + VLEN);
+            a2 += wj * NAME(load)(src + 2 * VLEN), a3 += wj * NAME(load)(src + 3 * VLEN);
+            a4 += wj * NAME(load)(src + 4 * VLEN), a5 += wj * NAME(load)(src + 5 * VLEN);
+            a6 += wj * NAME(load)(src + 6 * VLEN), a7 += wj * NAME(load)(src + 7 * VLEN);
         }
+        NAME(store)(out + i, a0), NAME(store)(out + i + VLEN, a1);
+        NAME(store)(out + i + 2 * VLEN, a2), NAME(store)(out + i + 3 * VLEN, a3);
+        NAME(store)(out + i + 4 * VLEN, a4), NAME(store)(out + i + 5 * VLEN, a5);
+        NAME(store)(out + i + 6 * VLEN, a6), NAME(store)(out + i + 7 * VLEN, a7);
+    }
+    for (; i + 4 * VLEN <= len; i += 4 * VLEN) {
+        VEC a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
+        for (int64_t j = 0; j < k; ++j) {
+            const REAL *src = base + (offset ? offset[j] : j * stride) + i;
+            const REAL wj = w[j];
+            a0 += wj * NAME(load)(src), a1 += wj * NAME(load)(src + VLEN);
+            a2 += wj * NAME(load)(src + 2 * VLEN), a3 += wj * NAME(load)(src + 3 * VLEN);
+        }
+        NAME(store)(out + i, a0), NAME(store)(out + i + VLEN, a1);
+        NAME(store)(out + i + 2 * VLEN, a2), NAME(store)(out + i + 3 * VLEN, a3);
+    }
+    for (; i + VLEN <= len; i += VLEN) {
+        VEC a0 = {0};
+        for (int64_t j = 0; j < k; ++j) a0 += w[j] * NAME(load)(base + (offset ? offset[j] : j * stride) + i);
         NAME(store)(out + i, a0);
-        NAME(store)(out + i + VLEN, a1);
     }
     for (; i < len; ++i) {
         REAL acc = 0;
