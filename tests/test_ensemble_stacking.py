@@ -111,3 +111,26 @@ def test_stacked_gaussian_base_members_run():
     b = random_batch(batch_size=2, num_agents=12, num_map=16, num_targets=3, seed=6)
     out = EnsembleModel(models, groups=[[0, 1]], stacking="always").eval().predict(b)
     assert out["trajectory"].shape[:3] == (2, 3, 6) and bool(torch.isfinite(out["trajectory"]).all())
+
+
+def test_members_neighbour_search_follows_their_cpu_kernels(paths, batch, monkeypatch):
+    # model.cpu_kernels=torch on the members keeps the scene geometry's neighbour search off the C kernel too
+    # (the ensemble shares one geometry between members; it used to build it with the default, native)
+    from flows.model import native_kernels
+    from flows.model.native_kernels import set_cpu_kernels
+
+    payload = build_from_files(paths)
+    ens = {s: model_from_payload({**payload, "stacking": s}, "<test>").eval() for s in ("always", "never")}
+    want = {s: e.predict(batch) for s, e in ens.items()}
+    calls = []
+    search = native_kernels.nearest_valid
+    monkeypatch.setattr(native_kernels, "nearest_valid", lambda *a: calls.append(1) or search(*a))
+    ens["never"].predict(batch)
+    assert calls, "the native neighbour search should run by default"
+    for s, e in ens.items():
+        assert set_cpu_kernels(e, "torch") > 0
+        calls.clear()
+        got = e.predict(batch)
+        assert calls == [], f"stacking {s}: the members' cpu_kernels=torch, yet the C neighbour search ran"
+        for key in ("trajectory", "score"):
+            torch.testing.assert_close(got[key], want[s][key], atol=1e-5, rtol=1e-5)

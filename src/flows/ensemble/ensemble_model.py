@@ -9,7 +9,7 @@ from flows.ensemble.aggregate import MemberCandidates, aggregate, normalize_weig
 from flows.ensemble.options import DEFAULT_AGGREGATION, DEFAULT_MERGE_TOL, DEFAULT_RANKING, options_problem
 from flows.ensemble.stacked import StackedMembers, member_candidates
 from flows.model.flows_model import FlowsModel
-from flows.model.scene_geometry import SceneGeometry, scene_geometry
+from flows.model.scene_geometry import SceneGeometry
 
 
 class EnsembleModel(nn.Module):
@@ -123,17 +123,19 @@ class EnsembleModel(nn.Module):
         batch for all members whose encoders use the same neighbourhood sizes.
         """
         out: list[MemberCandidates | None] = [None] * self.num_members
-        geometries: dict[tuple[int, int], SceneGeometry] = {}
+        geometries: dict[tuple, SceneGeometry] = {}
 
-        def geometry(key: tuple[int, int]) -> SceneGeometry:
+        def geometry(runner: FlowsModel | StackedMembers) -> SceneGeometry:
+            # one per neighbourhood sizes and, on CPU, per neighbour search (the members' model.cpu_kernels)
+            key = (runner.geometry_key, runner.geometry_kernels)
             if key not in geometries:
-                geometries[key] = scene_geometry(batch, *key)
+                geometries[key] = runner.geometry(batch)
             return geometries[key]
 
         batch_size = int(batch["agent_mask"].shape[0])
         for gi in range(len(self.groups)):
             for indices, runner in self._runs(gi, batch_size):
-                geo = geometry(runner.geometry_key)
+                geo = geometry(runner)
                 if isinstance(runner, StackedMembers):
                     outputs = runner(batch, steps, tau, geo)
                 else:

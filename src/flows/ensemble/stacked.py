@@ -13,7 +13,7 @@ from flows.ensemble.aggregate import MemberCandidates
 from flows.ensemble.stacked_layers import STACKED_LAYERS, PerMember
 from flows.model.flows_model import FlowsModel
 from flows.model.prior import TemporalRefiner
-from flows.model.scene_geometry import SceneGeometry, scene_geometry
+from flows.model.scene_geometry import SceneGeometry
 
 _PER_MEMBER = (TemporalRefiner,)
 
@@ -93,6 +93,15 @@ class StackedMembers(nn.Module):
                 out[k] = (v[i] if k in self._stacked_names else v).detach().clone()
         return out
 
+    def geometry(self, batch: dict) -> SceneGeometry:
+        """The members' shared scene geometry of a batch, by their encoder's neighbour search (FlowsModel.geometry)."""
+        return self.model.geometry(batch)
+
+    @property
+    def geometry_kernels(self) -> str:
+        """The members' `model.cpu_kernels` for the neighbour search (FlowsModel.geometry_kernels)."""
+        return self.model.geometry_kernels
+
     @torch.no_grad()
     def forward(
         self, batch: dict, steps: int = 1, tau: float = 0.0, geometry: SceneGeometry | None = None
@@ -100,7 +109,7 @@ class StackedMembers(nn.Module):
         """Every member's scored candidates from one pass over the member-folded batch."""
         M = self.num_members
         if geometry is None:
-            geometry = scene_geometry(batch, *self.geometry_key)
+            geometry = self.geometry(batch)
         B = batch["agent_mask"].shape[0]
         rows = torch.arange(B, device=batch["agent_mask"].device).repeat(M)  # scene b of member m at m * B + b
         folded, folded_geometry = select_scenes(batch, rows, B), geometry.select_scenes(rows)

@@ -170,6 +170,11 @@ class FlowsModel(nn.Module):
         """Models with equal keys can share one `geometry(batch)` (SceneEncoder.geometry_key)."""
         return self.encoder.geometry_key
 
+    @property
+    def geometry_kernels(self) -> str:
+        """Which neighbour search `geometry(batch)` runs on CPU: the encoder's `cpu_kernels` (same values either way)."""
+        return self.encoder.cpu_kernels
+
     def encode(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Scene encoder pass (+ each target's trajectory normalisation); `geometry` is computed here when None."""
         ctx = self.encoder(batch, geometry)
