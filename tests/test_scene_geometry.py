@@ -8,7 +8,6 @@ from batch_factory import random_batch
 from test_ensemble import _module
 
 from flows.data.collate import select_scenes
-from flows.ensemble import ensemble_model
 from flows.ensemble.ensemble_model import EnsembleModel
 from flows.model import encoder
 from flows.model.scene_geometry import scene_geometry
@@ -52,12 +51,13 @@ def test_ensemble_computes_the_geometry_once_per_neighbourhood_size(batch, monke
     c = _module(64, encoder={"num_neighbors": 4}).ema_model
     calls = []
 
-    def counted(batch, *key):
+    def counted(batch, *key, **options):
         calls.append(tuple(key))
-        return scene_geometry(batch, *key)
+        return scene_geometry(batch, *key, **options)
 
-    monkeypatch.setattr(ensemble_model, "scene_geometry", counted)
-    monkeypatch.setattr(encoder, "scene_geometry", counted)  # a member computing its own would show here
+    # the ensemble builds the shared geometry through a member (FlowsModel.geometry), so every search,
+    # shared or a member's own, shows here
+    monkeypatch.setattr(encoder, "scene_geometry", counted)
     ens = EnsembleModel([a, b, c], groups=[[0], [1], [2]], stacking="never").eval()
     ens.predict(batch)
     assert sorted(calls) == sorted([a.geometry_key, c.geometry_key])  # a and b share one
