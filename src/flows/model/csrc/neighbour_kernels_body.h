@@ -8,7 +8,7 @@
  * the table's rows, so threads must not share its table. */
 
 /* The sums below keep their partial sums in vectors (VEC: 32 bytes, GCC / clang vector extensions) and reduce
- * them once at the end, four at a time (NAME(sum4), per type in neighbour_kernels.c). */
+ * them once at the end, four at a time (NAME(sum4)). */
 #define VLEN ((int64_t)(32 / sizeof(REAL)))
 
 static inline VEC NAME(load)(const REAL *p) {
@@ -18,6 +18,21 @@ static inline VEC NAME(load)(const REAL *p) {
 }
 
 static inline void NAME(store)(REAL *p, VEC v) { __builtin_memcpy(p, &v, sizeof v); }
+
+/* out[i] = the sum of the lanes of v_i, i < 4: AVX's horizontal adds where the build has them (sum4_avx_*,
+ * neighbour_kernels.c), else lane by lane */
+static inline void NAME(sum4)(VEC v0, VEC v1, VEC v2, VEC v3, REAL *out) {
+#if defined(__AVX__)
+    NAME(sum4_avx)(v0, v1, v2, v3, out);
+#else
+    const VEC v[4] = {v0, v1, v2, v3};
+    for (int i = 0; i < 4; ++i) {
+        REAL s = 0;
+        for (int64_t l = 0; l < VLEN; ++l) s += v[i][l];
+        out[i] = s;
+    }
+#endif
+}
 
 /* out[c, h, j] = a[c, h, :] . table[flat[c, j], part, h, :] + b[c, h, :P] . pose[c, j, :]
  * a [n, H, dh], b rows of b_stride >= P floats ([n, H, b_stride]), out [n, H, k].
@@ -83,44 +98,29 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
     }
 }
 
-/* The sums over neighbours below keep up to eight vectors of outputs in registers through all k neighbours (a
- * plain loop kept them in memory and waited on each store; fewer than about eight independent sums wait on
- * the FMA latency). Outputs past the last whole vector are summed one by one. */
-/* out[i] = sum_j w[j] src_j[i] for i < len, src_j = base + offset[j] (offset NULL: j * stride) */
+/* out[i] = sum_j w[j] src_j[i] for i in [i0, i0 + width * VLEN), src_j = base + offset[j] (offset NULL:
+ * j * stride). The width vectors of outputs stay in registers through all k neighbours (a plain loop kept
+ * them in memory and waited on each store); callers pass a constant width, so the loops over it unroll. */
+static inline void NAME(weighted_vectors)(const REAL *restrict w, const REAL *restrict base,
+                                          const int64_t *restrict offset, int64_t stride, int64_t k, int64_t i0,
+                                          int width, REAL *restrict out) {
+    VEC acc[8] = {{0}};
+    for (int64_t j = 0; j < k; ++j) {
+        const REAL *src = base + (offset ? offset[j] : j * stride) + i0;
+        const REAL wj = w[j];
+        for (int u = 0; u < width; ++u) acc[u] += wj * NAME(load)(src + u * VLEN);
+    }
+    for (int u = 0; u < width; ++u) NAME(store)(out + i0 + u * VLEN, acc[u]);
+}
+
+/* out[i] = sum_j w[j] src_j[i] for i < len: eight vectors at a time (fewer independent sums wait on the
+ * multiply-add latency), then four, then one; outputs past the last whole vector one by one */
 static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
                                        int64_t stride, int64_t k, int64_t len, REAL *restrict out) {
     int64_t i = 0;
-    for (; i + 8 * VLEN <= len; i += 8 * VLEN) {
-        VEC a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0}, a4 = {0}, a5 = {0}, a6 = {0}, a7 = {0};
-        for (int64_t j = 0; j < k; ++j) {
-            const REAL *src = base + (offset ? offset[j] : j * stride) + i;
-            const REAL wj = w[j];
-            a0 += wj * NAME(load)(src), a1 += wj * NAME(load)(src + VLEN);
-            a2 += wj * NAME(load)(src + 2 * VLEN), a3 += wj * NAME(load)(src + 3 * VLEN);
-            a4 += wj * NAME(load)(src + 4 * VLEN), a5 += wj * NAME(load)(src + 5 * VLEN);
-            a6 += wj * NAME(load)(src + 6 * VLEN), a7 += wj * NAME(load)(src + 7 * VLEN);
-        }
-        NAME(store)(out + i, a0), NAME(store)(out + i + VLEN, a1);
-        NAME(store)(out + i + 2 * VLEN, a2), NAME(store)(out + i + 3 * VLEN, a3);
-        NAME(store)(out + i + 4 * VLEN, a4), NAME(store)(out + i + 5 * VLEN, a5);
-        NAME(store)(out + i + 6 * VLEN, a6), NAME(store)(out + i + 7 * VLEN, a7);
-    }
-    for (; i + 4 * VLEN <= len; i += 4 * VLEN) {
-        VEC a0 = {0}, a1 = {0}, a2 = {0}, a3 = {0};
-        for (int64_t j = 0; j < k; ++j) {
-            const REAL *src = base + (offset ? offset[j] : j * stride) + i;
-            const REAL wj = w[j];
-            a0 += wj * NAME(load)(src), a1 += wj * NAME(load)(src + VLEN);
-            a2 += wj * NAME(load)(src + 2 * VLEN), a3 += wj * NAME(load)(src + 3 * VLEN);
-        }
-        NAME(store)(out + i, a0), NAME(store)(out + i + VLEN, a1);
-        NAME(store)(out + i + 2 * VLEN, a2), NAME(store)(out + i + 3 * VLEN, a3);
-    }
-    for (; i + VLEN <= len; i += VLEN) {
-        VEC a0 = {0};
-        for (int64_t j = 0; j < k; ++j) a0 += w[j] * NAME(load)(base + (offset ? offset[j] : j * stride) + i);
-        NAME(store)(out + i, a0);
-    }
+    for (; i + 8 * VLEN <= len; i += 8 * VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 8, out);
+    for (; i + 4 * VLEN <= len; i += 4 * VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 4, out);
+    for (; i + VLEN <= len; i += VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 1, out);
     for (; i < len; ++i) {
         REAL acc = 0;
         for (int64_t j = 0; j < k; ++j) acc += w[j] * base[(offset ? offset[j] : j * stride) + i];
