@@ -13,6 +13,8 @@ from flows.ensemble.ensemble_model import EnsembleModel
 from flows.ensemble.io import build_from_files, load_ensemble, model_from_payload, save_ensemble
 from flows.ensemble.members import EnsembleError
 from flows.ensemble.stacked import StackedMembers
+from flows.model import native_kernels
+from flows.model.native_kernels import set_cpu_kernels
 
 
 @pytest.fixture(scope="module")
@@ -116,9 +118,6 @@ def test_stacked_gaussian_base_members_run():
 def test_members_neighbour_search_follows_their_cpu_kernels(paths, batch, monkeypatch):
     # model.cpu_kernels=torch on the members keeps the scene geometry's neighbour search off the C kernel too
     # (the ensemble shares one geometry between members; it used to build it with the default, native)
-    from flows.model import native_kernels
-    from flows.model.native_kernels import set_cpu_kernels
-
     payload = build_from_files(paths)
     ens = {s: model_from_payload({**payload, "stacking": s}, "<test>").eval() for s in ("always", "never")}
     want = {s: e.predict(batch) for s, e in ens.items()}
