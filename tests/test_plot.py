@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
 from matplotlib.text import Text
 
 from data_prep.scenarios import iter_scenarios
@@ -110,7 +111,9 @@ def test_panel_is_in_the_target_frame_with_labels():
     ax = fig.axes[0]
     gt_line = max(ax.lines, key=lambda ln: ln.get_zorder())  # drawn on top of everything
     assert gt_line.get_linestyle() != "-" and np.allclose(gt_line.get_xydata()[-1], [16.0, 0.0])
-    edge = [ln for ln in ax.lines if np.allclose(ln.get_xydata()[:, 1], -2.0)]
+    # the map is drawn as one LineCollection per group
+    edge = [seg for c in ax.collections if isinstance(c, LineCollection) for seg in c.get_segments()
+            if np.allclose(seg[:, 1], -2.0)]
     assert edge and "minADE 0.00 m" in ax.get_title() and "target 7 (vehicle)" in ax.get_title()
     labels = sorted(t.get_text() for t in ax.texts)
     assert labels == ["1: 0.40", "2: 0.20", "3: 0.15", "4: 0.10", "5: 0.10", "6: 0.05"]
@@ -126,7 +129,7 @@ def test_labels_do_not_overlap():
     fig = scene_figure([(view, 0)])
     canvas = FigureCanvasAgg(fig)
     canvas.draw()
-    # the label text itself (an annotation's own extent includes its leader line)
+    # the label texts (their leader lines are a separate collection)
     boxes = [Text.get_window_extent(t, canvas.get_renderer()) for t in fig.axes[0].texts]
     assert len(boxes) == 6
     assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])

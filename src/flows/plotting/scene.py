@@ -49,7 +49,13 @@ def _extent(view: SceneView, n: int, pose: np.ndarray) -> tuple[np.ndarray, floa
 
 
 def _draw_map(ax: Any, view: SceneView, pose: np.ndarray, centre: np.ndarray, half: float) -> set[str]:
-    used: set[str] = set()
+    from matplotlib.collections import LineCollection, PolyCollection
+
+    # one collection per map group, not an artist per polyline: a real scene has hundreds in view, and
+    # matplotlib's cost is per artist (creating, laying out and drawing them)
+    lines: dict[str, list[np.ndarray]] = {}
+    fills: dict[str, list[np.ndarray]] = {}
+    stops: list[np.ndarray] = []
     reach = half * 1.5
     for poly, code in zip(view.map_polylines, view.map_types.tolist(), strict=True):
         if len(poly) == 0:
@@ -58,40 +64,69 @@ def _draw_map(ax: Any, view: SceneView, pose: np.ndarray, centre: np.ndarray, ha
         if not (np.abs(pts - centre) <= reach).all(axis=1).any():
             continue  # nothing of it in view
         group = map_group(int(code))
-        style = MAP_GROUPS[group]
-        used.add(group)
         if group == "stop_sign":
-            ax.scatter(pts[:, 0], pts[:, 1], marker="8", s=28, color=style["color"], zorder=2)
+            stops.append(pts)
             continue
-        if style["fill"] is not None and len(pts) >= 3:
-            ax.fill(pts[:, 0], pts[:, 1], color=style["color"], alpha=style["fill"], lw=0, zorder=1)
-        ax.plot(pts[:, 0], pts[:, 1], color=style["color"], lw=style["lw"], ls=style["ls"], zorder=1.5)
-    return used
+        if MAP_GROUPS[group]["fill"] is not None and len(pts) >= 3:
+            fills.setdefault(group, []).append(pts)
+        lines.setdefault(group, []).append(pts)
+    for group, polygons in fills.items():
+        style = MAP_GROUPS[group]
+        ax.add_collection(PolyCollection(polygons, facecolors=style["color"], alpha=style["fill"], linewidths=0,
+                                         zorder=1), autolim=False)
+    for group, polylines in lines.items():
+        style = MAP_GROUPS[group]
+        ax.add_collection(LineCollection(polylines, colors=style["color"], linewidths=style["lw"],
+                                         linestyles=[style["ls"]], zorder=1.5), autolim=False)
+    if stops:
+        pts = np.concatenate(stops)
+        ax.scatter(pts[:, 0], pts[:, 1], marker="8", s=28, color=MAP_GROUPS["stop_sign"]["color"], zorder=2)
+    return set(lines) | set(fills) | ({"stop_sign"} if stops else set())
 
 
 def _draw_agents(ax: Any, view: SceneView, n: int, pose: np.ndarray) -> None:
+    from matplotlib.collections import LineCollection, PolyCollection
+
     colour_of = {int(a): target_colour(i) for i, a in enumerate(view.target_agent.tolist())}
+    focal = int(view.target_agent[n])
+    histories, history_colours, boxes, box_colours, box_widths = [], [], [], [], []
     for a in range(len(view.agent_box)):
         if not view.agent_box_valid[a]:
             continue
-        focal = a == view.target_agent[n]
         colour = colour_of.get(a, OTHER_AGENT_COLOUR)
         hist = to_frame(view.history[a][view.history_valid[a]], pose)
-        if len(hist) > 1:
-            ax.plot(hist[:, 0], hist[:, 1], color=colour, lw=1.8 if focal else 0.8, alpha=1.0 if focal else 0.7,
-                    zorder=4 if focal else 3, solid_capstyle="round")
         corners = to_frame(box_corners(view.agent_box[a]), pose)
-        ax.fill(corners[:, 0], corners[:, 1], facecolor=colour if focal else "white", edgecolor=colour,
-                lw=1.4 if a in colour_of else 0.7, alpha=0.9 if focal else 1.0, zorder=7 if focal else 3.5)
+        if a == focal:
+            if len(hist) > 1:
+                ax.plot(hist[:, 0], hist[:, 1], color=colour, lw=1.8, zorder=4, solid_capstyle="round")
+            ax.fill(corners[:, 0], corners[:, 1], facecolor=colour, edgecolor=colour, lw=1.4, alpha=0.9, zorder=7)
+            continue
+        if len(hist) > 1:
+            histories.append(hist)
+            history_colours.append(colour)
+        boxes.append(corners)
+        box_colours.append(colour)
+        box_widths.append(1.4 if a in colour_of else 0.7)
+    # the other agents as two collections (one artist each, not two per agent)
+    if histories:
+        ax.add_collection(LineCollection(histories, colors=history_colours, linewidths=0.8, alpha=0.7, zorder=3,
+                                         capstyle="round"), autolim=False)
+    if boxes:
+        ax.add_collection(PolyCollection(boxes, facecolors="white", edgecolors=box_colours, linewidths=box_widths,
+                                         zorder=3.5), autolim=False)
 
 
 def _place_labels(ax: Any, anchors: list[tuple[np.ndarray, str, str]], half: float) -> None:
     """Rank/probability labels beside their endpoints, moved apart vertically so none overlap."""
+    from matplotlib.collections import LineCollection
+
     # a panel's axes are about 3.5 inches (250 pt) for 2 * half metres: a 6.5-pt label with its padding
     # is some 10 pt high and 30 pt wide; these spacings leave a little air around that
     step = half * 0.1
     width = half * 0.3
     placed: list[np.ndarray] = []
+    leaders: list[np.ndarray] = []
+    leader_colours: list[str] = []
     for xy, text, colour in anchors:
         for k in range(16):
             dy = step * ((k + 1) // 2) * (1 if k % 2 else -1)
@@ -99,9 +134,16 @@ def _place_labels(ax: Any, anchors: list[tuple[np.ndarray, str, str]], half: flo
             if all(abs(pos[0] - q[0]) >= width or abs(pos[1] - q[1]) >= step * 0.999 for q in placed):
                 break
         placed.append(pos)
-        ax.annotate(text, xy=xy, xytext=pos, textcoords="data", fontsize=LABEL_SIZE, color=colour, zorder=8,
-                    va="center", bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8},
-                    arrowprops={"arrowstyle": "-", "color": colour, "lw": 0.5, "alpha": 0.6} if k else None)
+        if k:  # moved off its endpoint: a leader line to it
+            leaders.append(np.stack([xy, pos]))
+            leader_colours.append(colour)
+        ax.text(pos[0], pos[1], text, fontsize=LABEL_SIZE, color=colour, zorder=8, va="center",
+                bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.8})
+    if leaders:
+        # plain segments under the labels' boxes, one artist: annotation arrows clipped to each box cost
+        # a tenth of a gallery's drawing time
+        ax.add_collection(LineCollection(leaders, colors=leader_colours, linewidths=0.5, alpha=0.6, zorder=7.9,
+                                         clip_on=False), autolim=False)  # to labels beyond the axes too
 
 
 def draw_target(ax: Any, view: SceneView, n: int) -> set[str]:
