@@ -5,8 +5,12 @@ with its scene encoder compiled by inductor with dynamic shapes (what `trainer.c
 `inference.compile` apply to every part, flows.model.compile.compile_model; the encoder is the part
 with compile-specific paths: padded grid, one attention block), against the same weights eagerly.
 Tolerance 1e-4 (absolute and relative, float32): compiled graphs fuse and reorder float operations.
-The prediction runs with gradients enabled (`candidates` + `select`, what `predict` computes) so
-that the training graph serves it: a second inductor build would double the test's minutes.
+The prediction (`candidates` + `select`, what `predict` computes) runs in eval mode without
+gradients, as validation and `flows predict` run it: an inference graph of its own (no joint
+forward-backward trace), built once. The training step builds scalar kernels (`cpp.simdlen` 1),
+the prediction vectorised ones: what a CPU user compiles (`inference.compile`) is checked as it
+runs, and the training graph, which users compile on GPUs, builds faster (the whole test took
+~170 s from a cold inductor cache on a 2-core machine, ~200 s all vectorised, ~120 s all scalar).
 `inference.compile` reaching `compile_model` is checked with the eager backend (fast).
 """
 
@@ -56,12 +60,14 @@ def test_training_step_and_prediction_compiled_equal_eager():
                 module.train()
                 module.ema_model.eval()
                 torch.manual_seed(11)
-                losses = module.objective(module.model, batch, teacher=module.ema_model, tau=0.0)
-                params = [p for p in module.model.parameters() if p.requires_grad]
-                grads = torch.autograd.grad(losses["total"], params, allow_unused=True)
+                with torch._inductor.config.patch({"cpp.simdlen": 1}):
+                    losses = module.objective(module.model, batch, teacher=module.ema_model, tau=0.0)
+                    params = [p for p in module.model.parameters() if p.requires_grad]
+                    grads = torch.autograd.grad(losses["total"], params, allow_unused=True)
                 module.model.eval()
-                cand, conf, selection = module.model.candidates(batch)
-                pred = module.model.select(cand, conf, selection)
+                with torch.no_grad():
+                    cand, conf, selection = module.model.candidates(batch)
+                    pred = module.model.select(cand, conf, selection)
                 results.append((losses, grads, {"candidates": cand, **pred}))
     finally:
         torch._dynamo.reset()

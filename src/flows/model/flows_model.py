@@ -177,6 +177,10 @@ class FlowsModel(nn.Module):
 
     def encode(self, batch: dict, geometry: SceneGeometry | None = None) -> SceneContext:
         """Scene encoder pass (+ each target's trajectory normalisation); `geometry` is computed here when None."""
+        if geometry is None:
+            # outside the encoder's forward, so that a compiled encoder has one graph for training (which passes
+            # the geometry it shares with the teacher) and prediction, and the search runs its CPU kernels
+            geometry = self.geometry(batch)
         ctx = self.encoder(batch, geometry)
         ctx.traj_mean, ctx.traj_std = self.normalizer.stats(batch["target_type"])  # [B, N, T, 2] each
         return ctx
