@@ -5,6 +5,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 FLOWS := $(VENV)/bin/flows
 DEMO_DIR ?= runs/demo
+# pytest-xdist workers of `make test`, one thread each (0: in this process); a test module stays on one
+# worker (--dist loadfile), so its module-scoped fixtures are built once
+TEST_WORKERS ?= 2
 
 .DEFAULT_GOAL := help
 .PHONY: help setup demo test bench paper paper-shrunk lint proto
@@ -29,9 +32,9 @@ setup: $(VENV)/.installed ## create .venv and install flows with its dev tools
 demo: setup ## synthesise scenes, prep, train the demo config, validate against a baseline
 	$(PY) -m flows.demo --out $(DEMO_DIR)
 
-test: setup ## check the import layers (import-linter, pyproject.toml), then run the test suite (CPU)
+test: setup ## check the import layers (import-linter, pyproject.toml), then run the test suite (CPU; TEST_WORKERS processes)
 	$(VENV)/bin/lint-imports
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile tests
 
 bench: setup ## run the benchmarks under bench/ except paper.py (figures in bench/results/)
 	@for b in bench/*.py; do [ "$$b" = bench/paper.py ] && continue; echo "== $$b"; $(PY) $$b || exit 1; done
