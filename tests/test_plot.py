@@ -133,6 +133,13 @@ def test_labels_do_not_overlap():
     boxes = [Text.get_window_extent(t, canvas.get_renderer()) for t in fig.axes[0].texts]
     assert len(boxes) == 6
     assert not any(a.overlaps(b) for i, a in enumerate(boxes) for b in boxes[i + 1:])
+    # every label moved off the shared endpoint (all but the first placed) has a leader line from it to the label
+    end = to_frame(view.modes[0, 0, -1:], view.target_pose(0))[0]
+    leaders = [seg for c in fig.axes[0].collections if isinstance(c, LineCollection) for seg in c.get_segments()
+               if len(seg) == 2 and np.allclose(seg[0], end)]
+    label_at = [np.asarray(t.get_position()) for t in fig.axes[0].texts]
+    assert len(leaders) == 5
+    assert all(sum(np.allclose(seg[1], p) for p in label_at) == 1 for seg in leaders)
 
 
 def test_from_scenario_sample(womd_sample_file):
