@@ -81,7 +81,7 @@ def _draw_map(ax: Any, view: SceneView, pose: np.ndarray, centre: np.ndarray, ha
     if stops:
         pts = np.concatenate(stops)
         ax.scatter(pts[:, 0], pts[:, 1], marker="8", s=28, color=MAP_GROUPS["stop_sign"]["color"], zorder=2)
-    return set(lines) | set(fills) | ({"stop_sign"} if stops else set())
+    return set(lines) | ({"stop_sign"} if stops else set())  # a filled group's outlines are in `lines` too
 
 
 def _draw_agents(ax: Any, view: SceneView, n: int, pose: np.ndarray) -> None:
