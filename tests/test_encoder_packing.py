@@ -101,14 +101,20 @@ def test_compute_tokens_is_checked():
               query_rows=torch.tensor([0]))
 
 
-def test_inference_blocks_equal_one_pass(monkeypatch):
-    """Without autograd the encoder runs FFNs, polylines and kNN distances in row blocks: the same values as one pass."""
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_inference_blocks_equal_one_pass(dtype, monkeypatch):
+    """Without autograd the encoder runs FFNs, polylines and kNN distances in row blocks: the same values as one pass.
+    In float32 every product runs through oneDNN, so the blocks' fused ReLUs and residual sums run too."""
     from flows.model import encoder as encoder_module
-    from flows.model import local_attention
+    from flows.model import linear, local_attention
 
+    monkeypatch.setattr(linear, "ONEDNN_MIN_FLOPS", 0)
     torch.manual_seed(0)
-    enc = SceneEncoder(**TINY).double().eval()
+    enc = SceneEncoder(**TINY).to(dtype).eval()
     batch = _padded_batch(2)
+    if dtype == torch.float32:
+        batch = {k: v.float() if torch.is_tensor(v) and v.is_floating_point() else v for k, v in batch.items()}
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
     with torch.enable_grad():  # autograd on: one pass everywhere
         ref = enc(batch)
     monkeypatch.setattr(local_attention, "_ROW_BLOCK", 5)
@@ -118,7 +124,7 @@ def test_inference_blocks_equal_one_pass(monkeypatch):
     with torch.no_grad():
         out = enc(batch)
     for name in ("tokens", "target_context", "memory", "pool", "pool_mask", "memory_mask"):
-        torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=1e-12, rtol=1e-12)
+        torch.testing.assert_close(getattr(out, name), getattr(ref, name), atol=tol, rtol=tol)
 
 
 @pytest.mark.parametrize("row_block", [2048, 5])  # 5: the packed path's pose MLP and FFNs run in row blocks

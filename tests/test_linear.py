@@ -201,3 +201,31 @@ def test_forward_relu_equals_relu_of_the_layer(bias, monkeypatch):
     other = nn.Linear(13, 11)
     assert torch.equal(linear_relu(other, x), torch.relu(other(x)))
     assert torch.equal(linear_relu(layer, x), layer.forward_relu(x))
+
+
+@needs_onednn
+@pytest.mark.parametrize("bias", [True, False])
+def test_forward_add_equals_the_residual_sum(bias, monkeypatch):
+    """Linear.forward_add: one oneDNN call with the sum fused without autograd, bit-equal to other + layer(x); with
+    autograd the plain sum and its gradients; a broadcast `other` and other layers fall back."""
+    from flows.model.linear import linear_add
+
+    torch.manual_seed(0)
+    layer = Linear(13, 11, bias=bias)
+    x, other = torch.randn(4, 7, 13), torch.randn(4, 7, 11)
+    calls = _count_onednn_calls(monkeypatch)
+    with torch.no_grad():
+        fused = layer.forward_add(x, other)
+        assert calls[0] == 1  # the sum rode along with the product
+        assert torch.equal(fused, other + layer(x))
+        row = torch.randn(11)  # broadcast over the rows: the product, then the sum
+        assert torch.equal(layer.forward_add(x, row), row + layer(x))
+    got, got_grads = _grads(lambda x, o: linear(x, layer.weight, layer.bias, "onednn", add=o), x, other)
+    ref, ref_grads = _grads(lambda x, o: o + F.linear(x, layer.weight, layer.bias), x, other)
+    torch.testing.assert_close(got, ref, **TOL)
+    for a, b in zip(got_grads, ref_grads, strict=True):  # the gradients of x and of the summand
+        torch.testing.assert_close(a, b, **TOL)
+    plain = nn.Linear(13, 11)
+    assert torch.equal(linear_add(plain, x, other), other + plain(x))
+    with pytest.raises(ValueError, match="relu and add are separate post-ops"):
+        linear(x, layer.weight, layer.bias, "onednn", relu=True, add=other)

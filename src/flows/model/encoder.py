@@ -292,12 +292,14 @@ class SceneEncoder(nn.Module):
         else:
             for layer, query, at, nbr in zip(self.layers, plan.queries, plan.positions, plan.neighbours, strict=True):
                 # at: the queries' rows of the layer's input; nbr: their neighbours' rows of it
-                pose = pose_act if query is plan.queries[0] else pose_act.index_select(1, plan.pose_rows(query))
+                # pose_act holds the first layer's queries, a superset of every later layer's
+                pose_rows = None if query is plan.queries[0] else plan.pose_rows(query)  # [m] rows of pose_act
                 ones = torch.ones(1, query.numel(), dtype=torch.bool, device=rows.device)
                 # every input row a query (at is then 0..m-1): the plain call, without copying the rows
                 every = at.numel() == tokens.shape[1]
-                tokens = layer(tokens, nbr[None], nbr_valid.index_select(0, query)[None], pose, ones, pose_act=pose,
-                               query_rows=None if every else at)  # [1, m, D]: the next layer's input
+                tokens = layer(tokens, nbr[None], nbr_valid.index_select(0, query)[None], pose_act, ones,
+                               pose_act=pose_act, query_rows=None if every else at,
+                               pose_rows=pose_rows)  # [1, m, D]: the next layer's input
         tokens = self.final_norm(tokens[0])  # [n or m, D]
         out = tokens.new_zeros(B * L, tokens.shape[-1])
         out = out.index_copy(0, rows if plan is None else rows[plan.queries[-1]], tokens)

@@ -56,8 +56,14 @@ def _dense(m: torch.Tensor) -> torch.Tensor:
     return m if m.is_contiguous() or m.t().is_contiguous() else m.contiguous()
 
 
-def _product(x2d: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, post_op: str = "none") -> torch.Tensor:
-    """x2d [R, in] @ weight [out, in]^T + bias -> [R, out] by oneDNN, `post_op` ("none", "relu") applied on the way out."""
+def _product(
+    x2d: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, post_op: str = "none",
+    add: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """x2d [R, in] @ weight [out, in]^T + bias -> [R, out] by oneDNN, `post_op` ("none", "relu") applied on the way
+    out, or with `add` [R, out] the sum add + (x2d W^T + b) (the same float additions as after the call)."""
+    if add is not None:
+        return torch.ops.mkldnn._linear_pointwise.binary(_dense(x2d), add.contiguous(), _dense(weight), bias, "add")
     return torch.ops.mkldnn._linear_pointwise(_dense(x2d), _dense(weight), bias, post_op, [], "")
 
 
@@ -97,23 +103,35 @@ def _onednn_applies(x: torch.Tensor, weight: torch.Tensor) -> bool:
             and not torch.compiler.is_compiling())
 
 
+def _after(y: torch.Tensor, relu: bool, add: torch.Tensor | None) -> torch.Tensor:
+    """The unfused tail of `linear`: relu(y), add + y, or y."""
+    if relu:
+        return torch.relu(y)
+    return y if add is None else add + y
+
+
 def linear(
-    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn", relu: bool = False
+    x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn", relu: bool = False,
+    add: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """F.linear(x, weight, bias) (relu: then ReLU) for x [..., in], weight [out, in] -> [..., out], by oneDNN where
-    `cpu_gemm` says and it applies; without autograd the ReLU is fused into oneDNN's product."""
+    """F.linear(x, weight, bias) (relu: then ReLU; add [..., out]: add + it) for x [..., in], weight [out, in] ->
+    [..., out], by oneDNN where `cpu_gemm` says and it applies; without autograd the ReLU or the sum is fused into
+    oneDNN's product."""
+    if relu and add is not None:
+        raise ValueError("linear: relu and add are separate post-ops, pass one")
     # the size test first: most of a small model's calls end there, at F.linear's own cost
     if 2 * x.numel() * weight.shape[0] < ONEDNN_MIN_FLOPS or cpu_gemm != "onednn" or not _onednn_applies(x, weight):
-        y = F.linear(x, weight, bias)
-        return torch.relu(y) if relu else y
+        return _after(F.linear(x, weight, bias), relu, add)
     x2d = x.reshape(-1, x.shape[-1])
-    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)):
-        y = _OneDNNLinear.apply(x2d, weight, bias)
-        y = torch.relu(y) if relu else y
-    else:
-        # a fused ReLU saves a pass over the output and its fresh allocation (page faults on a large one)
-        y = _product(x2d, weight, bias, "relu" if relu else "none")
-    return y.reshape(*x.shape[:-1], weight.shape[0])
+    out_shape = (*x.shape[:-1], weight.shape[0])
+    if torch.is_grad_enabled() and (x.requires_grad or weight.requires_grad or (bias is not None and bias.requires_grad)
+                                    or (add is not None and add.requires_grad)):
+        return _after(_OneDNNLinear.apply(x2d, weight, bias).reshape(out_shape), relu, add)
+    if add is not None and (add.shape != out_shape or add.dtype != x.dtype or add.device != x.device):
+        return _after(_product(x2d, weight, bias).reshape(out_shape), relu, add)  # a broadcast sum: after the product
+    # a fused ReLU or sum saves a pass over the output and its fresh allocation (page faults on a large one)
+    y = _product(x2d, weight, bias, "relu" if relu else "none", None if add is None else add.reshape(x2d.shape[0], -1))
+    return y.reshape(out_shape)
 
 
 class Linear(nn.Linear):
@@ -131,10 +149,19 @@ class Linear(nn.Linear):
         """relu(self(x)) [..., out], the ReLU fused into the oneDNN product where one runs without autograd."""
         return linear(x, self.weight, self.bias, self.cpu_gemm, relu=True)
 
+    def forward_add(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+        """other + self(x) [..., out], the sum fused into the oneDNN product where one runs without autograd."""
+        return linear(x, self.weight, self.bias, self.cpu_gemm, add=other)
+
 
 def linear_relu(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """relu(layer(x)): fused where `layer` is a Linear, plain for any other layer (a stacked ensemble's)."""
     return layer.forward_relu(x) if isinstance(layer, Linear) else torch.relu(layer(x))
+
+
+def linear_add(layer: nn.Module, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
+    """other + layer(x) (a residual sum): fused where `layer` is a Linear, plain for any other layer."""
+    return layer.forward_add(x, other) if isinstance(layer, Linear) else other + layer(x)
 
 
 def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
@@ -147,4 +174,5 @@ def set_cpu_gemm(model: nn.Module, cpu_gemm: str) -> int:
     return len(layers)
 
 
-__all__ = ["CPU_GEMMS", "ONEDNN_MIN_FLOPS", "Linear", "linear", "linear_relu", "onednn_available", "set_cpu_gemm"]
+__all__ = ["CPU_GEMMS", "ONEDNN_MIN_FLOPS", "Linear", "linear", "linear_add", "linear_relu", "onednn_available",
+           "set_cpu_gemm"]

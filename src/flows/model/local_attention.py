@@ -10,7 +10,7 @@ from torch import nn
 
 from flows.model import native_attention, native_kernels
 from flows.model.dropout import Dropout, ReLUDropout, dropout
-from flows.model.linear import Linear
+from flows.model.linear import Linear, linear_add, linear_relu
 
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
@@ -399,6 +399,7 @@ class LocalAttentionLayer(nn.Module):
         token_mask: torch.Tensor,
         pose_act: torch.Tensor | None = None,
         query_rows: torch.Tensor | None = None,
+        pose_rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """x [B, L, D], nbr_index/nbr_valid [B, L, k], pose_feat [B, L, k, pose_dim], token_mask [B, L] -> [B, L, D].
 
@@ -408,6 +409,10 @@ class LocalAttentionLayer(nn.Module):
         pose_act, token_mask) are then the m queries' [1, m, ...], nbr_index into x's rows; the keys
         and values are built from x, the rest of the layer (query, attention, output projection, FFN)
         runs on the m queries.
+
+        `pose_rows` [L] (with B = 1), if given: query i's pose features are row pose_rows[i] of pose_feat
+        and pose_act [1, u, k, ...] (u >= L), which callers share across layers whose queries are
+        subsets of one set. Blocked inference then copies one block's rows at a time.
         """
         if self.attention_backend == "factored" and pose_act is None:
             pose_act = torch.relu(pose_feat)
@@ -418,9 +423,15 @@ class LocalAttentionLayer(nn.Module):
                                  f"tokens and the queries' neighbours, got x {tuple(x.shape)}, nbr_index "
                                  f"{tuple(nbr_index.shape)}")
             x = x.index_select(1, query_rows)  # [1, m, D]
+        if pose_rows is not None and not self._blocked_inference(x):
+            # the rows of the whole layer at once: autograd, or few enough tokens that no block runs
+            selected = pose_feat.index_select(1, pose_rows)
+            pose_act = pose_act if pose_act is None else (
+                selected if pose_act is pose_feat else pose_act.index_select(1, pose_rows))
+            pose_feat, pose_rows = selected, None
         if self._blocked_inference(x):
             return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask,
-                                        None if query_rows is None else x_all)
+                                        None if query_rows is None else x_all, pose_rows)
         h_all = self.norm_attn(x_all)
         h = h_all if query_rows is None else h_all.index_select(1, query_rows)  # [B, L or m, D]
         if self.attention_backend == "factored":
@@ -441,12 +452,13 @@ class LocalAttentionLayer(nn.Module):
 
     def _forward_blocks(
         self, x: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor,
-        token_mask: torch.Tensor, x_all: torch.Tensor | None = None,
+        token_mask: torch.Tensor, x_all: torch.Tensor | None = None, pose_rows: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """forward() without autograd, in blocks of _ROW_BLOCK query tokens (the same values): [B, L, D].
 
         `x_all` [1, n, D]: the packed tokens whose keys and values the queries x [1, L, D] read, with
-        nbr_index into its rows (None: x itself).
+        nbr_index into its rows (None: x itself). `pose_rows` [L]: the queries' rows of pose_act
+        [1, u, k, P] (None: row i is query i).
 
         Only the keys/values of all tokens (every block's neighbours) are built whole; the rest of
         the layer (query, attention, output projection, FFN) runs on one block at a time, so its
@@ -463,7 +475,10 @@ class LocalAttentionLayer(nn.Module):
         kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), keys).reshape(-1, dh)  # row (token, key/value, head)
         # one row of packed tokens (x_all): neighbour indices are already rows of it
         flat = (flat_token_index(nbr_index, L) if x_all is None else nbr_index).reshape(n, k)
-        valid, pose, keep = nbr_valid.reshape(n, k), pose_act.reshape(n, k, P), token_mask.reshape(n)
+        valid, keep = nbr_valid.reshape(n, k), token_mask.reshape(n)
+        # a subset's pose rows are copied block by block: a block's copy is still in cache when the
+        # kernels read it, where a whole layer's (35 MB for 16 real scenes) went out to memory and back
+        pose = pose_act.reshape(-1, k, P)  # [n or u, k, P]
         out = torch.empty_like(xf)
         for s in range(0, n, _ROW_BLOCK):
             e = min(n, s + _ROW_BLOCK)
@@ -472,12 +487,15 @@ class LocalAttentionLayer(nn.Module):
             any_valid = valid[s:e].any(dim=-1)
             mask = valid[s:e].clone()
             mask[:, 0] |= ~any_valid  # as in _factored_attention
-            mixed, mix = neighbour_mix(q, projection.query_pose(q), kv, pose[s:e], flat[s:e], mask, 0.0, False,
+            pose_b = pose[s:e] if pose_rows is None else pose.index_select(0, pose_rows[s:e])  # [e - s, k, P]
+            mixed, mix = neighbour_mix(q, projection.query_pose(q), kv, pose_b, flat[s:e], mask, 0.0, False,
                                        self.cpu_kernels)
-            attn = (mixed + projection.pose_value(mix)).reshape(e - s, D) * any_valid[:, None].to(xb.dtype)
-            y = xb + self.out_proj(attn)
-            y = y + self.ffn(self.norm_ffn(y))
-            out[s:e] = y * keep[s:e, None].to(y.dtype)
+            attn = (mixed + projection.pose_value(mix)).reshape(e - s, D).mul_(any_valid[:, None].to(xb.dtype))
+            # the residual sums and the FFN's ReLU ride along with the products (the same float operations)
+            y = linear_add(self.out_proj, attn, xb)  # xb + out_proj(attn)
+            first, _, _, last = self.ffn  # Linear, ReLUDropout (a ReLU: no dropout runs here), Identity, Linear
+            y = linear_add(last, linear_relu(first, self.norm_ffn(y)), y)  # y + ffn(norm_ffn(y))
+            torch.mul(y, keep[s:e, None].to(y.dtype), out=out[s:e])
         return out.reshape(B, L, D)
 
     def _materialised_attention(
