@@ -11,6 +11,7 @@ from torch import nn
 from flows.model import native_attention, native_kernels
 from flows.model.dropout import Dropout, ReLUDropout, dropout
 from flows.model.linear import Linear, linear_add, linear_relu
+from flows.model.softmax import softmax_lastdim
 
 ATTENTION_BACKENDS = ("factored", "sdpa", "math")
 
@@ -215,7 +216,7 @@ def _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, keep_weights
         scores = torch.bmm(q[s:e].reshape(c * H, 1, dh), kv_nbr[0].transpose(1, 2)).reshape(c, H, k)
         scores = torch.baddbmm(scores, q_pose[s:e], pose[s:e].transpose(1, 2))  # + (W_k^T q) . p_j
         scores = scores.masked_fill(~mask[s:e, None, :], float("-inf"))
-        weights = torch.softmax(scores, dim=-1)
+        weights = softmax_lastdim(scores)
         dropped = dropout(weights, dropout_p, train)  # [c, H, k]
         outs.append(_weighted_rows(dropped.reshape(c * H, k), kv_nbr[1]).reshape(c, H, dh))
         mix = torch.bmm(dropped, pose[s:e])  # [c, H, P]: sum_j w_j p_j

@@ -12,6 +12,7 @@ import torch
 
 from flows.model import native_ops as ops
 from flows.model.dropout import dropout
+from flows.model.softmax import softmax_lastdim
 
 KEYS, VALUES = 0, 1  # parts of a token's kv row [2, H, dh]
 
@@ -28,8 +29,8 @@ def _check_index(flat: torch.Tensor, num_tokens: int) -> None:
 def _weights(q, q_pose, kv, pose, flat, mask) -> torch.Tensor:
     """softmax_j(q . k_j + q_pose . p_j) over the allowed neighbours (mask [n, k]): [n, H, k]."""
     scores = ops.neighbour_scores(q, q_pose, kv, pose, flat, KEYS)
-    # torch's softmax: vectorised exp (a C loop of expf ran it at a third of the speed)
-    return torch.softmax(scores.masked_fill_(~mask[:, None, :], float("-inf")), dim=-1)
+    # torch's softmax: vectorised exp (a C loop of expf ran it at a third of the speed); contiguous for the kernels
+    return softmax_lastdim(scores.masked_fill_(~mask[:, None, :], float("-inf"))).contiguous()
 
 
 def _prepare(q, q_pose, kv, pose, flat, mask):
