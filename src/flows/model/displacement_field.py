@@ -25,6 +25,27 @@ def memory_attention_mask(memory_mask: torch.Tensor) -> torch.Tensor:
     return memory_mask | ~memory_mask.any(dim=-1, keepdim=True)
 
 
+class KeyValueProjection(Linear):
+    """A cross-attention block's memory projection [W_k; W_v] m + [b_k; b_v] (memory_dim -> 2 dim), with the two
+    products that per-query keys take from it instead of being projected one by one (`query_keys`, `value_mix`)."""
+
+    def query_keys(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q [n, h, dh] -> (W_k^T q per head [n, h, memory_dim], q . b_k per head [n, h, 1])."""
+        _, h, dh = q.shape
+        w_key = self.weight[: h * dh].reshape(h, dh, -1)
+        keys = torch.einsum("nhd,hdm->nhm", q, w_key)
+        if self.bias is None:
+            return keys, q.new_zeros(*q.shape[:2], 1)
+        return keys, (q * self.bias[: h * dh].reshape(h, dh)).sum(-1, keepdim=True)
+
+    def value_mix(self, mix: torch.Tensor, weight_sum: torch.Tensor) -> torch.Tensor:
+        """mix [n, h, memory_dim] (sum_j w_j m_j), weight_sum [n, h, 1] (sum_j w_j) -> W_v mix + weight_sum b_v [n, h, dh]."""
+        _, h, _ = mix.shape
+        dim = self.out_features // 2
+        value = torch.einsum("nhm,hdm->nhd", mix, self.weight[dim:].reshape(h, dim // h, -1))
+        return value if self.bias is None else value + weight_sum * self.bias[dim:].reshape(h, dim // h)
+
+
 class CrossAttentionBlock(nn.Module):
     """Pre-norm cross-attention of Q query tokens to a target's memory, then an FFN."""
 
@@ -36,7 +57,7 @@ class CrossAttentionBlock(nn.Module):
         self.norm_q = nn.LayerNorm(dim)
         self.norm_m = nn.LayerNorm(memory_dim)
         self.q = Linear(dim, dim)
-        self.kv = Linear(memory_dim, 2 * dim)
+        self.kv = KeyValueProjection(memory_dim, 2 * dim)
         self.out = Linear(dim, dim)
         self.ffn = nn.Sequential(nn.LayerNorm(dim), Linear(dim, 2 * dim), nn.GELU(), Dropout(dropout), Linear(2 * dim, dim))
         self.dropout = dropout
@@ -74,18 +95,25 @@ class CrossAttentionBlock(nn.Module):
         R, Q, H = x.shape
         h, Km, W = self.num_heads, memory.shape[1], path.shape[1]
         dh = H // h
-        q = self.q(self.norm_q(x)).reshape(R, Q, h, dh).transpose(1, 2)  # [R, h, Q, dh]
+        q = self.q(self.norm_q(x)).reshape(R, Q, h, dh)
         k_mem, v_mem = self.kv(self.norm_m(memory)).reshape(R, Km, 2, h, dh).permute(2, 0, 3, 1, 4)  # [R, h, Km, dh]
-        k_own, v_own = self.kv(self.norm_m(path)).reshape(R, Q, W, 2, h, dh).permute(3, 0, 4, 1, 2, 5)  # [R, h, Q, W, dh]
-        scale = dh ** -0.5
-        scores = torch.cat([torch.matmul(q, k_mem.transpose(-1, -2)),  # [R, h, Q, Km]
-                            (q[..., None, :] * k_own).sum(-1)], dim=-1).mul_(scale)  # [R, h, Q, Km + W]
+        # A query's own W path keys are read by that query alone: rather than projecting each of them, the query
+        # goes to the memory space, q . (W_k m_j + b_k) = (W_k^T q) . m_j + q . b_k, and the values are projected
+        # after their weighted sum, sum_j w_j (W_v m_j + b_v) = W_v (sum_j w_j m_j) + (sum_j w_j) b_v: 2 products
+        # of one row per query in place of W rows (8-11x fewer FLOPs at the demo and paper sizes).
+        m_own = self.norm_m(path)  # [R * Q, W, Dm]
+        q_key, q_bias = self.kv.query_keys(q.reshape(R * Q, h, dh))  # [R * Q, h, Dm], [R * Q, h, 1]
+        s_own = torch.baddbmm(q_bias, q_key, m_own.transpose(1, 2))  # [R * Q, h, W]
+        scores = torch.cat([torch.matmul(q.transpose(1, 2), k_mem.transpose(-1, -2)),  # [R, h, Q, Km]
+                            s_own.reshape(R, Q, h, W).transpose(1, 2)], dim=-1).mul_(dh ** -0.5)  # [R, h, Q, Km + W]
         allowed = memory_attention_mask(torch.cat([memory_mask[:, None].expand(R, Q, Km), path_mask.reshape(R, Q, W)], -1))
         weights = scores.masked_fill_(~allowed[:, None], float("-inf")).softmax(-1)
         if self.training and self.dropout > 0:
             weights = F.dropout(weights, self.dropout)
-        attn = torch.matmul(weights[..., :Km], v_mem) + (weights[..., Km:, None] * v_own).sum(-2)  # [R, h, Q, dh]
-        x = x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
+        w_own = weights[..., Km:].transpose(1, 2).reshape(R * Q, h, W)
+        own = self.kv.value_mix(torch.bmm(w_own, m_own), w_own.sum(-1, keepdim=True))  # [R * Q, h, dh]
+        attn = torch.matmul(weights[..., :Km], v_mem).transpose(1, 2) + own.reshape(R, Q, h, dh)  # [R, Q, h, dh]
+        x = x + self.out(attn.reshape(R, Q, H))
         return x + self.ffn(x)
 
 
