@@ -14,11 +14,14 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from flows.model.local_attention import nearest_valid
 from flows.model.relative_pose import RelativePoseEmbedding
 
 
 class PathMemory(nn.Module):
     """Per-candidate memory of pool tokens near its waypoints -> ([..., W*k, D], mask [..., W*k])."""
+
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the nearest-token search by the C kernel or torch
 
     def __init__(self, context_dim: int, waypoint_steps: Sequence[int], neighbors: int, pose_hidden_dim: int = 64) -> None:
         super().__init__()
@@ -41,29 +44,29 @@ class PathMemory(nn.Module):
         """traj_m [B, N, Q, T, 2] metres (target frame); pool [B, N, P, D]; pool_pose [B, N, P, 5] (target frame); pool_mask [B, N, P].
 
         -> memory [B, N, Q, W*k, D], mask [B, N, Q, W*k]. Indices are chosen without gradient (a
-        nearest-token search); gradients flow through the gathered features and the relative poses.
+        nearest-token search, equal distances in token order); gradients flow through the gathered
+        features and the relative poses.
         """
         B, N, Q = traj_m.shape[:3]
         P, D = pool.shape[2], pool.shape[3]
         W, k = int(self.waypoint_steps.numel()), min(self.neighbors, P)
         wp = traj_m.index_select(3, self.waypoint_steps)  # [B, N, Q, W, 2]
-        pxy = pool_pose[..., :2]  # [B, N, P, 2]
         with torch.no_grad():
-            # x and y apart: the same sums as .square().sum(-1), without a reduction over a size-2 axis (~10x slower)
-            dx = wp[:, :, :, :, None, 0] - pxy[:, :, None, None, :, 0]  # [B, N, Q, W, P]
-            dy = wp[:, :, :, :, None, 1] - pxy[:, :, None, None, :, 1]
-            d2 = dx * dx + dy * dy
-            d2 = d2.masked_fill(~pool_mask[:, :, None, None], float("inf"))
-            dist2, idx = d2.topk(k, dim=-1, largest=False)  # [B, N, Q, W, k]
-            valid = torch.isfinite(dist2).reshape(B, N, Q, W * k)
-        rows = torch.arange(B * N, device=pool.device)[:, None]  # [B*N, 1]
-        flat = idx.reshape(B * N, Q * W * k)
-        feats = pool.reshape(B * N, P, D)[rows, flat].reshape(B, N, Q, W, k, D)
-        tok = pool_pose.reshape(B * N, P, -1)[rows, flat].reshape(B, N, Q, W, k, -1)  # [..., 5]
+            # the search of the encoder's neighbourhoods: the C kernel on CPU, no [.., W, P] distance tensors
+            idx, valid = nearest_valid(wp.reshape(B * N, Q * W, 2), pool_pose[..., :2].reshape(B * N, P, 2),
+                                       pool_mask.reshape(B * N, P), k, self.cpu_kernels)  # [B * N, Q * W, k]
+            flat = (idx + (torch.arange(B * N, device=pool.device) * P)[:, None, None]).reshape(-1)  # rows of [B*N*P]
+            valid = valid.reshape(B, N, Q, W * k)
+        # whole rows by index_select (~5x faster on CPU than the same gather by advanced indexing)
+        feats = pool.reshape(B * N * P, D).index_select(0, flat).reshape(B, N, Q, W, k, D)
+        tok = pool_pose.reshape(B * N * P, -1).index_select(0, flat).reshape(B, N, Q, W, k, -1)  # [..., 5]
         dxy = tok[..., :2] - wp[:, :, :, :, None, :]  # token relative to the waypoint, target-frame axes
         rel = torch.cat([dxy, tok[..., 2:4], dxy.norm(dim=-1, keepdim=True)], dim=-1)  # [B, N, Q, W, k, 5]
         # called with a batch-leading index (not .weight) so stacked ensemble leaves apply per member
         wp_index = torch.arange(W, device=pool.device).expand(B, W)  # [B, W]
         wp_emb = self.waypoint_embedding(wp_index)[:, None, None, :, None, :]  # [B, 1, 1, W, 1, D]
-        mem = self.norm(feats + self.pose(rel) + wp_emb).reshape(B, N, Q, W * k, D)
-        return mem * valid[..., None].to(mem.dtype), valid
+        # feats + pose(rel), the sum fused into the pose MLP's last product (a fresh tensor: the in-place add is safe)
+        mem = self.norm(self.pose(rel, add=feats).add_(wp_emb)).reshape(B, N, Q, W * k, D)
+        keep = valid[..., None].to(mem.dtype)
+        # in place without autograd (LayerNorm's backward would not read its output either way)
+        return (mem * keep if torch.is_grad_enabled() else mem.mul_(keep)), valid

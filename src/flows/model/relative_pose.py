@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from flows.model.linear import Linear, linear_relu
+from flows.model.linear import Linear, linear_add, linear_relu
 
 RELATIVE_POSE_DIM = 5  # dx, dy, cos dθ, sin dθ, distance
 
@@ -45,10 +45,15 @@ class RelativePoseEmbedding(nn.Module):
             Linear(hidden_dim, out_dim),
         )
 
-    def forward(self, rel: torch.Tensor, relu: bool = False) -> torch.Tensor:
-        """Embed relative poses [..., 5] -> [..., out_dim] (relu: its ReLU, fused into the last product)."""
+    def forward(self, rel: torch.Tensor, relu: bool = False, add: torch.Tensor | None = None) -> torch.Tensor:
+        """Embed relative poses [..., 5] -> [..., out_dim] (relu: its ReLU; add [..., out_dim]: add + the embedding;
+        either fused into the last product)."""
         scale = rel.new_tensor([self.distance_scale, self.distance_scale, 1.0, 1.0, self.distance_scale])
         x = (rel / scale).to(self.mlp[0].weight.dtype)
         first, _, mid, _, last = self.mlp  # Linear, ReLU, Linear, ReLU, Linear
         x = linear_relu(mid, linear_relu(first, x))
+        if add is not None:
+            if relu:
+                raise ValueError("RelativePoseEmbedding: relu and add are separate post-ops, pass one")
+            return linear_add(last, x, add)
         return linear_relu(last, x) if relu else last(x)
