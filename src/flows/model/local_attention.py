@@ -446,10 +446,10 @@ class LocalAttentionLayer(nn.Module):
 
     def _blocked_inference(self, x: torch.Tensor) -> bool:
         """Whether this forward runs token block by token block (`_forward_blocks`)."""
-        # CPU only: there, fresh large tensors cost page faults; CUDA's caching allocator reuses its blocks
+        # CPU only: there, fresh large tensors cost page faults; CUDA's caching allocator reuses its blocks.
+        # Any size, down to one block: its fused residual sums and ReLU serve one scene too (batch 1, real time).
         return (self.attention_backend == "factored" and x.device.type == "cpu" and not torch.is_grad_enabled()
-                and not (self.training and self.has_dropout) and not torch.compiler.is_compiling()
-                and x.shape[0] * x.shape[1] > _ROW_BLOCK)
+                and not (self.training and self.has_dropout) and not torch.compiler.is_compiling())
 
     def _forward_blocks(
         self, x: torch.Tensor, nbr_index: torch.Tensor, nbr_valid: torch.Tensor, pose_act: torch.Tensor,
