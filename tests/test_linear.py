@@ -159,6 +159,12 @@ def test_flop_counter_counts_the_onednn_products():
             layer(x).sum().backward()
         counts[name] = counter.get_total_flops()
     assert counts["onednn"] == counts["blas"] == 3 * (2 * 21 * 13 * 11)  # forward, grad of x, grad of W
+    # without autograd the fused forms: the ReLU and the sum (`.binary`, whose second argument is the summand)
+    layer, x, other = Linear(13, 11), torch.randn(3, 7, 13), torch.randn(3, 7, 11)
+    for fused in (lambda: layer.forward_relu(x), lambda: layer.forward_add(x, other)):
+        with torch.no_grad(), FlopCounterMode(display=False) as counter:
+            fused()
+        assert counter.get_total_flops() == 2 * 21 * 13 * 11
 
 
 @needs_onednn

@@ -33,12 +33,16 @@ def onednn_available() -> bool:
 _ONEDNN = onednn_available()
 
 
-def _linear_pointwise_flops(x_shape, w_shape, *args, out_shape=None, **kwargs) -> int:
-    """FLOPs of oneDNN's x [..., in] @ w [out, in]^T, counted as torch's flop counter counts mm."""
+def _linear_pointwise_flops(x_shape, *args, out_shape=None, **kwargs) -> int:
+    """FLOPs of oneDNN's x [..., in] @ w [out, in]^T, counted as torch's flop counter counts mm.
+
+    Both overloads: the plain one (x, w, b, ...) and `.binary` (x, other, w, b, attr), whose second
+    argument is the summand [..., out]; the product's out is read from its output."""
     rows = 1
     for size in x_shape[:-1]:
         rows *= size
-    return 2 * rows * x_shape[-1] * w_shape[0]
+    out = out_shape[-1] if out_shape is not None else args[0][0]
+    return 2 * rows * x_shape[-1] * out
 
 
 if _ONEDNN:
