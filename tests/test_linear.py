@@ -221,8 +221,10 @@ def test_forward_add_equals_the_residual_sum(bias, monkeypatch):
     x, other = torch.randn(4, 7, 13), torch.randn(4, 7, 11)
     calls = _count_onednn_calls(monkeypatch)
     with torch.no_grad():
+        before = other.clone()
         fused = layer.forward_add(x, other)
         assert calls[0] == 1  # the sum rode along with the product
+        assert torch.equal(other, before)  # a new output: the summand (a layer's input rows) is left as it was
         assert torch.equal(fused, other + layer(x))
         row = torch.randn(11)  # broadcast over the rows: the product, then the sum
         assert torch.equal(layer.forward_add(x, row), row + layer(x))

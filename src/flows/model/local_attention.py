@@ -425,7 +425,7 @@ class LocalAttentionLayer(nn.Module):
                                  f"{tuple(nbr_index.shape)}")
             x = x.index_select(1, query_rows)  # [1, m, D]
         if pose_rows is not None and not self._blocked_inference(x):
-            # the rows of the whole layer at once: autograd, or few enough tokens that no block runs
+            # the rows of the whole layer at once where no blocks run (autograd, CUDA, the other backends)
             selected = pose_feat.index_select(1, pose_rows)
             pose_act = pose_act if pose_act is None else (
                 selected if pose_act is pose_feat else pose_act.index_select(1, pose_rows))
