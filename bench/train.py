@@ -418,6 +418,7 @@ def main() -> int:
     p.add_argument("--real-warmup", type=int, default=1, help="untimed real-size steps per child")
     p.add_argument("--real-demo-batch-size", type=int, default=8, help="the demo config's real-size batch (its own)")
     p.add_argument("--skip-synthetic", action="store_true", help="only the real-size A/B (keeps the synthetic figures of the previous results file)")
+    p.add_argument("--out", type=Path, default=RESULTS, help="results file (default bench/results/train.json; another path for side checks)")
     p.add_argument("--child-real", default=None, help=argparse.SUPPRESS)
     p.add_argument("--profile", action="store_true", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -439,7 +440,7 @@ def main() -> int:
     load_start = list(os.getloadavg())
     results: dict = {}
     prep_s = None
-    previous = json.loads(RESULTS.read_text()) if RESULTS.is_file() else {}
+    previous = json.loads(args.out.read_text()) if args.out.is_file() else {}
     real: dict | None = None
     with tempfile.TemporaryDirectory(prefix="flows-bench-train-") as tmp:
         if args.skip_synthetic:
@@ -498,8 +499,8 @@ def main() -> int:
         report["real_size"] = real
     elif "real_size" in previous:
         report["real_size"] = previous["real_size"]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(RESULTS, json.dumps(report, indent=1) + "\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(args.out, json.dumps(report, indent=1) + "\n")
     print(json.dumps(report, indent=1))
     return 0
 
