@@ -71,28 +71,15 @@ class StackedPoseProjection(StackedLinear):
         return value.reshape(n, H, -1)
 
 
-class StackedKeyValueProjection(StackedLinear):
-    """G KeyValueProjection layers: the cross-attention's W_k^T q (with q . b_k) and W_v mix per block."""
+class StackedKeyValueProjection(StackedPoseProjection):
+    """G KeyValueProjection layers: StackedPoseProjection's products and the key bias term q . b_k per block."""
 
-    def query_keys(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """q [G * n', h, dh] -> ([G * n', h, memory_dim], [G * n', h, 1])."""
+    def key_bias(self, q: torch.Tensor) -> torch.Tensor:
+        """q [G * n', h, dh] -> [G * n', h, 1]."""
         G = self.weight.shape[0]
         n, h, dh = q.shape
         qg = q.reshape(G, -1, h, dh)
-        keys = torch.einsum("gnhd,ghdm->gnhm", qg, self.weight[:, : h * dh].reshape(G, h, dh, -1)).reshape(n, h, -1)
-        if self.bias is None:
-            return keys, q.new_zeros(n, h, 1)
-        return keys, (qg * self.bias[:, : h * dh].reshape(G, 1, h, dh)).sum(-1, keepdim=True).reshape(n, h, 1)
-
-    def value_mix(self, mix: torch.Tensor, weight_sum: torch.Tensor) -> torch.Tensor:
-        """mix [G * n', h, memory_dim], weight_sum [G * n', h, 1] -> [G * n', h, dh]."""
-        G = self.weight.shape[0]
-        n, h, m = mix.shape
-        dim = self.weight.shape[1] // 2
-        value = torch.einsum("gnhm,ghdm->gnhd", mix.reshape(G, -1, h, m), self.weight[:, dim:].reshape(G, h, dim // h, m))
-        if self.bias is not None:
-            value = value + weight_sum.reshape(G, -1, h, 1) * self.bias[:, dim:].reshape(G, 1, h, dim // h)
-        return value.reshape(n, h, -1)
+        return (qg * self.bias[:, : h * dh].reshape(G, 1, h, dh)).sum(-1, keepdim=True).reshape(n, h, 1)
 
 
 class StackedModeFiLM(StackedLinear):

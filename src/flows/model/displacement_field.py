@@ -10,6 +10,7 @@ from flows.model.context import SceneContext
 from flows.model.dropout import Dropout
 from flows.model.embeddings import sinusoidal_embedding
 from flows.model.linear import Linear
+from flows.model.local_attention import PoseProjection
 from flows.model.path_memory import PathMemory
 from flows.model.trajectory_basis import SplineHead, basis_projection
 
@@ -25,25 +26,15 @@ def memory_attention_mask(memory_mask: torch.Tensor) -> torch.Tensor:
     return memory_mask | ~memory_mask.any(dim=-1, keepdim=True)
 
 
-class KeyValueProjection(Linear):
-    """A cross-attention block's memory projection [W_k; W_v] m + [b_k; b_v] (memory_dim -> 2 dim), with the two
-    products that per-query keys take from it instead of being projected one by one (`query_keys`, `value_mix`)."""
+class KeyValueProjection(PoseProjection):
+    """A cross-attention block's memory projection [W_k; W_v] m + [b_k; b_v] (memory_dim -> 2 dim). Per-query keys
+    take the encoder's factored products from it (PoseProjection: W_k^T q, and W_v mix + (sum_j w_j) b_v) and the
+    key bias term, which the encoder's softmax cancels but one shared with projected keys does not."""
 
-    def query_keys(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """q [n, h, dh] -> (W_k^T q per head [n, h, memory_dim], q . b_k per head [n, h, 1])."""
+    def key_bias(self, q: torch.Tensor) -> torch.Tensor:
+        """q [n, h, dh] -> q . b_k per head [n, h, 1]."""
         _, h, dh = q.shape
-        w_key = self.weight[: h * dh].reshape(h, dh, -1)
-        keys = torch.einsum("nhd,hdm->nhm", q, w_key)
-        if self.bias is None:
-            return keys, q.new_zeros(*q.shape[:2], 1)
-        return keys, (q * self.bias[: h * dh].reshape(h, dh)).sum(-1, keepdim=True)
-
-    def value_mix(self, mix: torch.Tensor, weight_sum: torch.Tensor) -> torch.Tensor:
-        """mix [n, h, memory_dim] (sum_j w_j m_j), weight_sum [n, h, 1] (sum_j w_j) -> W_v mix + weight_sum b_v [n, h, dh]."""
-        _, h, _ = mix.shape
-        dim = self.out_features // 2
-        value = torch.einsum("nhm,hdm->nhd", mix, self.weight[dim:].reshape(h, dim // h, -1))
-        return value if self.bias is None else value + weight_sum * self.bias[dim:].reshape(h, dim // h)
+        return (q * self.bias[: h * dh].reshape(h, dh)).sum(-1, keepdim=True)
 
 
 class CrossAttentionBlock(nn.Module):
@@ -102,8 +93,8 @@ class CrossAttentionBlock(nn.Module):
         # after their weighted sum, sum_j w_j (W_v m_j + b_v) = W_v (sum_j w_j m_j) + (sum_j w_j) b_v: 2 products
         # of one row per query in place of W rows (8-11x fewer FLOPs at the demo and paper sizes).
         m_own = self.norm_m(path)  # [R * Q, W, Dm]
-        q_key, q_bias = self.kv.query_keys(q.reshape(R * Q, h, dh))  # [R * Q, h, Dm], [R * Q, h, 1]
-        s_own = torch.baddbmm(q_bias, q_key, m_own.transpose(1, 2))  # [R * Q, h, W]
+        q_rows = q.reshape(R * Q, h, dh)
+        s_own = torch.baddbmm(self.kv.key_bias(q_rows), self.kv.query_pose(q_rows), m_own.transpose(1, 2))  # [R * Q, h, W]
         scores = torch.cat([torch.matmul(q.transpose(1, 2), k_mem.transpose(-1, -2)),  # [R, h, Q, Km]
                             s_own.reshape(R, Q, h, W).transpose(1, 2)], dim=-1).mul_(dh ** -0.5)  # [R, h, Q, Km + W]
         allowed = memory_attention_mask(torch.cat([memory_mask[:, None].expand(R, Q, Km), path_mask.reshape(R, Q, W)], -1))
@@ -111,7 +102,7 @@ class CrossAttentionBlock(nn.Module):
         if self.training and self.dropout > 0:
             weights = F.dropout(weights, self.dropout)
         w_own = weights[..., Km:].transpose(1, 2).reshape(R * Q, h, W)
-        own = self.kv.value_mix(torch.bmm(w_own, m_own), w_own.sum(-1, keepdim=True))  # [R * Q, h, dh]
+        own = self.kv.pose_value(torch.bmm(w_own, m_own), w_own.sum(-1, keepdim=True))  # [R * Q, h, dh]
         attn = torch.matmul(weights[..., :Km], v_mem).transpose(1, 2) + own.reshape(R, Q, h, dh)  # [R, Q, h, dh]
         x = x + self.out(attn.reshape(R, Q, H))
         return x + self.ffn(x)

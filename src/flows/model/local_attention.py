@@ -424,13 +424,14 @@ class LocalAttentionLayer(nn.Module):
                                  f"tokens and the queries' neighbours, got x {tuple(x.shape)}, nbr_index "
                                  f"{tuple(nbr_index.shape)}")
             x = x.index_select(1, query_rows)  # [1, m, D]
-        if pose_rows is not None and not self._blocked_inference(x):
+        blocked = self._blocked_inference(x)
+        if pose_rows is not None and not blocked:
             # the rows of the whole layer at once where no blocks run (autograd, CUDA, the other backends)
             selected = pose_feat.index_select(1, pose_rows)
-            pose_act = pose_act if pose_act is None else (
-                selected if pose_act is pose_feat else pose_act.index_select(1, pose_rows))
+            if pose_act is not None:
+                pose_act = selected if pose_act is pose_feat else pose_act.index_select(1, pose_rows)
             pose_feat, pose_rows = selected, None
-        if self._blocked_inference(x):
+        if blocked:
             return self._forward_blocks(x, nbr_index, nbr_valid, pose_act, token_mask,
                                         None if query_rows is None else x_all, pose_rows)
         h_all = self.norm_attn(x_all)

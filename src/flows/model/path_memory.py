@@ -68,5 +68,5 @@ class PathMemory(nn.Module):
         # feats + pose(rel), the sum fused into the pose MLP's last product (a fresh tensor: the in-place add is safe)
         mem = self.norm(self.pose(rel, add=feats).add_(wp_emb)).reshape(B, N, Q, W * k, D)
         keep = valid[..., None].to(mem.dtype)
-        # in place without autograd (LayerNorm's backward would not read its output either way)
+        # in place without autograd only: with it, a norm other than nn.LayerNorm (a stacked ensemble's) may keep its output
         return (mem * keep if torch.is_grad_enabled() else mem.mul_(keep)), valid
