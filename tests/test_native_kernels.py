@@ -105,6 +105,85 @@ def test_neighbour_rows_outside_the_table_are_refused():
         native_attention.mix_forward(*tensors, flat, mask, 0.0, False)
 
 
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_pose_rows_and_a_transposed_q_pose_read_in_place_equal_their_copies(dtype):
+    """The encoder's later layers pass the shared pose features with each query's row (pose_rows) and W_k^T q
+    as einsum's [H, n, P] product seen as [n, H, P]: the kernels read both where they lie, the same values as
+    from the gathered, contiguous copies."""
+    n, k, H, dh, P = 50, 7, 3, 13, 11
+    (q, q_pose, kv, _), flat, mask = _core_inputs(n, k, H, dh, P, seed=4, dtype=dtype)
+    g = torch.Generator().manual_seed(5)
+    shared = torch.randn(80, k, P, generator=g, dtype=dtype)  # u = 80 rows, read by the n queries
+    rows = torch.randint(0, 80, (n,), generator=g)
+    transposed = q_pose.transpose(0, 1).contiguous().transpose(0, 1)  # [n, H, P] with strides (P, n P, 1)
+    assert not transposed.is_contiguous()
+    with torch.no_grad():
+        got = local_attention.neighbour_mix(q, transposed, kv, shared, flat, mask, pose_rows=rows)
+        want = native_attention.mix_forward(q, q_pose, kv, shared[rows], flat, mask, 0.0, False)
+        torch_core = local_attention.neighbour_mix(q, q_pose, kv, shared, flat, mask, cpu_kernels="torch",
+                                                   pose_rows=rows)
+    tol = 2e-5 if dtype == torch.float32 else 1e-12
+    for a, b, c in zip(got, want, torch_core, strict=True):
+        assert torch.equal(a, b)
+        torch.testing.assert_close(a, c, atol=tol, rtol=tol)
+    bad = rows.clone()
+    bad[7] = 80
+    with torch.no_grad(), pytest.raises(ValueError, match=r"pose rows must lie in \[0, 80\)"):
+        local_attention.neighbour_mix(q, q_pose, kv, shared, flat, mask, pose_rows=bad)
+
+
+def test_pose_rows_with_autograd_take_the_gathered_rows():
+    (q, q_pose, kv, _), flat, mask = _core_inputs(30, 5, 2, 8, 6, seed=6)
+    shared = torch.randn(40, 5, 6, dtype=torch.float64, requires_grad=True)
+    rows = torch.randint(0, 40, (30,), generator=torch.Generator().manual_seed(7))
+    out, mix = local_attention.neighbour_mix(q, q_pose, kv, shared, flat, mask, pose_rows=rows)
+    (grad,) = torch.autograd.grad(out.sum() + mix.sum(), shared)
+    picked = shared.detach()[rows].requires_grad_(True)
+    out2, mix2 = local_attention.neighbour_mix(q, q_pose, kv, picked, flat, mask)
+    (grad2,) = torch.autograd.grad(out2.sum() + mix2.sum(), picked)
+    assert torch.equal(out, out2) and torch.equal(mix, mix2)
+    torch.testing.assert_close(grad, torch.zeros_like(grad).index_add_(0, rows, grad2), atol=1e-12, rtol=1e-12)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("threads", [1, 2])
+def test_polyline_norm_relu_adds_the_shift_normalises_and_pools_the_valid_elements(dtype, threads, monkeypatch):
+    g = torch.Generator().manual_seed(8)
+    C = 24
+    norm = torch.nn.LayerNorm(C).to(dtype)
+    with torch.no_grad():
+        norm.weight.copy_(torch.randn(C, generator=g)), norm.bias.copy_(torch.randn(C, generator=g))
+    x = (torch.randn(2, 9, 7, C, generator=g) * 2).to(dtype)  # [B, S, P, C], P = 7: rows past the last four
+    shift = torch.randn(2, 9, C, generator=g).to(dtype)
+    valid = torch.rand(2, 9, 7, generator=g) > 0.5
+    valid[0, 1] = False  # a polyline without a valid element pools to 0
+    valid[1, 2] = True
+    x[0, 3, 2, 5] = float("nan")
+    valid[0, 3, 2] = True  # a NaN in a valid element stays in the pool, as amax keeps it
+    want = torch.relu(norm(x + shift[..., None, :]))
+    want_pool = (want * valid[..., None]).amax(dim=-2)
+    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
+    old = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with torch.no_grad():
+            got = x.clone()
+            pooled = nk.polyline_norm_relu_(got, norm, shift, valid)
+            plain = x.clone()
+            assert nk.polyline_norm_relu_(plain, norm) is None
+    finally:
+        torch.set_num_threads(old)
+    tol = 1e-5 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol, equal_nan=True)
+    torch.testing.assert_close(pooled, want_pool.detach(), atol=tol, rtol=tol, equal_nan=True)
+    assert torch.isnan(pooled[0, 3, 5]) and torch.equal(pooled[0, 1], torch.zeros(C, dtype=dtype))
+    torch.testing.assert_close(plain, torch.relu(norm(x)).detach(), atol=tol, rtol=tol, equal_nan=True)
+    with pytest.raises(ValueError, match="shift must be"):
+        nk.polyline_norm_relu_(x.clone(), norm, shift[:, :3])
+    with pytest.raises(ValueError, match="valid must be bool"):
+        nk.polyline_norm_relu_(x.clone(), norm, None, valid.to(dtype))
+
+
 @pytest.fixture
 def fresh_build_state(monkeypatch, tmp_path):
     """native_kernels as before its first build, with its cache in tmp_path; the real state comes back after."""
@@ -177,9 +256,10 @@ def test_layer_norm_relu_equals_torch(dtype, relu, threads, monkeypatch):
 
 
 @pytest.mark.parametrize("cpu_kernels", ["native", "torch"])
-def test_polyline_encoder_inference_with_c_layer_norm_equals_the_autograd_path(cpu_kernels):
+@pytest.mark.parametrize("num_layers", [1, 2, 3, 4])  # no post layers, the pooled concat alone, one or two after it
+def test_polyline_encoder_inference_with_c_layer_norm_equals_the_autograd_path(cpu_kernels, num_layers):
     torch.manual_seed(0)
-    enc = PolylineEncoder(7, 64, 10, num_layers=4)
+    enc = PolylineEncoder(7, 64, 10, num_layers=num_layers)
     enc.cpu_kernels = cpu_kernels
     g = torch.Generator().manual_seed(2)
     feats = torch.randn(3, 9, 6, 7, generator=g)

@@ -44,9 +44,14 @@ class StackedPooledConcatLinear(StackedLinear):
 
     def forward_pooled(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
         """x [G * R, ..., P, H], pooled [G * R, ..., H] -> [G * R, ..., P, out]."""
+        elements, shift = self.pooled_parts(x, pooled)
+        return elements + shift[..., None, :]
+
+    def pooled_parts(self, x: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """W_x x [G * R, ..., P, out] and W_p pooled + b [G * R, ..., out], as PooledConcatLinear.pooled_parts."""
         hidden = x.shape[-1]
         w = self.weight  # [G, out, 2H]
-        return grouped_linear(x, w[..., :hidden]) + grouped_linear(pooled, w[..., hidden:], self.bias)[..., None, :]
+        return grouped_linear(x, w[..., :hidden]), grouped_linear(pooled, w[..., hidden:], self.bias)
 
 
 class StackedPoseProjection(StackedLinear):

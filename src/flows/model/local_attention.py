@@ -308,6 +308,7 @@ class _NeighbourMix(torch.autograd.Function):
 def neighbour_mix(
     q: torch.Tensor, q_pose: torch.Tensor, kv: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
     mask: torch.Tensor, dropout_p: float = 0.0, train: bool | None = None, cpu_kernels: str = "native",
+    pose_rows: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The factored attention core: each token's softmax over its k neighbours.
 
@@ -315,8 +316,14 @@ def neighbour_mix(
     head), pose [n, k, P], flat [n, k] neighbour rows into the n tokens, mask [n, k] (every row
     with one True) -> (sum_j w_j v_j [n, H, dh], sum_j w_j p_j [n, H, P], with sum_j w_j appended
     [n, H, P + 1] when dropout_p > 0). `cpu_kernels` (native_kernels.CPU_KERNELS) picks the CPU implementation:
-    the C kernels (native_attention) or chunked torch ops.
+    the C kernels (native_attention) or chunked torch ops. `pose_rows` [n], if given: query c's pose
+    features are row pose_rows[c] of pose [u, k, P] (the C kernels read them there, without autograd).
     """
+    if pose_rows is not None and not (cpu_kernels == "native" and not torch.is_grad_enabled()
+                                      and not torch.compiler.is_compiling() and native_kernels.applies(q, q_pose, kv, pose)):
+        pose, pose_rows = pose.index_select(0, pose_rows), None
+    if pose_rows is not None:
+        return native_attention.mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), dropout_p > 0.0, pose_rows)
     if torch.compiler.is_compiling():
         # one block, autograd through plain ops: the compiler fuses and plans memory itself
         return _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p, keep_weights=False, chunk=q.shape[0], train=train)[:2]
@@ -478,8 +485,9 @@ class LocalAttentionLayer(nn.Module):
         # one row of packed tokens (x_all): neighbour indices are already rows of it
         flat = (flat_token_index(nbr_index, L) if x_all is None else nbr_index).reshape(n, k)
         valid, keep = nbr_valid.reshape(n, k), token_mask.reshape(n)
-        # a subset's pose rows are copied block by block: a block's copy is still in cache when the
-        # kernels read it, where a whole layer's (35 MB for 16 real scenes) went out to memory and back
+        # a subset's pose rows: the C kernels read them where they lie, the torch core copies a block's rows
+        # (still in cache when it reads them), where a whole layer's copy (35 MB for 16 real scenes) went out
+        # to memory and back
         pose = pose_act.reshape(-1, k, P)  # [n or u, k, P]
         out = torch.empty_like(xf)
         for s in range(0, n, _ROW_BLOCK):
@@ -489,9 +497,10 @@ class LocalAttentionLayer(nn.Module):
             any_valid = valid[s:e].any(dim=-1)
             mask = valid[s:e].clone()
             mask[:, 0] |= ~any_valid  # as in _factored_attention
-            pose_b = pose[s:e] if pose_rows is None else pose.index_select(0, pose_rows[s:e])  # [e - s, k, P]
+            # the kernels read a subset's pose rows where they lie (no copy of the block's [e - s, k, P])
+            pose_b, rows_b = (pose[s:e], None) if pose_rows is None else (pose, pose_rows[s:e])
             mixed, mix = neighbour_mix(q, projection.query_pose(q), kv, pose_b, flat[s:e], mask, 0.0, False,
-                                       self.cpu_kernels)
+                                       self.cpu_kernels, rows_b)
             attn = (mixed + projection.pose_value(mix)).reshape(e - s, D).mul_(any_valid[:, None].to(xb.dtype))
             # the residual sums and the FFN's ReLU ride along with the products (the same float operations)
             y = linear_add(self.out_proj, attn, xb)  # xb + out_proj(attn)

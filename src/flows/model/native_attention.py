@@ -17,35 +17,41 @@ from flows.model.softmax import softmax_lastdim
 KEYS, VALUES = 0, 1  # parts of a token's kv row [2, H, dh]
 
 
-def _check_index(flat: torch.Tensor, num_tokens: int) -> None:
-    # the kernels index the table with these rows unchecked: one bad index would read outside it
-    if flat.numel() == 0:
+def _check_rows(rows: torch.Tensor, num_rows: int, what: str) -> None:
+    # the kernels index with these rows unchecked: one bad index would read outside the tensor
+    if rows.numel() == 0:
         return
-    low, high = (int(v) for v in torch.aminmax(flat))
-    if low < 0 or high >= num_tokens:
-        raise ValueError(f"neighbour_mix: neighbour rows must lie in [0, {num_tokens}), got [{low}, {high}]")
+    low, high = (int(v) for v in torch.aminmax(rows))
+    if low < 0 or high >= num_rows:
+        raise ValueError(f"neighbour_mix: {what} must lie in [0, {num_rows}), got [{low}, {high}]")
 
 
-def _weights(q, q_pose, kv, pose, flat, mask) -> torch.Tensor:
+def _weights(q, q_pose, kv, pose, flat, mask, pose_rows=None) -> torch.Tensor:
     """softmax_j(q . k_j + q_pose . p_j) over the allowed neighbours (mask [n, k]): [n, H, k]."""
-    scores = ops.neighbour_scores(q, q_pose, kv, pose, flat, KEYS)
+    scores = ops.neighbour_scores(q, q_pose, kv, pose, flat, KEYS, mask, pose_rows)  # -inf where not allowed
     # torch's softmax: vectorised exp (a C loop of expf ran it at a third of the speed); contiguous for the kernels
-    return softmax_lastdim(scores.masked_fill_(~mask[:, None, :], float("-inf"))).contiguous()
+    return softmax_lastdim(scores).contiguous()
 
 
-def _prepare(q, q_pose, kv, pose, flat, mask):
+def _prepare(q, q_pose, kv, pose, flat, mask, pose_rows=None, strided_q_pose: bool = False):
     n, H, dh = q.shape
-    tensors = [t.contiguous() for t in (q, q_pose, kv.reshape(-1, 2, H, dh), pose)]
-    flat = flat.contiguous()
-    _check_index(flat, tensors[2].shape[0])
-    return (*tensors, flat, mask)
+    # q_pose of torch.einsum is a [H, n, P] product seen as [n, H, P]: the scores kernel reads it so (strided_q_pose)
+    q_pose = q_pose if strided_q_pose and q_pose.stride(-1) == 1 else q_pose.contiguous()
+    q, kv, pose = q.contiguous(), kv.reshape(-1, 2, H, dh).contiguous(), pose.contiguous()
+    flat, mask = flat.contiguous(), mask.contiguous()
+    _check_rows(flat, kv.shape[0], "neighbour rows")
+    if pose_rows is not None:
+        pose_rows = pose_rows.contiguous()
+        _check_rows(pose_rows, pose.shape[0], "pose rows")
+    return q, q_pose, kv, pose, flat, mask, pose_rows
 
 
-def mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, train: bool) -> tuple[torch.Tensor, torch.Tensor]:
+def mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, train: bool,
+                pose_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """neighbour_mix's values without autograd (see local_attention.neighbour_mix for the shapes)."""
-    q, q_pose, kv, pose, flat, mask = _prepare(q, q_pose, kv, pose, flat, mask)
-    dropped = dropout(_weights(q, q_pose, kv, pose, flat, mask), dropout_p, train)
-    return ops.neighbour_mix(dropped.contiguous(), kv, pose, flat, VALUES, train)
+    q, q_pose, kv, pose, flat, mask, pose_rows = _prepare(q, q_pose, kv, pose, flat, mask, pose_rows, True)
+    dropped = dropout(_weights(q, q_pose, kv, pose, flat, mask, pose_rows), dropout_p, train)
+    return ops.neighbour_mix(dropped.contiguous(), kv, pose, flat, VALUES, train, pose_rows)
 
 
 class NativeNeighbourMix(torch.autograd.Function):
@@ -54,7 +60,7 @@ class NativeNeighbourMix(torch.autograd.Function):
     @staticmethod
     def forward(ctx, q, q_pose, kv, pose, flat, mask, dropout_p: float):  # noqa: D102 (autograd.Function API)
         shape = kv.shape
-        q, q_pose, kv, pose, flat, mask = _prepare(q, q_pose, kv, pose, flat, mask)
+        q, q_pose, kv, pose, flat, mask, _ = _prepare(q, q_pose, kv, pose, flat, mask)
         weights = _weights(q, q_pose, kv, pose, flat, mask)
         train = dropout_p > 0.0
         dropped = dropout(weights, dropout_p, train).contiguous() if train else weights

@@ -41,16 +41,18 @@ _MIN_ROWS_PER_THREAD = 256
 
 _P, _I = ctypes.c_void_p, ctypes.c_int64
 _SIGNATURES = {
-    # a, b, b_stride, table, pose, flat, out, c0, c1, k, H, dh, P, part
-    "neighbour_scores": [_P, _P, _I, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I],
-    # w, table, pose, flat, out, mix, mix_stride, c0, c1, k, H, dh, P, part
-    "neighbour_mix": [_P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I],
+    # a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, c0, c1, k, H, dh, P, part
+    "neighbour_scores": [_P, _P, _I, _I, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I],
+    # w, table, pose, pose_rows, flat, out, mix, mix_stride, c0, c1, k, H, dh, P, part
+    "neighbour_mix": [_P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I],
     # w1, b1, b1_stride, w2, b2, b2_stride, grad_pose, c0, c1, k, H, P
     "neighbour_pose_grad": [_P, _P, _I, _P, _P, _I, _P, _I, _I, _I, _I, _I],
     # w, a, flat, table, c0, c1, k, H, dh, part
     "neighbour_scatter": [_P, _P, _P, _P, _I, _I, _I, _I, _I, _I],
     # x, weight, bias, r0, r1, C, eps, relu
     "layer_norm_relu": [_P, _P, _P, _I, _I, _I, ctypes.c_double, ctypes.c_int],
+    # x, shift, weight, bias, valid, pooled, s0, s1, P, C, eps, relu
+    "polyline_norm_relu": [_P, _P, _P, _P, _P, _P, _I, _I, _I, _I, ctypes.c_double, ctypes.c_int],
     # query, key, mask, index, valid, r0, r1, Lq, Lk, k (returns 0, or -1 when out of memory)
     "nearest_valid": [_P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
 }
@@ -161,6 +163,32 @@ def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = Tru
     return x
 
 
+def polyline_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, shift: torch.Tensor | None = None,
+                        valid: torch.Tensor | None = None) -> torch.Tensor | None:
+    """relu(norm(x + shift[..., None, :])) written into x [..., S, P, C] (no autograd; `takes_layer_norm` must hold;
+    shift [..., S, C] or None) -> with valid [..., S, P], the max over each polyline's valid elements [..., S, C]
+    (0 where none is: the polyline encoders' pool after a ReLU), else None."""
+    S, P, C = x.shape[-3:]
+    if not takes_layer_norm(norm, x):
+        raise ValueError(f"polyline_norm_relu_: needs a plain affine LayerNorm over the last axis ({C}) of a contiguous "
+                         f"CPU tensor of its dtype, got {norm} for {x.dtype}{tuple(x.shape)}")
+    if shift is not None and (shift.shape != (*x.shape[:-2], C) or shift.dtype != x.dtype):
+        raise ValueError(f"polyline_norm_relu_: shift must be {x.dtype}{(*x.shape[:-2], C)}, got "
+                         f"{shift.dtype}{tuple(shift.shape)}")
+    if valid is not None and (valid.shape != x.shape[:-1] or valid.dtype != torch.bool):
+        raise ValueError(f"polyline_norm_relu_: valid must be bool{tuple(x.shape[:-1])}, got {valid.dtype}{tuple(valid.shape)}")
+    polylines = x.numel() // (P * C) if C and P else 0
+    pooled = None if valid is None else x.new_empty(*x.shape[:-2], C)
+    # held in names: a pointer into a temporary freed before the call would be read after its free
+    weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
+    shift = None if shift is None else shift.contiguous()
+    valid = None if valid is None else valid.contiguous()
+    run("polyline_norm_relu", x.dtype, thread_ranges(polylines), ptr(x), None if shift is None else ptr(shift),
+        ptr(weight), ptr(bias), None if valid is None else ptr(valid), None if pooled is None else ptr(pooled),
+        after=(P, C, float(norm.eps), 1))
+    return pooled
+
+
 def nearest_valid(query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.Tensor,
                   k: int) -> tuple[torch.Tensor, torch.Tensor]:
     """local_attention.nearest_valid by the C kernel (`applies(query_xy, key_xy)` must hold): (index, valid).
@@ -190,5 +218,6 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel", "ptr",
+__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
+           "polyline_norm_relu_", "ptr",
            "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

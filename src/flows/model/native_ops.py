@@ -17,28 +17,33 @@ from flows.model import native_kernels as nk
 
 @torch.library.custom_op("flows::neighbour_scores", mutates_args=())
 def neighbour_scores(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
-                     part: int) -> torch.Tensor:
-    """a [n, H, dh], b [n, H, >= P], table [T, 2, H, dh], pose [n, k, P], flat [n, k] -> [n, H, k]:
-    a[c, h] . table[flat[c, j], part, h] + b[c, h, :P] . pose[c, j]."""
+                     part: int, mask: torch.Tensor | None = None, pose_rows: torch.Tensor | None = None) -> torch.Tensor:
+    """a [n, H, dh], b [n, H, >= P] (any strides of its first two axes), table [T, 2, H, dh], pose [n, k, P]
+    (with pose_rows [n]: [u, k, P], query c's features row pose_rows[c]), flat [n, k], mask [n, k] bool or None
+    -> [n, H, k]: a[c, h] . table[flat[c, j], part, h] + b[c, h, :P] . pose[c, j], -inf where mask is False."""
     n, H, dh = a.shape
     k, P = flat.shape[1], pose.shape[-1]
+    if b.stride(-1) != 1:
+        raise ValueError(f"neighbour_scores: b's last axis must be contiguous, got strides {b.stride()}")
     out = a.new_empty(n, H, k)
-    nk.run("neighbour_scores", a.dtype, nk.thread_ranges(n), nk.ptr(a), nk.ptr(b), b.shape[-1], nk.ptr(table),
-           nk.ptr(pose), nk.ptr(flat), nk.ptr(out), after=(k, H, dh, P, part))
+    nk.run("neighbour_scores", a.dtype, nk.thread_ranges(n), nk.ptr(a), b.data_ptr(), b.stride(0), b.stride(1),
+           nk.ptr(table), nk.ptr(pose), None if pose_rows is None else nk.ptr(pose_rows), nk.ptr(flat),
+           None if mask is None else nk.ptr(mask), nk.ptr(out), after=(k, H, dh, P, part))
     return out
 
 
 @torch.library.custom_op("flows::neighbour_mix", mutates_args=())
 def neighbour_mix(w: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor, part: int,
-                  with_sum: bool) -> tuple[torch.Tensor, torch.Tensor]:
+                  with_sum: bool, pose_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """w [n, H, k] -> (sum_j w_j table[flat[c, j], part] [n, H, dh], sum_j w_j pose[c, j] [n, H, P], with
-    sum_j w_j appended [n, H, P + 1] when with_sum)."""
+    sum_j w_j appended [n, H, P + 1] when with_sum); pose_rows as for neighbour_scores."""
     n, H, k = w.shape
     dh, P = table.shape[-1], pose.shape[-1]
     out = w.new_empty(n, H, dh)
     mix = w.new_empty(n, H, P + int(with_sum))
-    nk.run("neighbour_mix", w.dtype, nk.thread_ranges(n), nk.ptr(w), nk.ptr(table), nk.ptr(pose), nk.ptr(flat),
-           nk.ptr(out), nk.ptr(mix), mix.shape[-1], after=(k, H, dh, P, part))
+    nk.run("neighbour_mix", w.dtype, nk.thread_ranges(n), nk.ptr(w), nk.ptr(table), nk.ptr(pose),
+           None if pose_rows is None else nk.ptr(pose_rows), nk.ptr(flat), nk.ptr(out), nk.ptr(mix), mix.shape[-1],
+           after=(k, H, dh, P, part))
     return out, mix
 
 

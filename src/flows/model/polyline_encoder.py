@@ -51,10 +51,14 @@ class PooledConcatLinear(Linear):
 
     def forward_pooled(self, x: torch.Tensor, pooled: torch.Tensor) -> torch.Tensor:
         """x [..., P, H], pooled [..., H] -> [..., P, out]."""
+        elements, shift = self.pooled_parts(x, pooled)
+        return elements + shift[..., None, :]
+
+    def pooled_parts(self, x: torch.Tensor, pooled: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two terms of forward_pooled, W_x x [..., P, out] and W_p pooled + b [..., out], not yet summed."""
         hidden = x.shape[-1]
         w = self.weight
-        return (linear(x, w[:, :hidden], None, self.cpu_gemm)
-                + linear(pooled, w[:, hidden:], self.bias, self.cpu_gemm)[..., None, :])
+        return linear(x, w[:, :hidden], None, self.cpu_gemm), linear(pooled, w[:, hidden:], self.bias, self.cpu_gemm)
 
 
 def _point_layer(in_dim: int, out_dim: int, linear: type[Linear] = Linear) -> nn.Module:
@@ -110,32 +114,36 @@ class PolylineEncoder(nn.Module):
 
     def _infer(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """forward's values without autograd, in place where nothing reads the overwritten tensor again."""
+        native = self.cpu_kernels == "native"
         keep = valid[..., None].to(x.dtype)  # [B, S, P, 1]
 
-        def pool(x: torch.Tensor) -> torch.Tensor:
-            # every point layer ends in a ReLU: with x >= 0, zeroing the padding leaves the max over the
-            # valid elements (0 where none is), as masked_max; mul_ by a 0/1 mask vectorises, a
-            # broadcast masked_fill does not (~10x slower on CPU)
-            return x.mul_(keep).amax(dim=-2)  # [B, S, H]
-
-        native = self.cpu_kernels == "native"
-
-        def norm_relu(norm: nn.Module, x: torch.Tensor) -> torch.Tensor:
-            # in place by the C kernel: torch's LayerNorm over 64 channels ran at ~1/10 of an elementwise op
+        def norm_relu(norm: nn.Module, x: torch.Tensor, shift: torch.Tensor | None = None,
+                      pool: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+            """relu(norm(x + shift[..., None, :])) [B, S, P, H], in x where it can, and with pool its max over the
+            valid elements [B, S, H] (masked_max: every point layer ends in a ReLU, so with x >= 0 the padding at 0
+            leaves the max over the valid elements, 0 where none is)."""
             if native and native_kernels.takes_layer_norm(norm, x):
-                return native_kernels.layer_norm_relu_(x, norm)
-            return torch.relu_(norm(x))
+                # the C kernel: the sum, the norm (torch's LayerNorm over 64 channels ran at ~1/10 of an
+                # elementwise op) and the pool in one pass over each polyline, its rows still in cache
+                return x, native_kernels.polyline_norm_relu_(x, norm, shift, valid if pool else None)
+            if shift is not None:
+                x = x.add_(shift[..., None, :])
+            x = torch.relu_(norm(x))
+            # mul_ by a 0/1 mask vectorises, a broadcast masked_fill does not (~10x slower on CPU)
+            return x, x.mul_(keep).amax(dim=-2) if pool else None
 
-        def point_layers(layers: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-            for product, norm, _ in layers:  # Linear, LayerNorm, ReLU (_point_layer)
-                x = norm_relu(norm, product(x))
-            return x
+        def point_layers(layers: nn.Sequential, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+            pooled = None
+            for i, (product, norm, _) in enumerate(layers):  # Linear, LayerNorm, ReLU (_point_layer)
+                x, pooled = norm_relu(norm, product(x), pool=i == len(layers) - 1)
+            return x, pooled
 
-        x = point_layers(self.pre, x)  # [B, S, P, H]
+        x, pooled = point_layers(self.pre, x)  # [B, S, P, H], [B, S, H]
         if len(self.post) > 0:
             first = self.post[0]
-            x = norm_relu(first[1], first[0].forward_pooled(x, pool(x)))
-            x = point_layers(self.post[1:], x)
+            x, pooled = norm_relu(first[1], *first[0].pooled_parts(x, pooled), pool=len(self.post) == 1)
+            if len(self.post) > 1:
+                x, pooled = point_layers(self.post[1:], x)
         first, _, last = self.out  # Linear, ReLU, Linear
-        token = last(linear_relu(first, pool(x)))  # [B, S, out_dim]
+        token = last(linear_relu(first, pooled))  # [B, S, out_dim]
         return token.mul_(valid.any(dim=-1, keepdim=True).to(token.dtype))

@@ -13,7 +13,7 @@ static inline void NAME(normalise)(REAL *restrict row, REAL mean, REAL rstd, con
 #pragma omp simd
         for (int64_t i = 0; i < C; ++i) {
             const REAL y = (row[i] - mean) * rstd * weight[i] + bias[i];
-            row[i] = y > 0 ? y : 0;
+            row[i] = y < 0 ? 0 : y;  /* a NaN stays NaN, as torch.relu keeps it */
         }
     } else {
 #pragma omp simd
@@ -52,5 +52,38 @@ void NAME(layer_norm_relu)(REAL *restrict x, const REAL *restrict weight, const 
 #pragma omp simd reduction(+ : sq)
         for (int64_t i = 0; i < C; ++i) sq += (row[i] - mean) * (row[i] - mean);
         NAME(normalise)(row, mean, (REAL)1 / SQRT(sq * inv_c + (REAL)eps), weight, bias, C, relu);
+    }
+}
+
+/* The polyline encoders' point layer after its product, for polylines [s0, s1) of x [S, P, C] in place: each row
+ * of polyline s gets shift[s, :] added (shift [S, C]; NULL: none), then layer_norm_relu; with pooled [S, C], also
+ * pooled[s, :] = the max over the rows p of s with valid[s, p] (valid [S, P] of 0 / 1 bytes), 0 where none is
+ * (the maximum of the rows with the padding at 0, as relu makes every row >= 0; a NaN stays). A polyline's rows
+ * are still in L1 when they are pooled. */
+void NAME(polyline_norm_relu)(REAL *restrict x, const REAL *restrict shift, const REAL *restrict weight,
+                              const REAL *restrict bias, const uint8_t *restrict valid, REAL *restrict pooled,
+                              int64_t s0, int64_t s1, int64_t P, int64_t C, double eps, int relu) {
+    for (int64_t s = s0; s < s1; ++s) {
+        REAL *xs = x + s * P * C;
+        if (shift) {
+            const REAL *sh = shift + s * C;
+            for (int64_t r = 0; r < P; ++r) {
+                REAL *row = xs + r * C;
+#pragma omp simd
+                for (int64_t i = 0; i < C; ++i) row[i] += sh[i];
+            }
+        }
+        NAME(layer_norm_relu)(xs, weight, bias, 0, P, C, eps, relu);
+        if (pooled) {
+            REAL *m = pooled + s * C;
+            const uint8_t *vs = valid + s * P;
+            for (int64_t i = 0; i < C; ++i) m[i] = 0;
+            for (int64_t r = 0; r < P; ++r) {
+                if (!vs[r]) continue;
+                const REAL *row = xs + r * C;
+#pragma omp simd
+                for (int64_t i = 0; i < C; ++i) m[i] = (row[i] > m[i] || row[i] != row[i]) ? row[i] : m[i];
+            }
+        }
     }
 }

@@ -1,5 +1,6 @@
 /* The factored local attention's per-neighbour work (flows.model.native_kernels), float32 and float64 (C11 with the GCC / clang
  * vector extensions). */
+#include <math.h>
 #include <stdint.h>
 #if defined(__AVX__)
 #include <immintrin.h>

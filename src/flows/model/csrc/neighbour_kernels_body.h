@@ -34,19 +34,21 @@ static inline void NAME(sum4)(VEC v0, VEC v1, VEC v2, VEC v3, REAL *out) {
 #endif
 }
 
-/* out[c, h, j] = a[c, h, :] . table[flat[c, j], part, h, :] + b[c, h, :P] . pose[c, j, :]
- * a [n, H, dh], b rows of b_stride >= P floats ([n, H, b_stride]), out [n, H, k].
+/* out[c, h, j] = a[c, h, :] . table[flat[c, j], part, h, :] + b[c, h, :P] . pose[r_c, j, :], or -inf where
+ * mask[c, j] is 0 (mask [n, k] of 0 / 1 bytes; NULL: none is)
+ * a [n, H, dh], b[c, h, :] at b + c * b_token + h * b_head (P floats each: [n, H, >= P] or a [H, n, P] transposed),
+ * pose [., k, P] with r_c = pose_rows[c] (NULL: c), out [n, H, k].
  * Four neighbours at a time: four independent sums per pass over a row keep the FMA units busy
  * (one dot product at a time waits on its own additions), each a vector of partial sums through
  * both products, reduced once. */
-void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_stride,
-                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict flat,
-                            REAL *restrict out, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh,
-                            int64_t P, int64_t part) {
+void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
+                            int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
     const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
     const int64_t dv = dh - dh % VLEN, pv = P - P % VLEN;
     for (int64_t c = c0; c < c1; ++c) {
-        const REAL *ac = a + c * H * dh, *bc = b + c * H * b_stride, *pc = pose + c * k * P;
+        const REAL *ac = a + c * H * dh, *bc = b + c * b_token, *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
         const int64_t *fc = flat + c * k;
         REAL *oc = out + c * H * k;
         int64_t j = 0;
@@ -55,7 +57,7 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
             const REAL *r2 = table + fc[j + 2] * row_stride + part_offset, *r3 = table + fc[j + 3] * row_stride + part_offset;
             const REAL *p0 = pc + j * P, *p1 = p0 + P, *p2 = p1 + P, *p3 = p2 + P;
             for (int64_t h = 0; h < H; ++h) {
-                const REAL *x = ac + h * dh, *bh = bc + h * b_stride;
+                const REAL *x = ac + h * dh, *bh = bc + h * b_head;
                 const int64_t o = h * dh;
                 VEC v0 = {0}, v1 = {0}, v2 = {0}, v3 = {0};
                 for (int64_t d = 0; d < dv; d += VLEN) {
@@ -86,7 +88,7 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
         for (; j < k; ++j) {
             const REAL *row = table + fc[j] * row_stride + part_offset, *pj = pc + j * P;
             for (int64_t h = 0; h < H; ++h) {
-                const REAL *x = ac + h * dh, *y = row + h * dh, *bh = bc + h * b_stride;
+                const REAL *x = ac + h * dh, *y = row + h * dh, *bh = bc + h * b_head;
                 REAL acc = 0;
 #pragma omp simd reduction(+ : acc)
                 for (int64_t d = 0; d < dh; ++d) acc += x[d] * y[d];
@@ -94,6 +96,12 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
                 for (int64_t p = 0; p < P; ++p) acc += bh[p] * pj[p];
                 oc[h * k + j] = acc;
             }
+        }
+        if (mask) {
+            const uint8_t *mc = mask + c * k;
+            for (int64_t j = 0; j < k; ++j)
+                if (!mc[j])
+                    for (int64_t h = 0; h < H; ++h) oc[h * k + j] = -(REAL)INFINITY;
         }
     }
 }
@@ -129,16 +137,17 @@ static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restr
 }
 
 /* out[c, h, :] = sum_j w[c, h, j] table[flat[c, j], part, h, :]      out [n, H, dh]
- * mix[c, h, :P] = sum_j w[c, h, j] pose[c, j, :], and with mix_stride = P + 1 also
+ * mix[c, h, :P] = sum_j w[c, h, j] pose[r_c, j, :], and with mix_stride = P + 1 also
  * mix[c, h, P] = sum_j w[c, h, j]                                     mix [n, H, mix_stride]
- * w [n, H, k]. */
+ * w [n, H, k], pose [., k, P] with r_c = pose_rows[c] (NULL: c). */
 void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
-                         const int64_t *restrict flat, REAL *restrict out, REAL *restrict mix, int64_t mix_stride,
-                         int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+                         const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
+                         REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
+                         int64_t dh, int64_t P, int64_t part) {
     const int64_t row_stride = 2 * H * dh;
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c) {
-        const REAL *wc = w + c * H * k, *pc = pose + c * k * P;
+        const REAL *wc = w + c * H * k, *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
         REAL *oc = out + c * H * dh, *mc = mix + c * H * mix_stride;
         for (int64_t j = 0; j < k; ++j) offset[j] = flat[c * k + j] * row_stride;
         for (int64_t h = 0; h < H; ++h) {
