@@ -146,6 +146,38 @@ def test_pose_rows_with_autograd_take_the_gathered_rows():
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("k", [16, 12, 5])  # whole vectors of exp, and tails of one
+def test_the_one_pass_kernel_weighs_by_the_softmax_of_the_scores(dtype, k):
+    """Inference runs scores, softmax and weighted sums in one kernel (neighbour_attend) with its own exp: with
+    value rows that are unit vectors (token j's value e_j in every head) its output is the weights themselves,
+    which must be torch's softmax of the scores kernel's scores to a few ulp, 0 where the mask forbids, over
+    scores spread wide enough to underflow exp."""
+    from flows.model import native_ops
+
+    n, H, P = 64, 3, 8
+    g = torch.Generator().manual_seed(11)
+    q = (torch.randn(n, H, k, generator=g) * 6).to(dtype)  # dh = k
+    q_pose = torch.randn(n, H, P, generator=g).to(dtype)
+    table = torch.zeros(k, 2, H, k, dtype=dtype)
+    table[:, 0] = torch.randn(k, H, k, generator=g).to(dtype) * 4  # keys
+    table[:, 1] = torch.eye(k, dtype=dtype)[:, None, :]  # values: token j's is e_j
+    pose = torch.randn(n, k, P, generator=g).to(dtype)
+    flat = torch.arange(k).expand(n, k).contiguous()
+    mask = torch.rand(n, k, generator=g) > 0.3
+    mask[:, 0] = True
+    with torch.no_grad():
+        scores = native_ops.neighbour_scores(q, q_pose, table, pose, flat, 0, mask)
+        want = torch.softmax(scores, dim=-1)  # [n, H, k]: the same roundings of score - max
+        out, mix = native_ops.neighbour_attend(q, q_pose, table, pose, flat, mask)
+    assert float(scores.masked_fill(~mask[:, None], 0).abs().max()) > 90  # exp's range, underflow included
+    assert torch.equal(out.masked_select(~mask[:, None]), torch.zeros_like(out.masked_select(~mask[:, None])))
+    tol = dict(atol=1e-37, rtol=1e-6) if dtype == torch.float32 else dict(atol=1e-300, rtol=1e-14)  # ~8 ulp
+    torch.testing.assert_close(out, want, **tol)
+    torch.testing.assert_close(mix, torch.einsum("nhj,njp->nhp", want, pose), atol=1e-5 if dtype == torch.float32
+                               else 1e-12, rtol=1e-5)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("threads", [1, 2])
 def test_polyline_norm_relu_adds_the_shift_normalises_and_pools_the_valid_elements(dtype, threads, monkeypatch):
     g = torch.Generator().manual_seed(8)
@@ -291,6 +323,9 @@ def test_flop_counter_counts_the_native_core_as_the_torch_core(monkeypatch):
         counts[impl] = forward.get_total_flops(), backward.get_total_flops()
     products = 2 * n * H * k * (dh + P)  # the scores, and the weighted sums of values and poses
     assert counts["torch"][0] == counts["native"][0] == 2 * products
+    with torch.no_grad(), FlopCounterMode(display=False) as one_pass:  # inference's one kernel (neighbour_attend)
+        local_attention.neighbour_mix(*tensors, flat, mask, cpu_kernels="native")
+    assert one_pass.get_total_flops() == 2 * products
     assert counts["native"][1] == counts["torch"][1] + 2 * 2 * n * H * k * dh
 
 

@@ -50,6 +50,8 @@ def mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p: float, train: bool,
                 pose_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """neighbour_mix's values without autograd (see local_attention.neighbour_mix for the shapes)."""
     q, q_pose, kv, pose, flat, mask, pose_rows = _prepare(q, q_pose, kv, pose, flat, mask, pose_rows, True)
+    if not train:  # no dropout between: scores, softmax and weighted sums in one pass per query
+        return ops.neighbour_attend(q, q_pose, kv, pose, flat, mask, pose_rows)
     dropped = dropout(_weights(q, q_pose, kv, pose, flat, mask, pose_rows), dropout_p, train)
     return ops.neighbour_mix(dropped.contiguous(), kv, pose, flat, VALUES, train, pose_rows)
 

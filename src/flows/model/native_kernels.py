@@ -45,6 +45,8 @@ _SIGNATURES = {
     "neighbour_scores": [_P, _P, _I, _I, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I],
     # w, table, pose, pose_rows, flat, out, mix, mix_stride, c0, c1, k, H, dh, P, part
     "neighbour_mix": [_P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I, _I, _I],
+    # a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, mix, c0, c1, k, H, dh, P
+    "neighbour_attend": [_P, _P, _I, _I, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I, _I],
     # w1, b1, b1_stride, w2, b2, b2_stride, grad_pose, c0, c1, k, H, P
     "neighbour_pose_grad": [_P, _P, _I, _P, _P, _I, _P, _I, _I, _I, _I, _I],
     # w, a, flat, table, c0, c1, k, H, dh, part

@@ -47,6 +47,23 @@ def neighbour_mix(w: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat
     return out, mix
 
 
+@torch.library.custom_op("flows::neighbour_attend", mutates_args=())
+def neighbour_attend(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
+                     mask: torch.Tensor, pose_rows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """neighbour_scores (keys), the softmax over the allowed neighbours and neighbour_mix (values) in one pass per
+    query (inference without dropout): the inputs of neighbour_scores -> (sum_j w_j v_j [n, H, dh],
+    sum_j w_j p_j [n, H, P])."""
+    n, H, dh = a.shape
+    k, P = flat.shape[1], pose.shape[-1]
+    if b.stride(-1) != 1:
+        raise ValueError(f"neighbour_attend: b's last axis must be contiguous, got strides {b.stride()}")
+    out, mix = a.new_empty(n, H, dh), a.new_empty(n, H, P)
+    nk.run("neighbour_attend", a.dtype, nk.thread_ranges(n), nk.ptr(a), b.data_ptr(), b.stride(0), b.stride(1),
+           nk.ptr(table), nk.ptr(pose), None if pose_rows is None else nk.ptr(pose_rows), nk.ptr(flat), nk.ptr(mask),
+           nk.ptr(out), nk.ptr(mix), after=(k, H, dh, P))
+    return out, mix
+
+
 @torch.library.custom_op("flows::neighbour_pose_grad", mutates_args=())
 def neighbour_pose_grad(w1: torch.Tensor, b1: torch.Tensor, w2: torch.Tensor, b2: torch.Tensor, P: int) -> torch.Tensor:
     """w1, w2 [n, H, k], b1, b2 [n, H, >= P] -> [n, k, P]: sum_h w1[c, h, j] b1[c, h, :P] + w2[c, h, j] b2[c, h, :P]."""
@@ -89,6 +106,12 @@ def _mix_flops(w_shape, table_shape, pose_shape, *args, out_shape=None, **kwargs
     return 2 * n * H * k * (table_shape[-1] + pose_shape[-1])
 
 
+@register_flop_formula(torch.ops.flows.neighbour_attend)
+def _attend_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
+    n, H, dh = a_shape
+    return 2 * 2 * n * H * flat_shape[1] * (dh + pose_shape[-1])  # the scores' products and the weighted sums'
+
+
 @register_flop_formula(torch.ops.flows.neighbour_pose_grad)
 def _pose_grad_flops(w1_shape, b1_shape, w2_shape, b2_shape, P, *args, out_shape=None, **kwargs) -> int:
     n, H, k = w1_shape
@@ -101,4 +124,4 @@ def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) ->
     return 2 * 2 * n * H * k * a_key_shape[-1]
 
 
-__all__ = ["neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores"]
+__all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores"]

@@ -41,16 +41,15 @@ static inline void NAME(sum4)(VEC v0, VEC v1, VEC v2, VEC v3, REAL *out) {
  * Four neighbours at a time: four independent sums per pass over a row keep the FMA units busy
  * (one dot product at a time waits on its own additions), each a vector of partial sums through
  * both products, reduced once. */
-void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
-                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
-                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
-                            int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+/* one query's scores [H, k] (oc) from its a [H, dh] (ac), b rows (bc, b_head apart), pose [k, P] (pc), neighbour
+ * rows fc [k] and mask mc [k] (NULL: none) */
+static inline void NAME(query_scores)(const REAL *restrict ac, const REAL *restrict bc, int64_t b_head,
+                                      const REAL *restrict table, const REAL *restrict pc, const int64_t *restrict fc,
+                                      const uint8_t *restrict mc, REAL *restrict oc, int64_t k, int64_t H, int64_t dh,
+                                      int64_t P, int64_t part) {
     const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
     const int64_t dv = dh - dh % VLEN, pv = P - P % VLEN;
-    for (int64_t c = c0; c < c1; ++c) {
-        const REAL *ac = a + c * H * dh, *bc = b + c * b_token, *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
-        const int64_t *fc = flat + c * k;
-        REAL *oc = out + c * H * k;
+    {
         int64_t j = 0;
         for (; j + 4 <= k; j += 4) {
             const REAL *r0 = table + fc[j] * row_stride + part_offset, *r1 = table + fc[j + 1] * row_stride + part_offset;
@@ -97,13 +96,21 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
                 oc[h * k + j] = acc;
             }
         }
-        if (mask) {
-            const uint8_t *mc = mask + c * k;
+        if (mc) {
             for (int64_t j = 0; j < k; ++j)
                 if (!mc[j])
                     for (int64_t h = 0; h < H; ++h) oc[h * k + j] = -(REAL)INFINITY;
         }
     }
+}
+
+void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
+                            int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+    for (int64_t c = c0; c < c1; ++c)
+        NAME(query_scores)(a + c * H * dh, b + c * b_token, b_head, table, pose + (pose_rows ? pose_rows[c] : c) * k * P,
+                           flat + c * k, mask ? mask + c * k : 0, out + c * H * k, k, H, dh, P, part);
 }
 
 /* out[i] = sum_j w[j] src_j[i] for i in [i0, i0 + width * VLEN), src_j = base + offset[j] (offset NULL:
@@ -140,27 +147,68 @@ static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restr
  * mix[c, h, :P] = sum_j w[c, h, j] pose[r_c, j, :], and with mix_stride = P + 1 also
  * mix[c, h, P] = sum_j w[c, h, j]                                     mix [n, H, mix_stride]
  * w [n, H, k], pose [., k, P] with r_c = pose_rows[c] (NULL: c). */
+/* one query's weighted sums from its weights wc [H, k], pose [k, P] (pc) and neighbour rows fc [k] into oc [H, dh]
+ * and mc [H, mix_stride]; offset: scratch of k */
+static inline void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict table, const REAL *restrict pc,
+                                   const int64_t *restrict fc, int64_t *restrict offset, REAL *restrict oc,
+                                   REAL *restrict mc, int64_t mix_stride, int64_t k, int64_t H, int64_t dh, int64_t P,
+                                   int64_t part) {
+    const int64_t row_stride = 2 * H * dh;
+    for (int64_t j = 0; j < k; ++j) offset[j] = fc[j] * row_stride;
+    for (int64_t h = 0; h < H; ++h) {
+        const REAL *wh = wc + h * k;
+        REAL *m = mc + h * mix_stride;
+        NAME(weighted_rows)(wh, table + (part * H + h) * dh, offset, 0, k, dh, oc + h * dh);
+        NAME(weighted_rows)(wh, pc, 0, P, k, P, m);
+        if (mix_stride > P) {
+            REAL total = 0;
+            for (int64_t j = 0; j < k; ++j) total += wh[j];
+            m[P] = total;
+        }
+    }
+}
+
 void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
                          const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
                          REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
                          int64_t dh, int64_t P, int64_t part) {
-    const int64_t row_stride = 2 * H * dh;
+    int64_t offset[k];
+    for (int64_t c = c0; c < c1; ++c)
+        NAME(query_mix)(w + c * H * k, table, pose + (pose_rows ? pose_rows[c] : c) * k * P, flat + c * k, offset,
+                        out + c * H * dh, mix + c * H * mix_stride, mix_stride, k, H, dh, P, part);
+}
+
+/* x[j] = softmax_j(x[j]) over one row of k scores, -inf for a neighbour not allowed (weight 0); the largest score
+ * is subtracted first, as torch's softmax does, so exp never overflows. A row without an allowed neighbour gives
+ * NaN weights, as torch's. */
+static inline void NAME(softmax_row)(REAL *restrict x, int64_t k) {
+    REAL top = x[0];
+    for (int64_t j = 1; j < k; ++j) top = x[j] > top ? x[j] : top;
+    for (int64_t j = 0; j < k; ++j) x[j] -= top;
+    NAME(exp_row)(x, k);
+    REAL total = 0;
+    for (int64_t j = 0; j < k; ++j) total += x[j];
+    const REAL inv = (REAL)1 / total;
+    for (int64_t j = 0; j < k; ++j) x[j] *= inv;
+}
+
+/* neighbour_scores (part 0, the keys), the softmax over each query's allowed neighbours and neighbour_mix (part 1,
+ * the values) in one pass per query, for inference without dropout: out [n, H, dh], mix [n, H, P]. A query's
+ * pose rows (4 KiB at the paper's sizes) and its neighbours' key / value rows are read once, while they are in
+ * cache, where the two kernels read each twice (every layer streams the shared pose features, tens of MB).
+ * The weights differ from torch's softmax in the last bits of exp (NAME(exp_row)). */
+void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
+                            REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
+    REAL w[H * k];
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c) {
-        const REAL *wc = w + c * H * k, *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
-        REAL *oc = out + c * H * dh, *mc = mix + c * H * mix_stride;
-        for (int64_t j = 0; j < k; ++j) offset[j] = flat[c * k + j] * row_stride;
-        for (int64_t h = 0; h < H; ++h) {
-            const REAL *wh = wc + h * k;
-            REAL *m = mc + h * mix_stride;
-            NAME(weighted_rows)(wh, table + (part * H + h) * dh, offset, 0, k, dh, oc + h * dh);
-            NAME(weighted_rows)(wh, pc, 0, P, k, P, m);
-            if (mix_stride > P) {
-                REAL total = 0;
-                for (int64_t j = 0; j < k; ++j) total += wh[j];
-                m[P] = total;
-            }
-        }
+        const REAL *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
+        NAME(query_scores)(a + c * H * dh, b + c * b_token, b_head, table, pc, flat + c * k, mask ? mask + c * k : 0,
+                           w, k, H, dh, P, 0);
+        for (int64_t h = 0; h < H; ++h) NAME(softmax_row)(w + h * k, k);
+        NAME(query_mix)(w, table, pc, flat + c * k, offset, out + c * H * dh, mix + c * H * P, P, k, H, dh, P, 1);
     }
 }
 
