@@ -75,6 +75,10 @@ class StackedPoseProjection(StackedLinear):
         value = value + (b_value if weight_sum is None else weight_sum.reshape(G, -1, H, 1) * b_value)
         return value.reshape(n, H, -1)
 
+    def add_pose_value_(self, out: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
+        """out + pose_value(mix) written into out [G * n', H, dh], as PoseProjection.add_pose_value_."""
+        return out.add_(self.pose_value(mix))
+
 
 class StackedKeyValueProjection(StackedPoseProjection):
     """G KeyValueProjection layers: StackedPoseProjection's products and the key bias term q . b_k per block."""

@@ -358,6 +358,14 @@ class PoseProjection(Linear):
         value = torch.einsum("nhp,hdp->nhd", mix, w_value)
         return value + (b_value if weight_sum is None else weight_sum * b_value)
 
+    def add_pose_value_(self, out: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
+        """out + pose_value(mix) written into out [n, H, dh] (no autograd): the same sums, the bias joining the
+        product first, without the two fresh tensors."""
+        _, H, P = mix.shape
+        D = self.out_features // 2
+        value = torch.einsum("nhp,hdp->nhd", mix, self.weight[D:].reshape(H, D // H, P))  # a fresh product
+        return out.add_(value.add_(self.bias[D:].reshape(1, H, D // H)))
+
 
 class LocalAttentionLayer(nn.Module):
     """Pre-norm transformer layer where each token attends to its k nearest valid tokens.
@@ -493,7 +501,7 @@ class LocalAttentionLayer(nn.Module):
         for s in range(0, n, _ROW_BLOCK):
             e = min(n, s + _ROW_BLOCK)
             xb = xf[s:e]
-            q = (self.q_proj(self.norm_attn(xb)) * (1.0 / math.sqrt(dh))).reshape(e - s, H, dh)
+            q = self.q_proj(self.norm_attn(xb)).mul_(1.0 / math.sqrt(dh)).reshape(e - s, H, dh)
             any_valid = valid[s:e].any(dim=-1)
             mask = valid[s:e].clone()
             mask[:, 0] |= ~any_valid  # as in _factored_attention
@@ -501,7 +509,9 @@ class LocalAttentionLayer(nn.Module):
             pose_b, rows_b = (pose[s:e], None) if pose_rows is None else (pose, pose_rows[s:e])
             mixed, mix = neighbour_mix(q, projection.query_pose(q), kv, pose_b, flat[s:e], mask, 0.0, False,
                                        self.cpu_kernels, rows_b)
-            attn = (mixed + projection.pose_value(mix)).reshape(e - s, D).mul_(any_valid[:, None].to(xb.dtype))
+            attn = projection.add_pose_value_(mixed, mix).reshape(e - s, D)  # mixed + pose_value(mix)
+            if not bool(any_valid.all()):  # a packed token always has itself for a neighbour: no pass then
+                attn.mul_(any_valid[:, None].to(xb.dtype))
             # the residual sums and the FFN's ReLU ride along with the products (the same float operations)
             y = linear_add(self.out_proj, attn, xb)  # xb + out_proj(attn)
             first, _, _, last = self.ffn  # Linear, ReLUDropout (a ReLU: no dropout runs here), Identity, Linear

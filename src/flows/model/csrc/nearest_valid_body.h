@@ -38,23 +38,30 @@ int NAME(nearest_valid)(const REAL *restrict query, const REAL *restrict key, co
                         int64_t Lk, int64_t k) {
     const size_t n = (size_t)(Lk > 0 ? Lk : 1);
     REAL *d2 = malloc(sizeof(REAL) * n);
+    REAL *kx = malloc(sizeof(REAL) * n), *ky = malloc(sizeof(REAL) * n), *penalty = malloc(sizeof(REAL) * n);
     uint8_t *seeded = calloc(n, 1);
     REAL *best_d = malloc(sizeof(REAL) * (size_t)k);
     int64_t *best_i = malloc(sizeof(int64_t) * (size_t)k);
     int64_t *seed = malloc(sizeof(int64_t) * (size_t)k);
-    int status = (d2 && seeded && best_d && best_i && seed) ? 0 : -1;
-    int64_t seeds = 0, seed_scene = -1;
+    int status = (d2 && kx && ky && penalty && seeded && best_d && best_i && seed) ? 0 : -1;
+    int64_t seeds = 0, seed_scene = -1, key_scene = -1;
     for (int64_t r = r0; r < r1 && status == 0; ++r) {
         const int64_t b = r / Lq;
         const REAL qx = query[2 * r], qy = query[2 * r + 1];
-        const REAL *kb = key + 2 * b * Lk;
-        const uint8_t *mb = mask + b * Lk;
+        if (key_scene != b) {
+            /* the scene's keys as x, y and 0 / inf rows once: (x, y) pairs and mask bytes made the distances a
+             * loop of shuffles, these a loop of plain vector arithmetic */
+            const REAL *kb = key + 2 * b * Lk;
+            const uint8_t *mb = mask + b * Lk;
+            for (int64_t j = 0; j < Lk; ++j) kx[j] = kb[2 * j], ky[j] = kb[2 * j + 1], penalty[j] = mb[j] ? 0 : INFINITY;
+            key_scene = b;
+        }
 #pragma omp simd
         for (int64_t j = 0; j < Lk; ++j) {
-            const REAL dx = qx - kb[2 * j], dy = qy - kb[2 * j + 1];
+            const REAL dx = qx - kx[j], dy = qy - ky[j];
             const REAL dxx = dx * dx, dyy = dy * dy;  /* two roundings, then the sum's: as torch */
-            const REAL sum = dxx + dyy;  /* unconditional: a select of two values vectorises, a conditional add does not */
-            d2[j] = mb[j] ? sum : (REAL)INFINITY;
+            /* + 0 leaves the sum as it is (>= 0), + inf marks a masked key (a NaN sum stays NaN: no key either) */
+            d2[j] = (dxx + dyy) + penalty[j];
         }
         int64_t count = 0;
         if (seed_scene != b) seeds = 0;  /* the previous row's keys are another scene's */
@@ -84,6 +91,9 @@ int NAME(nearest_valid)(const REAL *restrict query, const REAL *restrict key, co
         seed_scene = b;
     }
     free(d2);
+    free(kx);
+    free(ky);
+    free(penalty);
     free(seeded);
     free(best_d);
     free(best_i);
