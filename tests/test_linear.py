@@ -237,3 +237,41 @@ def test_forward_add_equals_the_residual_sum(bias, monkeypatch):
     assert torch.equal(linear_add(plain, x, other), other + plain(x))
     with pytest.raises(ValueError, match="relu and add are separate post-ops"):
         linear(x, layer.weight, layer.bias, "onednn", relu=True, add=other)
+
+
+@needs_onednn
+@pytest.mark.skipif(not linear_mod._REORDER, reason="this torch build cannot reorder oneDNN weights")
+def test_packed_weight_gives_the_same_values_and_follows_every_change_of_the_weight():
+    """Without autograd a Linear hands oneDNN its weight packed once into oneDNN's layout: the same values bit for
+    bit as the plain weight (one row keeps the plain one), remade when the weight changes in place, by a loaded
+    state dict or a move; never in a deepcopy or a pickle (an opaque tensor), and never with autograd."""
+    import copy
+    import io
+
+    torch.manual_seed(0)
+    layer = Linear(96, 160)
+    plain = lambda x: linear(x, layer.weight, layer.bias, "onednn")  # noqa: E731 (the unpacked product)
+    with torch.no_grad():
+        for rows in (1, 2, 37, 2048):
+            x = torch.randn(rows, 96)
+            assert torch.equal(layer(x), plain(x)), rows
+            assert torch.equal(layer.forward_relu(x), torch.relu(plain(x)))
+        packed = layer.packed_weight()
+        assert packed.is_mkldnn and layer.packed_weight() is packed  # made once
+        x = torch.randn(300, 96)
+        layer.weight.mul_(2.0)  # an optimizer step or an EMA update: in place
+        assert layer.packed_weight() is not packed
+        torch.testing.assert_close(layer(x), F.linear(x, layer.weight, layer.bias), rtol=1e-5, atol=1e-4)
+        assert torch.equal(layer(x), plain(x))
+        other = Linear(96, 160)
+        layer.load_state_dict(other.state_dict())
+        assert torch.equal(layer(x), other(x))
+        twin = copy.deepcopy(layer)
+        assert "_packed" not in twin.__dict__ and torch.equal(twin(x), layer(x))
+        buffer = io.BytesIO()
+        torch.save(layer, buffer)  # a whole module, as some users save one
+        buffer.seek(0)
+        assert torch.equal(torch.load(buffer, weights_only=False)(x), layer(x))
+    x = torch.randn(300, 96, requires_grad=True)
+    layer(x).sum().backward()  # with autograd: the plain weight and its gradient
+    assert layer.weight.grad is not None and x.grad is not None

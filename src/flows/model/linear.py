@@ -13,16 +13,25 @@ products under `ONEDNN_MIN_FLOPS` take `F.linear` whatever the setting.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.autograd.function import once_differentiable
 
 CPU_GEMMS = ("onednn", "blas")
-# oneDNN's call costs ~17 us more than MKL's before any arithmetic (no prepacked weights here):
+# oneDNN's call costs ~17 us more than MKL's before any arithmetic (with the plain weight):
 # products under ~4 MFLOP ran faster through F.linear (1 thread; 8 x 256 x 1024 and
 # 512 x 64 x 64 were the first to gain), so smaller layers keep the BLAS whatever `cpu_gemm` says.
 ONEDNN_MIN_FLOPS = 1 << 22
+# Without autograd a Linear hands oneDNN its weight reordered once into oneDNN's blocked layout for products of
+# many rows (`torch.ops.mkldnn._reorder_linear_weight`, what inductor's frozen graphs pass): each call otherwise
+# reorders the weight first. 3-7 % off the encoder's products at 2048 rows (up to 25 % for the FFN's first), the
+# same values bit for bit from 2 rows on; a single row takes another kernel with the packed layout (another
+# summation order), so it keeps the plain weight.
+PACKED_ROWS = 2048  # the row count oneDNN is told to lay the weight out for
+PACKED_MIN_ROWS = 2
 
 
 def onednn_available() -> bool:
@@ -31,6 +40,7 @@ def onednn_available() -> bool:
 
 
 _ONEDNN = onednn_available()
+_REORDER = _ONEDNN and hasattr(torch.ops.mkldnn, "_reorder_linear_weight")
 
 
 def _linear_pointwise_flops(x_shape, *args, out_shape=None, **kwargs) -> int:
@@ -54,7 +64,9 @@ if _ONEDNN:
 
 
 def _dense(m: torch.Tensor) -> torch.Tensor:
-    """m [r, c] as it lies when row- or column-major dense, else a contiguous copy."""
+    """m [r, c] as it lies when row- or column-major dense (or a packed oneDNN weight), else a contiguous copy."""
+    if m.is_mkldnn:
+        return m
     # oneDNN reads both dense layouts at full speed; any other strides (a column slice of a wider
     # weight) take its reference kernel, orders of magnitude slower (docs/decisions.md).
     return m if m.is_contiguous() or m.t().is_contiguous() else m.contiguous()
@@ -116,11 +128,11 @@ def _after(y: torch.Tensor, relu: bool, add: torch.Tensor | None) -> torch.Tenso
 
 def linear(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None, cpu_gemm: str = "onednn", relu: bool = False,
-    add: torch.Tensor | None = None,
+    add: torch.Tensor | None = None, packed: Callable[[], torch.Tensor | None] | None = None,
 ) -> torch.Tensor:
     """F.linear(x, weight, bias) (relu: then ReLU; add [..., out]: add + it) for x [..., in], weight [out, in] ->
     [..., out], by oneDNN where `cpu_gemm` says and it applies; without autograd the ReLU or the sum is fused into
-    oneDNN's product."""
+    oneDNN's product, and `packed()` (if given) may give weight in oneDNN's own layout (`Linear.packed_weight`)."""
     if relu and add is not None:
         raise ValueError("linear: relu and add are separate post-ops, pass one")
     # the size test first: most of a small model's calls end there, at F.linear's own cost
@@ -134,7 +146,9 @@ def linear(
     if add is not None and (add.shape != out_shape or add.dtype != x.dtype or add.device != x.device):
         return _after(_product(x2d, weight, bias).reshape(out_shape), relu, add)  # a broadcast sum: after the product
     # a fused ReLU or sum saves a pass over the output and its fresh allocation (page faults on a large one)
-    y = _product(x2d, weight, bias, "relu" if relu else "none", None if add is None else add.reshape(x2d.shape[0], -1))
+    w = packed() if packed is not None and x2d.shape[0] >= PACKED_MIN_ROWS else None
+    y = _product(x2d, weight if w is None else w, bias, "relu" if relu else "none",
+                 None if add is None else add.reshape(x2d.shape[0], -1))
     return y.reshape(out_shape)
 
 
@@ -147,15 +161,36 @@ class Linear(nn.Linear):
         """x [..., in] -> [..., out]."""
         if 2 * x.numel() * self.out_features < ONEDNN_MIN_FLOPS:
             return F.linear(x, self.weight, self.bias)  # small: no further tests (a call of nn.Linear's cost)
-        return linear(x, self.weight, self.bias, self.cpu_gemm)
+        return linear(x, self.weight, self.bias, self.cpu_gemm, packed=self.packed_weight)
 
     def forward_relu(self, x: torch.Tensor) -> torch.Tensor:
         """relu(self(x)) [..., out], the ReLU fused into the oneDNN product where one runs without autograd."""
-        return linear(x, self.weight, self.bias, self.cpu_gemm, relu=True)
+        return linear(x, self.weight, self.bias, self.cpu_gemm, relu=True, packed=self.packed_weight)
 
     def forward_add(self, x: torch.Tensor, other: torch.Tensor) -> torch.Tensor:
         """other + self(x) [..., out], the sum fused into the oneDNN product where one runs without autograd."""
-        return linear(x, self.weight, self.bias, self.cpu_gemm, add=other)
+        return linear(x, self.weight, self.bias, self.cpu_gemm, add=other, packed=self.packed_weight)
+
+    def packed_weight(self) -> torch.Tensor | None:
+        """The weight in oneDNN's blocked layout for products without autograd (PACKED_ROWS), made on first use and
+        again whenever the weight has changed (an optimizer step, a loaded state dict, a move: its version or its
+        storage differ); None where this torch cannot reorder weights."""
+        w = self.weight
+        key = (w.data_ptr(), w._version, tuple(w.shape))
+        cached = self.__dict__.get("_packed")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        if not _REORDER:
+            return None
+        packed = torch.ops.mkldnn._reorder_linear_weight(w.detach(), PACKED_ROWS)
+        self.__dict__["_packed"] = (key, packed)
+        return packed
+
+    def __getstate__(self) -> dict:
+        """nn.Module's state without the packed weight (an opaque oneDNN tensor: no copy, no pickle; remade on use)."""
+        state = super().__getstate__()
+        state.pop("_packed", None)
+        return state
 
 
 def linear_relu(layer: nn.Module, x: torch.Tensor) -> torch.Tensor:
