@@ -319,19 +319,18 @@ def neighbour_mix(
     the C kernels (native_attention) or chunked torch ops. `pose_rows` [n], if given: query c's pose
     features are row pose_rows[c] of pose [u, k, P] (the C kernels read them there, without autograd).
     """
-    if pose_rows is not None and not (cpu_kernels == "native" and not torch.is_grad_enabled()
-                                      and not torch.compiler.is_compiling() and native_kernels.applies(q, q_pose, kv, pose)):
+    native = cpu_kernels == "native" and native_kernels.applies(q, q_pose, kv, pose)  # never while compiling
+    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose))
+    if pose_rows is not None and (grad or not native):  # only the kernels' forward reads the rows in place
         pose, pose_rows = pose.index_select(0, pose_rows), None
-    if pose_rows is not None:
-        return native_attention.mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), dropout_p > 0.0, pose_rows)
     if torch.compiler.is_compiling():
         # one block, autograd through plain ops: the compiler fuses and plans memory itself
         return _mix_forward(q, q_pose, kv, pose, flat, mask, dropout_p, keep_weights=False, chunk=q.shape[0], train=train)[:2]
-    grad = torch.is_grad_enabled() and any(t.requires_grad for t in (q, q_pose, kv, pose))
-    if cpu_kernels == "native" and native_kernels.applies(q, q_pose, kv, pose):
+    if native:
         if grad:
             return native_attention.NativeNeighbourMix.apply(q, q_pose, kv, pose, flat, mask, float(dropout_p))
-        return native_attention.mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), dropout_p > 0.0)
+        return native_attention.mix_forward(q, q_pose, kv, pose, flat, mask, float(dropout_p), dropout_p > 0.0,
+                                            pose_rows)
     # Token chunks keep each gathered block small (cache-resident, and below the allocator's
     # mmap threshold: large fresh tensors cost a page fault per 4 KiB on first touch).
     if grad:
@@ -349,22 +348,23 @@ class PoseProjection(Linear):
         w_key = self.weight[: H * dh].reshape(H, dh, -1)
         return torch.einsum("nhd,hdp->nhp", q, w_key)
 
-    def pose_value(self, mix: torch.Tensor, weight_sum: torch.Tensor | None = None) -> torch.Tensor:
-        """W_v (sum_j w_j p_j) + (sum_j w_j) b_v per head: mix [n, H, P], weight_sum [n, H, 1] (None: 1) -> [n, H, dh]."""
+    def _value_terms(self, mix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """W_v mix per head, a fresh product [n, H, dh], and b_v [1, H, dh], for mix [n, H, P]."""
         _, H, P = mix.shape
         D = self.out_features // 2
-        w_value = self.weight[D:].reshape(H, D // H, P)
-        b_value = self.bias[D:].reshape(1, H, D // H)
-        value = torch.einsum("nhp,hdp->nhd", mix, w_value)
+        return (torch.einsum("nhp,hdp->nhd", mix, self.weight[D:].reshape(H, D // H, P)),
+                self.bias[D:].reshape(1, H, D // H))
+
+    def pose_value(self, mix: torch.Tensor, weight_sum: torch.Tensor | None = None) -> torch.Tensor:
+        """W_v (sum_j w_j p_j) + (sum_j w_j) b_v per head: mix [n, H, P], weight_sum [n, H, 1] (None: 1) -> [n, H, dh]."""
+        value, b_value = self._value_terms(mix)
         return value + (b_value if weight_sum is None else weight_sum * b_value)
 
     def add_pose_value_(self, out: torch.Tensor, mix: torch.Tensor) -> torch.Tensor:
         """out + pose_value(mix) written into out [n, H, dh] (no autograd): the same sums, the bias joining the
         product first, without the two fresh tensors."""
-        _, H, P = mix.shape
-        D = self.out_features // 2
-        value = torch.einsum("nhp,hdp->nhd", mix, self.weight[D:].reshape(H, D // H, P))  # a fresh product
-        return out.add_(value.add_(self.bias[D:].reshape(1, H, D // H)))
+        value, b_value = self._value_terms(mix)
+        return out.add_(value.add_(b_value))
 
 
 class LocalAttentionLayer(nn.Module):

@@ -145,23 +145,29 @@ def set_cpu_kernels(model: torch.nn.Module, cpu_kernels: str) -> int:
 
 
 def takes_layer_norm(norm: torch.nn.Module, x: torch.Tensor) -> bool:
-    """Whether `layer_norm_relu_` can run `norm` on x: a plain affine nn.LayerNorm over x's last axis, with
-    x contiguous and of its dtype (not a stacked ensemble's, not under autocast), and the kernels built."""
+    """Whether `layer_norm_relu_` / `polyline_norm_relu_` can run `norm` on x: a plain affine nn.LayerNorm over x's
+    last axis, with x contiguous and of its dtype (not a stacked ensemble's, not under autocast), and the kernels
+    built."""
     C = x.shape[-1]
     return (type(norm) is torch.nn.LayerNorm and norm.weight is not None and norm.bias is not None
             and tuple(norm.weight.shape) == (C,) and tuple(norm.bias.shape) == (C,) and x.is_contiguous()
             and applies(x, norm.weight, norm.bias))
 
 
+def _norm_parameters(name: str, norm: torch.nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """norm's weight and bias as contiguous tensors for a kernel `name` on x (ValueError unless `takes_layer_norm`)."""
+    if not takes_layer_norm(norm, x):
+        raise ValueError(f"{name}: needs a plain affine LayerNorm over the last axis ({x.shape[-1]}) of a contiguous "
+                         f"CPU tensor of its dtype, got {norm} for {x.dtype}{tuple(x.shape)}")
+    return norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
+
+
 def layer_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, relu: bool = True) -> torch.Tensor:
     """relu(norm(x)) (relu: else norm(x)) written into x [..., C] (no autograd; `takes_layer_norm` must hold): x."""
     C = x.shape[-1]
-    if not takes_layer_norm(norm, x):
-        raise ValueError(f"layer_norm_relu_: needs a plain affine LayerNorm over the last axis ({C}) of a contiguous "
-                         f"CPU tensor of its dtype, got {norm} for {x.dtype}{tuple(x.shape)}")
-    rows = x.numel() // C
-    weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
-    run("layer_norm_relu", x.dtype, thread_ranges(rows), ptr(x), ptr(weight), ptr(bias), after=(C, float(norm.eps), int(relu)))
+    weight, bias = _norm_parameters("layer_norm_relu_", norm, x)
+    run("layer_norm_relu", x.dtype, thread_ranges(x.numel() // C), ptr(x), ptr(weight), ptr(bias),
+        after=(C, float(norm.eps), int(relu)))
     return x
 
 
@@ -171,9 +177,8 @@ def polyline_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, shift: torch.
     shift [..., S, C] or None) -> with valid [..., S, P], the max over each polyline's valid elements [..., S, C]
     (0 where none is: the polyline encoders' pool after a ReLU), else None."""
     S, P, C = x.shape[-3:]
-    if not takes_layer_norm(norm, x):
-        raise ValueError(f"polyline_norm_relu_: needs a plain affine LayerNorm over the last axis ({C}) of a contiguous "
-                         f"CPU tensor of its dtype, got {norm} for {x.dtype}{tuple(x.shape)}")
+    # held in names: a pointer into a temporary freed before the call would be read after its free
+    weight, bias = _norm_parameters("polyline_norm_relu_", norm, x)
     if shift is not None and (shift.shape != (*x.shape[:-2], C) or shift.dtype != x.dtype):
         raise ValueError(f"polyline_norm_relu_: shift must be {x.dtype}{(*x.shape[:-2], C)}, got "
                          f"{shift.dtype}{tuple(shift.shape)}")
@@ -181,8 +186,6 @@ def polyline_norm_relu_(x: torch.Tensor, norm: torch.nn.LayerNorm, shift: torch.
         raise ValueError(f"polyline_norm_relu_: valid must be bool{tuple(x.shape[:-1])}, got {valid.dtype}{tuple(valid.shape)}")
     polylines = x.numel() // (P * C) if C and P else 0
     pooled = None if valid is None else x.new_empty(*x.shape[:-2], C)
-    # held in names: a pointer into a temporary freed before the call would be read after its free
-    weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
     shift = None if shift is None else shift.contiguous()
     valid = None if valid is None else valid.contiguous()
     run("polyline_norm_relu", x.dtype, thread_ranges(polylines), ptr(x), None if shift is None else ptr(shift),

@@ -15,6 +15,13 @@ from torch.utils.flop_counter import register_flop_formula
 from flows.model import native_kernels as nk
 
 
+def _head_rows(b: torch.Tensor, op: str) -> tuple[int, int, int]:
+    """b [n, H, >= P] with any strides of its first two axes -> (address, token stride, head stride)."""
+    if b.stride(-1) != 1:
+        raise ValueError(f"{op}: b's last axis must be contiguous, got strides {b.stride()}")
+    return b.data_ptr(), b.stride(0), b.stride(1)
+
+
 @torch.library.custom_op("flows::neighbour_scores", mutates_args=())
 def neighbour_scores(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose: torch.Tensor, flat: torch.Tensor,
                      part: int, mask: torch.Tensor | None = None, pose_rows: torch.Tensor | None = None) -> torch.Tensor:
@@ -23,10 +30,8 @@ def neighbour_scores(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose
     -> [n, H, k]: a[c, h] . table[flat[c, j], part, h] + b[c, h, :P] . pose[c, j], -inf where mask is False."""
     n, H, dh = a.shape
     k, P = flat.shape[1], pose.shape[-1]
-    if b.stride(-1) != 1:
-        raise ValueError(f"neighbour_scores: b's last axis must be contiguous, got strides {b.stride()}")
     out = a.new_empty(n, H, k)
-    nk.run("neighbour_scores", a.dtype, nk.thread_ranges(n), nk.ptr(a), b.data_ptr(), b.stride(0), b.stride(1),
+    nk.run("neighbour_scores", a.dtype, nk.thread_ranges(n), nk.ptr(a), *_head_rows(b, "neighbour_scores"),
            nk.ptr(table), nk.ptr(pose), None if pose_rows is None else nk.ptr(pose_rows), nk.ptr(flat),
            None if mask is None else nk.ptr(mask), nk.ptr(out), after=(k, H, dh, P, part))
     return out
@@ -55,10 +60,8 @@ def neighbour_attend(a: torch.Tensor, b: torch.Tensor, table: torch.Tensor, pose
     sum_j w_j p_j [n, H, P])."""
     n, H, dh = a.shape
     k, P = flat.shape[1], pose.shape[-1]
-    if b.stride(-1) != 1:
-        raise ValueError(f"neighbour_attend: b's last axis must be contiguous, got strides {b.stride()}")
     out, mix = a.new_empty(n, H, dh), a.new_empty(n, H, P)
-    nk.run("neighbour_attend", a.dtype, nk.thread_ranges(n), nk.ptr(a), b.data_ptr(), b.stride(0), b.stride(1),
+    nk.run("neighbour_attend", a.dtype, nk.thread_ranges(n), nk.ptr(a), *_head_rows(b, "neighbour_attend"),
            nk.ptr(table), nk.ptr(pose), None if pose_rows is None else nk.ptr(pose_rows), nk.ptr(flat), nk.ptr(mask),
            nk.ptr(out), nk.ptr(mix), after=(k, H, dh, P))
     return out, mix

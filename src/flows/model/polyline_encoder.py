@@ -115,7 +115,6 @@ class PolylineEncoder(nn.Module):
     def _infer(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """forward's values without autograd, in place where nothing reads the overwritten tensor again."""
         native = self.cpu_kernels == "native"
-        keep = valid[..., None].to(x.dtype)  # [B, S, P, 1]
 
         def norm_relu(norm: nn.Module, x: torch.Tensor, shift: torch.Tensor | None = None,
                       pool: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
@@ -129,8 +128,8 @@ class PolylineEncoder(nn.Module):
             if shift is not None:
                 x = x.add_(shift[..., None, :])
             x = torch.relu_(norm(x))
-            # mul_ by a 0/1 mask vectorises, a broadcast masked_fill does not (~10x slower on CPU)
-            return x, x.mul_(keep).amax(dim=-2) if pool else None
+            # mul_ by a 0/1 mask [B, S, P, 1] vectorises, a broadcast masked_fill does not (~10x slower on CPU)
+            return x, x.mul_(valid[..., None].to(x.dtype)).amax(dim=-2) if pool else None
 
         def point_layers(layers: nn.Sequential, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
             pooled = None
