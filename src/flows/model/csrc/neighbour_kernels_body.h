@@ -49,58 +49,56 @@ static inline void NAME(query_scores)(const REAL *restrict ac, const REAL *restr
                                       int64_t P, int64_t part) {
     const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
     const int64_t dv = dh - dh % VLEN, pv = P - P % VLEN;
-    {
-        int64_t j = 0;
-        for (; j + 4 <= k; j += 4) {
-            const REAL *r0 = table + fc[j] * row_stride + part_offset, *r1 = table + fc[j + 1] * row_stride + part_offset;
-            const REAL *r2 = table + fc[j + 2] * row_stride + part_offset, *r3 = table + fc[j + 3] * row_stride + part_offset;
-            const REAL *p0 = pc + j * P, *p1 = p0 + P, *p2 = p1 + P, *p3 = p2 + P;
-            for (int64_t h = 0; h < H; ++h) {
-                const REAL *x = ac + h * dh, *bh = bc + h * b_head;
-                const int64_t o = h * dh;
-                VEC v0 = {0}, v1 = {0}, v2 = {0}, v3 = {0};
-                for (int64_t d = 0; d < dv; d += VLEN) {
-                    const VEC xd = NAME(load)(x + d);
-                    v0 += xd * NAME(load)(r0 + o + d);
-                    v1 += xd * NAME(load)(r1 + o + d);
-                    v2 += xd * NAME(load)(r2 + o + d);
-                    v3 += xd * NAME(load)(r3 + o + d);
-                }
-                for (int64_t p = 0; p < pv; p += VLEN) {
-                    const VEC bp = NAME(load)(bh + p);
-                    v0 += bp * NAME(load)(p0 + p);
-                    v1 += bp * NAME(load)(p1 + p);
-                    v2 += bp * NAME(load)(p2 + p);
-                    v3 += bp * NAME(load)(p3 + p);
-                }
-                REAL *oh = oc + h * k + j;
-                NAME(sum4)(v0, v1, v2, v3, oh);
-                for (int64_t d = dv; d < dh; ++d) {
-                    oh[0] += x[d] * r0[o + d], oh[1] += x[d] * r1[o + d];
-                    oh[2] += x[d] * r2[o + d], oh[3] += x[d] * r3[o + d];
-                }
-                for (int64_t p = pv; p < P; ++p) {
-                    oh[0] += bh[p] * p0[p], oh[1] += bh[p] * p1[p], oh[2] += bh[p] * p2[p], oh[3] += bh[p] * p3[p];
-                }
+    int64_t j = 0;
+    for (; j + 4 <= k; j += 4) {
+        const REAL *r0 = table + fc[j] * row_stride + part_offset, *r1 = table + fc[j + 1] * row_stride + part_offset;
+        const REAL *r2 = table + fc[j + 2] * row_stride + part_offset, *r3 = table + fc[j + 3] * row_stride + part_offset;
+        const REAL *p0 = pc + j * P, *p1 = p0 + P, *p2 = p1 + P, *p3 = p2 + P;
+        for (int64_t h = 0; h < H; ++h) {
+            const REAL *x = ac + h * dh, *bh = bc + h * b_head;
+            const int64_t o = h * dh;
+            VEC v0 = {0}, v1 = {0}, v2 = {0}, v3 = {0};
+            for (int64_t d = 0; d < dv; d += VLEN) {
+                const VEC xd = NAME(load)(x + d);
+                v0 += xd * NAME(load)(r0 + o + d);
+                v1 += xd * NAME(load)(r1 + o + d);
+                v2 += xd * NAME(load)(r2 + o + d);
+                v3 += xd * NAME(load)(r3 + o + d);
+            }
+            for (int64_t p = 0; p < pv; p += VLEN) {
+                const VEC bp = NAME(load)(bh + p);
+                v0 += bp * NAME(load)(p0 + p);
+                v1 += bp * NAME(load)(p1 + p);
+                v2 += bp * NAME(load)(p2 + p);
+                v3 += bp * NAME(load)(p3 + p);
+            }
+            REAL *oh = oc + h * k + j;
+            NAME(sum4)(v0, v1, v2, v3, oh);
+            for (int64_t d = dv; d < dh; ++d) {
+                oh[0] += x[d] * r0[o + d], oh[1] += x[d] * r1[o + d];
+                oh[2] += x[d] * r2[o + d], oh[3] += x[d] * r3[o + d];
+            }
+            for (int64_t p = pv; p < P; ++p) {
+                oh[0] += bh[p] * p0[p], oh[1] += bh[p] * p1[p], oh[2] += bh[p] * p2[p], oh[3] += bh[p] * p3[p];
             }
         }
-        for (; j < k; ++j) {
-            const REAL *row = table + fc[j] * row_stride + part_offset, *pj = pc + j * P;
-            for (int64_t h = 0; h < H; ++h) {
-                const REAL *x = ac + h * dh, *y = row + h * dh, *bh = bc + h * b_head;
-                REAL acc = 0;
+    }
+    for (; j < k; ++j) {
+        const REAL *row = table + fc[j] * row_stride + part_offset, *pj = pc + j * P;
+        for (int64_t h = 0; h < H; ++h) {
+            const REAL *x = ac + h * dh, *y = row + h * dh, *bh = bc + h * b_head;
+            REAL acc = 0;
 #pragma omp simd reduction(+ : acc)
-                for (int64_t d = 0; d < dh; ++d) acc += x[d] * y[d];
+            for (int64_t d = 0; d < dh; ++d) acc += x[d] * y[d];
 #pragma omp simd reduction(+ : acc)
-                for (int64_t p = 0; p < P; ++p) acc += bh[p] * pj[p];
-                oc[h * k + j] = acc;
-            }
+            for (int64_t p = 0; p < P; ++p) acc += bh[p] * pj[p];
+            oc[h * k + j] = acc;
         }
-        if (mc) {
-            for (int64_t j = 0; j < k; ++j)
-                if (!mc[j])
-                    for (int64_t h = 0; h < H; ++h) oc[h * k + j] = -(REAL)INFINITY;
-        }
+    }
+    if (mc) {
+        for (int64_t j = 0; j < k; ++j)
+            if (!mc[j])
+                for (int64_t h = 0; h < H; ++h) oc[h * k + j] = -(REAL)INFINITY;
     }
 }
 
