@@ -120,7 +120,7 @@ def test_inference_blocks_equal_one_pass(dtype, monkeypatch):
     monkeypatch.setattr(local_attention, "_ROW_BLOCK", 5)
     monkeypatch.setattr(local_attention, "_KNN_BLOCK_ELEMENTS", 3 * 24 * 4)  # kNN in blocks of 4 queries
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 3 * 24 * 4)  # attention chunks of a few tokens
-    monkeypatch.setattr(encoder_module, "_POLYLINE_BLOCK", 3)
+    monkeypatch.setattr(encoder_module, "_POLYLINE_BLOCK_ELEMENTS", 1)  # blocks of one polyline
     with torch.no_grad():
         out = enc(batch)
     for name in ("tokens", "target_context", "memory", "pool", "pool_mask", "memory_mask"):

@@ -24,12 +24,22 @@ COMPUTE_TOKENS = ("read", "all")
 # compute_tokens "read" follows its row plan only when the layers' queries are at most this share of all
 # layers x tokens (the demo config's small scenes need ~97 % of theirs, the real sample at the paper config ~57 %)
 _PLAN_MAX_ROWS = 0.9
-_POLYLINE_BLOCK = 256  # polylines per block of inference: 256 x 20 points x 64 channels is 1.3 MiB
+# point rows x hidden channels per block of polyline inference (16 MiB of float32 per intermediate: 3276 map
+# polylines of 20 points x 64 channels, 1489 agents of 11 steps x 256). Each block costs ~0.5-0.8 ms of calls
+# whatever its size, which on the Intel host outweighed keeping a block in L2: 4096 map polylines per block
+# ran the paper batch's 8805 in 85.5 ms against 112.3 for blocks of 256 (docs/decisions.md, issue 16)
+_POLYLINE_BLOCK_ELEMENTS = 1 << 22
+
+
+def polyline_block_rows(encoder: PolylineEncoder, points: int) -> int:
+    """Polylines of `points` elements per block of `polyline_blocks`: _POLYLINE_BLOCK_ELEMENTS / (points x hidden)."""
+    return max(1, _POLYLINE_BLOCK_ELEMENTS // max(1, points * encoder.hidden_dim))
 
 
 def polyline_blocks(encoder: PolylineEncoder, features: torch.Tensor, valid: torch.Tensor, rows: int | None = None) -> torch.Tensor:
-    """encoder(features [1, S, P, F], valid [1, S, P]) -> [1, S, D], in blocks of `rows` polylines without autograd (same values)."""
-    rows = _POLYLINE_BLOCK if rows is None else rows
+    """encoder(features [1, S, P, F], valid [1, S, P]) -> [1, S, D], in blocks of `rows` polylines without autograd (same
+    values); None: `polyline_block_rows`."""
+    rows = polyline_block_rows(encoder, features.shape[2]) if rows is None else rows
     S = features.shape[1]
     if torch.is_grad_enabled() or S <= rows or torch.compiler.is_compiling():
         return encoder(features, valid)

@@ -89,7 +89,7 @@ class PolylineEncoder(nn.Module):
                 for i in range(num_post)]
         self.post = nn.Sequential(*post)
         self.out = nn.Sequential(Linear(hidden_dim, out_dim), nn.ReLU(), Linear(out_dim, out_dim))
-        self.in_dim = in_dim
+        self.in_dim, self.hidden_dim = in_dim, hidden_dim
 
     def forward(self, features: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """features [B, S, P, F], valid [B, S, P] -> tokens [B, S, out_dim] (zeros where no element is valid)."""
