@@ -29,8 +29,11 @@ _GATHER_CHUNK_ELEMENTS_CUDA = 1 << 22
 # int64 ranking keys: under glibc's largest mmap threshold, 32 MiB, and few blocks, so few small ops on many-thread
 # machines).
 _KNN_BLOCK_ELEMENTS = 1 << 21
-# Rows of the per-token blocks of inference (row_blocks): the paper config's FFN hidden of 2048 rows is 8 MiB.
-_ROW_BLOCK = 2048
+# Rows of the per-token blocks of inference (row_blocks, the layers' query blocks): the paper config's FFN hidden of
+# 6144 rows is 24 MiB, under glibc's 32 MiB mmap threshold (flows.allocator keeps such blocks mapped; a whole layer
+# of 16 real-size scenes in one block took ~18k page faults per pass). Fewer, larger blocks ran the paper batch
+# ~6 % faster than blocks of 2048 on the Intel host (docs/decisions.md, issue 16).
+_ROW_BLOCK = 6144
 # ATen's CPU bmm multiplies matrices with rows x columns x contraction below this in its own scalar loop
 # instead of the BLAS (measured 5-7x slower per element than MKL's batched path just above it).
 _BMM_SCALAR_LOOP_BELOW = 400
