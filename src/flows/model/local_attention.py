@@ -34,6 +34,8 @@ _KNN_BLOCK_ELEMENTS = 1 << 21
 # of 16 real-size scenes in one block took ~18k page faults per pass). Fewer, larger blocks ran the paper batch
 # ~6 % faster than blocks of 2048 on the Intel host (docs/decisions.md, issue 16).
 _ROW_BLOCK = 6144
+# Elements of the normalised keys whose key/value products one block computes (24 MiB of float32, row_blocks)
+_KEY_BLOCK_ELEMENTS = 6 << 20
 # ATen's CPU bmm multiplies matrices with rows x columns x contraction below this in its own scalar loop
 # instead of the BLAS (measured 5-7x slower per element than MKL's batched path just above it).
 _BMM_SCALAR_LOOP_BELOW = 400
@@ -492,7 +494,9 @@ class LocalAttentionLayer(nn.Module):
         projection = self.pose_proj[1]
         xf = x.reshape(n, D)
         keys = xf if x_all is None else x_all[0]  # [n or n_all, D]: the tokens whose keys and values are read
-        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), keys).reshape(-1, dh)  # row (token, key/value, head)
+        # the keys' blocks copy each product's output into kv: one block where their normalised rows stay under 24 MiB
+        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), keys,
+                        rows=max(_ROW_BLOCK, _KEY_BLOCK_ELEMENTS // D)).reshape(-1, dh)  # row (token, key/value, head)
         # one row of packed tokens (x_all): neighbour indices are already rows of it
         flat = (flat_token_index(nbr_index, L) if x_all is None else nbr_index).reshape(n, k)
         valid, keep = nbr_valid.reshape(n, k), token_mask.reshape(n)
