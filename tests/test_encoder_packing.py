@@ -118,6 +118,7 @@ def test_inference_blocks_equal_one_pass(dtype, monkeypatch):
     with torch.enable_grad():  # autograd on: one pass everywhere
         ref = enc(batch)
     monkeypatch.setattr(local_attention, "_ROW_BLOCK", 5)
+    monkeypatch.setattr(local_attention, "_KEY_BLOCK_ELEMENTS", 0)  # the keys' products in blocks of 5 too
     monkeypatch.setattr(local_attention, "_KNN_BLOCK_ELEMENTS", 3 * 24 * 4)  # kNN in blocks of 4 queries
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 3 * 24 * 4)  # attention chunks of a few tokens
     monkeypatch.setattr(encoder_module, "_POLYLINE_BLOCK_ELEMENTS", 1)  # blocks of one polyline
