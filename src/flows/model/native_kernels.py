@@ -32,7 +32,7 @@ from flows.c_library import build, load_once
 
 SOURCE_DIR = Path(__file__).with_name("csrc")
 SOURCES = ("neighbour_kernels.c", "neighbour_kernels_body.h", "layer_norm.c", "layer_norm_body.h", "nearest_valid.c",
-           "nearest_valid_body.h")
+           "nearest_valid_body.h", "relative_pose.c", "relative_pose_body.h")
 # "native": the C kernels where they build and apply (torch ops otherwise); "torch": torch ops. The same functions.
 CPU_KERNELS = ("native", "torch")
 DTYPES = {torch.float32: "f32", torch.float64: "f64"}
@@ -57,8 +57,10 @@ _SIGNATURES = {
     "polyline_norm_relu": [_P, _P, _P, _P, _P, _P, _I, _I, _I, _I, ctypes.c_double, ctypes.c_int],
     # query, key, mask, index, valid, r0, r1, Lq, Lk, k (returns 0, or -1 when out of memory)
     "nearest_valid": [_P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
+    # pose, query, cos_q, sin_q, index, out, dtheta, dist2, r0, r1, Lq, L, k (returns 0, or -1 for an index out of range)
+    "relative_pose_gather": [_P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
 }
-_RETURNS_STATUS = ("nearest_valid",)
+_RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
 
 _lock = threading.Lock()
 _state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
@@ -216,6 +218,33 @@ def nearest_valid(query_xy: torch.Tensor, key_xy: torch.Tensor, key_mask: torch.
     return index, valid
 
 
+def relative_pose_gather(pose: torch.Tensor, query: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """relative_pose(query[:, :, None], gather_tokens(pose, index)) by the C kernel: pose [B, L, 3], query [B, Lq, 3]
+    (`applies(pose, query)` must hold), index [B, Lq, k] int64 into L -> [B, Lq, k, 5], with torch's bits (its cos and
+    sin and sqrt, the kernel the same elementwise roundings)."""
+    B, L = pose.shape[:2]
+    Lq, k = index.shape[1], index.shape[2]
+    if (not applies(pose, query) or pose.shape[-1] != 3 or tuple(query.shape) != (B, Lq, 3)
+            or index.dtype != torch.int64 or index.shape[0] != B):
+        raise ValueError(f"native_kernels.relative_pose_gather: needs CPU float32 / float64 poses [B, L, 3] and "
+                         f"[B, Lq, 3] of one dtype and an int64 index [B, Lq, k], got {pose.dtype}{tuple(pose.shape)}, "
+                         f"{query.dtype}{tuple(query.shape)}, {index.dtype}{tuple(index.shape)}")
+    heading = query[:, :, None, 2]  # [B, Lq, 1]: the view relative_pose takes cos and sin of (torch's bits for it)
+    cos_q, sin_q = torch.cos(heading).contiguous(), torch.sin(heading).contiguous()
+    pose, query, index = pose.contiguous(), query.contiguous(), index.contiguous()
+    out = pose.new_empty(B, Lq, k, 5)
+    dtheta, dist2 = pose.new_empty(2, B, Lq, k).unbind(0)
+    status = run("relative_pose_gather", pose.dtype, thread_ranges(B * Lq), ptr(pose), ptr(query), ptr(cos_q),
+                 ptr(sin_q), ptr(index), ptr(out), ptr(dtheta), ptr(dist2), after=(Lq, L, k))
+    if any(status):
+        raise IndexError(f"native_kernels.relative_pose_gather: an index lies outside [0, {L}) (the {L} tokens of pose)")
+    # of contiguous tensors, as relative_pose's are: torch's vector paths (a strided one may round otherwise)
+    out[..., 2] = torch.cos(dtheta)
+    out[..., 3] = torch.sin(dtheta)
+    out[..., 4] = torch.sqrt(dist2)
+    return out
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -224,5 +253,5 @@ def ptr(t: torch.Tensor) -> int:
 
 
 __all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
-           "polyline_norm_relu_", "ptr",
+           "polyline_norm_relu_", "ptr", "relative_pose_gather",
            "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
