@@ -6,8 +6,8 @@ over them (docs/decisions.md, "C kernels for the neighbour attention"). The kern
 csrc/neighbour_kernels* read each neighbour's key and value rows where they lie, in one pass per
 product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU in place (torch's
 LayerNorm over 64 channels ran at a tenth of an elementwise op's speed); csrc/nearest_valid* is the
-scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors. float32 and
-float64.
+scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors; csrc/relative_pose* its
+relative poses of gathered tokens in one pass (torch's cos, sin and sqrt kept). float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
