@@ -25,9 +25,10 @@ COMPUTE_TOKENS = ("read", "all")
 # layers x tokens (the demo config's small scenes need ~97 % of theirs, the real sample at the paper config ~57 %)
 _PLAN_MAX_ROWS = 0.9
 # point rows x hidden channels per block of polyline inference (16 MiB of float32 per intermediate: 3276 map
-# polylines of 20 points x 64 channels, 1489 agents of 11 steps x 256). Each block costs ~0.5-0.8 ms of calls
-# whatever its size, which on the Intel host outweighed keeping a block in L2: 4096 map polylines per block
-# ran the paper batch's 8805 in 85.5 ms against 112.3 for blocks of 256 (docs/decisions.md, issue 16)
+# polylines of 20 points x 64 channels, 1489 agents of 11 steps x 256). Products of more rows run faster per row
+# (the per-polyline MLP most) and each block pays its ~25 calls again, which on the Intel host outweighed keeping
+# a block in L2: 4096 map polylines per block ran the paper batch's 8805 in 85.5 ms against 112.3 for blocks of 256
+# (docs/decisions.md, issue 16)
 _POLYLINE_BLOCK_ELEMENTS = 1 << 22
 
 

@@ -1,7 +1,7 @@
 /* The pose of token index[b, q, j] of pose [B, L, 3] (x, y, heading) in the frame of query [B, Lq, 3], for one
  * REAL type (relative_pose.c includes this once per type): out [B, Lq, k, 5] gets (dx, dy, ., ., .), dtheta
  * [B, Lq, k] the heading difference and dist2 [B, Lq, k] the squared distance, whose cos, sin and sqrt torch then
- * writes into out's slots 2, 3 and 4 (its own last bits: its vector sqrt is not libm's).
+ * writes into out's slots 2, 3 and 4 (its own last bits: its vector sqrt rounded some values otherwise than C's).
  *
  * The arithmetic is relative_pose's torch expression op for op: dxy = key - query, dx = cos_q dx' + sin_q dy',
  * dy = (-sin_q) dx' + cos_q dy', dx dx + dy dy, with cos_q, sin_q [B, Lq] from torch. ISO C contracts no
