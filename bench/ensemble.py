@@ -27,6 +27,7 @@ from data_prep.normalization import NormalizationAccumulator
 from data_prep.scenario_features import extract_scene
 from data_prep.synth.generate import generate_scenarios
 from flows.config import load_config, to_dict
+from flows.config.provenance import bench_code_state
 from flows.data.collate import collate_scenes
 from flows.data.features import scene_to_sample
 from flows.ensemble.aggregate import aggregate
@@ -145,6 +146,7 @@ def main() -> None:
         "batched": r["batched_below_M_times_single"], "sequential": r["sequential_below_M_times_single"],
         "auto": r["auto_below_M_times_single"]} for r in rows}
     result = {
+        "commit": bench_code_state(),
         "device": "cpu", "cpu_count": len(os.sched_getaffinity(0)),
         "config": str(Path(args.config).name), "repeats": args.repeats,
         # glibc allocator settings in force (see docs/decisions.md "Ensemble execution").
