@@ -74,9 +74,9 @@ def _needed_rows(read: torch.Tensor, nbr_index: torch.Tensor, num_layers: int) -
     every slot), which are the queries of layer l - 1."""
     need = [read]
     for _ in range(num_layers):
-        grown = need[-1].clone()
-        grown[nbr_index[need[-1]].reshape(-1)] = True
-        need.append(grown)
+        # index_select / index_fill_ on the flat rows: boolean and advanced indexing ran several times slower
+        rows = nbr_index.index_select(0, need[-1].nonzero().squeeze(1)).reshape(-1)
+        need.append(need[-1].clone().index_fill_(0, rows, True))
     return need[::-1]
 
 
@@ -85,13 +85,14 @@ def _row_plan(need: list[torch.Tensor], nbr_index: torch.Tensor) -> RowPlan:
     inputs = need[0].nonzero().squeeze(1)
     queries, positions, neighbours = [], [], []
     slot = torch.empty(need[0].numel(), dtype=nbr_index.dtype, device=need[0].device)
+    k = nbr_index.shape[-1]
     previous = inputs
     for mask in need[1:]:
         query = mask.nonzero().squeeze(1)  # [m]
-        slot[previous] = torch.arange(previous.numel(), dtype=slot.dtype, device=slot.device)
+        slot.index_copy_(0, previous, torch.arange(previous.numel(), dtype=slot.dtype, device=slot.device))
         queries.append(query)
-        positions.append(slot[query])
-        neighbours.append(slot[nbr_index.index_select(0, query)])  # [m, k]
+        positions.append(slot.index_select(0, query))
+        neighbours.append(slot.index_select(0, nbr_index.index_select(0, query).reshape(-1)).reshape(-1, k))  # [m, k]
         previous = query
     return RowPlan(inputs, queries, positions, neighbours)
 
@@ -246,9 +247,10 @@ class SceneEncoder(nn.Module):
             map_tok = polyline_blocks(self.map_polyline, map_feat, map_valid)
         else:
             agent_tok, map_tok = self.agent_polyline(agent_feat, agent_valid), self.map_polyline(map_feat, map_valid)
-        agent_tok = agent_tok + self.agent_type_embedding(agent_type)  # [., A, D]
-        map_tok = map_tok + self.map_type_embedding(map_type)  # [., M, D]
-        return agent_tok, map_tok
+        agent_emb, map_emb = self.agent_type_embedding(agent_type), self.map_type_embedding(map_type)  # [., A / M, D]
+        if torch.is_grad_enabled():
+            return agent_tok + agent_emb, map_tok + map_emb  # [., A, D], [., M, D]
+        return agent_tok.add_(agent_emb), map_tok.add_(map_emb)  # the encoders' fresh outputs, no third tensor
 
     def _padded_tokens(self, batch: dict, geometry: SceneGeometry) -> torch.Tensor:
         """The attention layers over the padded token grid -> tokens [B, L, D] (zeros at padding)."""
@@ -277,10 +279,10 @@ class SceneEncoder(nn.Module):
         rows = token_mask.reshape(-1).nonzero().squeeze(1)  # [n] flat token rows, scene-major (host sync)
         n = rows.numel()
         slot = torch.zeros(B * L, dtype=rows.dtype, device=rows.device)  # packed position of each valid flat row
-        slot[rows] = torch.arange(n, dtype=rows.dtype, device=rows.device)
+        slot.index_copy_(0, rows, torch.arange(n, dtype=rows.dtype, device=rows.device))
         k = geometry.nbr_index.shape[-1]
         nbr_flat = geometry.nbr_index + (torch.arange(B, device=rows.device) * L)[:, None, None]  # [B, L, k]
-        nbr_index = slot[nbr_flat.reshape(B * L, k).index_select(0, rows)]  # [n, k] packed
+        nbr_index = slot.index_select(0, nbr_flat.reshape(B * L, k).index_select(0, rows).reshape(-1)).reshape(n, k)  # packed
         nbr_valid = geometry.nbr_valid.reshape(B * L, k).index_select(0, rows)  # [n, k]
         rel = geometry.nbr_rel_pose.reshape(B * L, k, -1).index_select(0, rows)  # [n, k, 5]
         plan = None
@@ -325,8 +327,8 @@ class SceneEncoder(nn.Module):
         agent_tok, map_tok = self._embedded(batch, agent_rows, map_rows)  # [1, s_a, D], [1, s_m, D]
         # rows are scene-major with each scene's agents first: interleave the two back into that order
         tokens = agent_tok.new_empty(flat.numel(), agent_tok.shape[-1])
-        tokens = tokens.index_copy(0, is_agent.nonzero().squeeze(1), agent_tok[0])
-        return tokens.index_copy(0, (~is_agent).nonzero().squeeze(1), map_tok[0])[None]  # [1, s, D]
+        tokens.index_copy_(0, is_agent.nonzero().squeeze(1), agent_tok[0])  # in place: no copy of the empty tensor
+        return tokens.index_copy_(0, (~is_agent).nonzero().squeeze(1), map_tok[0])[None]  # [1, s, D]
 
     @staticmethod
     def _read_rows(geometry: SceneGeometry, rows: torch.Tensor) -> torch.Tensor:

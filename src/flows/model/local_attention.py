@@ -504,7 +504,10 @@ class LocalAttentionLayer(nn.Module):
         # (still in cache when it reads them), where a whole layer's copy (35 MB for 16 real scenes) went out
         # to memory and back
         pose = pose_act.reshape(-1, k, P)  # [n or u, k, P]
-        out = torch.empty_like(xf)
+        # packed tokens (token_mask all ones): y * 1 is y, so a block's y is the output as it is, and one block's is the
+        # whole layer's (no pass to copy it)
+        every_kept = bool(keep.all())
+        out = None if every_kept and n <= _ROW_BLOCK else torch.empty_like(xf)
         for s in range(0, n, _ROW_BLOCK):
             e = min(n, s + _ROW_BLOCK)
             xb = xf[s:e]
@@ -523,7 +526,12 @@ class LocalAttentionLayer(nn.Module):
             y = linear_add(self.out_proj, attn, xb)  # xb + out_proj(attn)
             first, _, _, last = self.ffn  # Linear, ReLUDropout (a ReLU: no dropout runs here), Identity, Linear
             y = linear_add(last, linear_relu(first, self.norm_ffn(y)), y)  # y + ffn(norm_ffn(y))
-            torch.mul(y, keep[s:e, None].to(y.dtype), out=out[s:e])
+            if out is None:
+                return y.reshape(B, L, D)
+            if every_kept:
+                out[s:e] = y
+            else:
+                torch.mul(y, keep[s:e, None].to(y.dtype), out=out[s:e])
         return out.reshape(B, L, D)
 
     def _materialised_attention(
