@@ -315,7 +315,7 @@ class SceneEncoder(nn.Module):
                                pose_rows=pose_rows)  # [1, m, D]: the next layer's input
         tokens = self.final_norm(tokens[0])  # [n or m, D]
         out = tokens.new_zeros(B * L, tokens.shape[-1])
-        out = out.index_copy(0, rows if plan is None else rows[plan.queries[-1]], tokens)
+        out.index_copy_(0, rows if plan is None else rows.index_select(0, plan.queries[-1]), tokens)  # in place: no copy of the zeros
         return out.reshape(B, L, -1)  # [B, L, D], zeros at padding (and at tokens nothing reads, with a plan)
 
     def _packed_embedding(self, batch: dict, flat: torch.Tensor, L: int, A: int) -> torch.Tensor:
