@@ -8,7 +8,9 @@ latency does not depend on the values, only on the sizes.
 (bench/real_size.py: the real WOMD sample varied to 55-116 agents and 590-768 map polylines, so a
 batch pads to its largest scene), at batch 1 (each scene alone) and batch 16, A/B against the code
 of `--baseline-commit` in interleaved child processes; FLOPs per scene (torch.utils.flop_counter),
-the fraction of the fp32 matmul rate measured in the same child, and a torch.profiler op table.
+the fraction of the fp32 matmul rate measured in the same child, a torch.profiler op table, and the
+FLOP-counted ops of the batch-16 pass replayed alone (bench/counted_ops.py: the time its FLOPs need
+at its own shapes, against the rest of the pass).
 """
 
 from __future__ import annotations
@@ -203,6 +205,17 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
             model.predict(big)
         out["profile_table_b16"] = op_table(prof)
         print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20), flush=True)
+        from counted_ops import counted_ops_alone
+
+        with torch.no_grad():
+            alone = counted_ops_alone(lambda: model.predict(big))
+        out["counted_ops_alone_b16"] = {
+            "ms_per_scene": alone["ms"] / batch,
+            "gflop_per_scene": alone["flops"] / batch / 1e9,
+            "calls": alone["calls"],
+            "matmul_fraction": alone["flops"] / (alone["ms"] * 1e-3) / 1e9 / mm,
+            "slowest": alone["slowest"],
+        }
     return out
 
 
@@ -269,6 +282,13 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
                                                "baseline": [r.get("minor_page_faults_per_b16_pass") for r in bas]},
             "profile_table_b16": next((r["profile_table_b16"] for r in cur if "profile_table_b16" in r), None),
         }
+        alone = next((r["counted_ops_alone_b16"] for r in cur if "counted_ops_alone_b16" in r), None)
+        if alone is not None:
+            # what the pass's FLOPs need at its own shapes, against the rest of the pass (no FLOP counted)
+            b16 = best["current"]["ms_per_scene_b16"]
+            alone["share_of_b16_pass"] = alone["ms_per_scene"] / b16
+            alone["rest_of_b16_pass_ms_per_scene"] = b16 - alone["ms_per_scene"]
+            report["configs"][name]["counted_ops_alone_b16"] = alone
     return report
 
 
