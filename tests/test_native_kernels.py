@@ -165,16 +165,19 @@ def test_the_one_pass_kernel_weighs_by_the_softmax_of_the_scores(dtype, k):
     flat = torch.arange(k).expand(n, k).contiguous()
     mask = torch.rand(n, k, generator=g) > 0.3
     mask[:, 0] = True
+    mask[5] = False  # no allowed neighbour: NaN weights, as torch's softmax gives, in that query's heads alone
     with torch.no_grad():
         scores = native_ops.neighbour_scores(q, q_pose, table, pose, flat, 0, mask)
         want = torch.softmax(scores, dim=-1)  # [n, H, k]: the same roundings of score - max
         out, mix = native_ops.neighbour_attend(q, q_pose, table, pose, flat, mask)
     assert float(scores.masked_fill(~mask[:, None], 0).abs().max()) > 90  # exp's range, underflow included
-    assert torch.equal(out.masked_select(~mask[:, None]), torch.zeros_like(out.masked_select(~mask[:, None])))
+    forbidden = ~mask[:, None] & mask.any(-1)[:, None, None]
+    assert torch.equal(out.masked_select(forbidden), torch.zeros_like(out.masked_select(forbidden)))
+    assert bool(out[5].isnan().all()) and not bool(out[torch.arange(n) != 5].isnan().any())
     tol = dict(atol=1e-37, rtol=1e-6) if dtype == torch.float32 else dict(atol=1e-300, rtol=1e-14)  # ~8 ulp
-    torch.testing.assert_close(out, want, **tol)
+    torch.testing.assert_close(out, want, equal_nan=True, **tol)
     torch.testing.assert_close(mix, torch.einsum("nhj,njp->nhp", want, pose), atol=1e-5 if dtype == torch.float32
-                               else 1e-12, rtol=1e-5)
+                               else 1e-12, rtol=1e-5, equal_nan=True)
 
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])

@@ -176,18 +176,25 @@ void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, con
                         out + c * H * dh, mix + c * H * mix_stride, mix_stride, k, H, dh, P, part);
 }
 
-/* x[j] = softmax_j(x[j]) over one row of k scores, -inf for a neighbour not allowed (weight 0); the largest score
- * is subtracted first, as torch's softmax does, so exp never overflows. A row without an allowed neighbour gives
- * NaN weights, as torch's. */
-static inline void NAME(softmax_row)(REAL *restrict x, int64_t k) {
-    REAL top = x[0];
-    for (int64_t j = 1; j < k; ++j) top = x[j] > top ? x[j] : top;
-    for (int64_t j = 0; j < k; ++j) x[j] -= top;
-    NAME(exp_row)(x, k);
-    REAL total = 0;
-    for (int64_t j = 0; j < k; ++j) total += x[j];
-    const REAL inv = (REAL)1 / total;
-    for (int64_t j = 0; j < k; ++j) x[j] *= inv;
+/* x[h, j] = softmax_j(x[h, j]) over each of the `rows` rows of k scores, -inf for a neighbour not allowed (weight 0);
+ * each row's largest score is subtracted first, as torch's softmax does, so exp never overflows. A row without an
+ * allowed neighbour gives NaN weights, as torch's. The exp runs once over all rows * k scores (lane by lane, so
+ * the same values): a row of k = 12 alone would be one vector and a padded tail. */
+static inline void NAME(softmax_rows)(REAL *restrict x, int64_t rows, int64_t k) {
+    for (int64_t h = 0; h < rows; ++h) {
+        REAL *xh = x + h * k;
+        REAL top = xh[0];
+        for (int64_t j = 1; j < k; ++j) top = xh[j] > top ? xh[j] : top;
+        for (int64_t j = 0; j < k; ++j) xh[j] -= top;
+    }
+    NAME(exp_row)(x, rows * k);
+    for (int64_t h = 0; h < rows; ++h) {
+        REAL *xh = x + h * k;
+        REAL total = 0;
+        for (int64_t j = 0; j < k; ++j) total += xh[j];
+        const REAL inv = (REAL)1 / total;
+        for (int64_t j = 0; j < k; ++j) xh[j] *= inv;
+    }
 }
 
 /* neighbour_scores (part 0, the keys), the softmax over each query's allowed neighbours and neighbour_mix (part 1,
@@ -205,7 +212,7 @@ void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int6
         const REAL *pc = pose + (pose_rows ? pose_rows[c] : c) * k * P;
         NAME(query_scores)(a + c * H * dh, b + c * b_token, b_head, table, pc, flat + c * k, mask ? mask + c * k : 0,
                            w, k, H, dh, P, 0);
-        for (int64_t h = 0; h < H; ++h) NAME(softmax_row)(w + h * k, k);
+        NAME(softmax_rows)(w, H, k);
         NAME(query_mix)(w, table, pc, flat + c * k, offset, out + c * H * dh, mix + c * H * P, P, k, H, dh, P, 1);
     }
 }
