@@ -5,7 +5,7 @@ shapes, and how much time the pass spends in everything else (norms, activations
 Python). Replaying each op that `torch.utils.flop_counter` counts, on copies of the inputs it got in
 the pass, with those inputs hot in cache, separates them: the sum of the best replay times is a
 lower bound on the time the pass's FLOPs need at these shapes, and the rest of the pass is the time
-no FLOP is counted for.
+no FLOP is counted for. For CPU passes: the host clock times each replay, with no device sync.
 """
 
 from __future__ import annotations
