@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+from collections.abc import Callable
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
@@ -37,3 +40,16 @@ def metric_cases_dir() -> Path:
     if not METRIC_CASES_DIR.exists():
         pytest.fail(f"metric cases not found at {METRIC_CASES_DIR}; set FLOWS_SHARED_DIR")
     return METRIC_CASES_DIR
+
+
+@pytest.fixture(scope="session")
+def bench_module() -> Callable[[str], ModuleType]:
+    """A loader of bench/<name>.py by its path (bench/ is scripts, not a package): name -> the module."""
+
+    def load(name: str) -> ModuleType:
+        spec = importlib.util.spec_from_file_location(f"bench_{name}", REPO_ROOT / "bench" / f"{name}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

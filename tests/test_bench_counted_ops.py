@@ -2,21 +2,13 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
-BENCH = Path(__file__).resolve().parents[1] / "bench" / "counted_ops.py"
-
 
 @pytest.fixture(scope="module")
-def counted_ops():
-    spec = importlib.util.spec_from_file_location("bench_counted_ops", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def counted_ops(bench_module):
+    return bench_module("counted_ops")
 
 
 def test_replays_only_the_counted_ops_and_counts_their_flops(counted_ops):
