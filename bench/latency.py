@@ -216,7 +216,38 @@ def real_size_child(name: str, repeats: int, with_profile: bool, batch: int = 16
             "matmul_fraction": alone["flops"] / (alone["ms"] * 1e-3) / 1e9 / mm,
             "slowest": alone["slowest"],
         }
+        out["compiled_b16"] = compiled_b16(model, big, flops1, mm, pairs=max(8, 4 * repeats))
     return out
+
+
+def compiled_b16(model, big: dict, flops: int, mm: float, pairs: int) -> dict:
+    """`inference.compile` (inductor, dynamic shapes, the encoder as `compile_encoder: auto` leaves it) against the
+    same weights eagerly, at the batch `big`: ms per scene of each, timed pair by pair, the compile time, the largest
+    difference of the outputs."""
+    import copy
+
+    from flows.model.compile import compile_model, inference_skip
+
+    batch = big["agent_mask"].shape[0]
+    compiled = copy.deepcopy(model)
+    parts = compile_model(compiled, skip=inference_skip(compiled))
+    with torch.no_grad():
+        t0 = time.perf_counter()
+        got = compiled.predict(big)  # dynamo traces, inductor builds the graphs
+        compile_s = time.perf_counter() - t0
+        want = model.predict(big)
+        times = timed_interleaved({"eager": lambda: model.predict(big), "compiled": lambda: compiled.predict(big)},
+                                  pairs)
+    best = {k: min(v) / batch for k, v in times.items()}
+    return {
+        "parts_compiled": parts,
+        "compile_and_first_pass_s": compile_s,
+        "ms_per_scene": best["compiled"], "eager_ms_per_scene": best["eager"],
+        "compiled_vs_eager": best["compiled"] / best["eager"],
+        "median_pair_ratio": statistics.median(c / e for c, e in zip(times["compiled"], times["eager"], strict=True)),
+        "matmul_fraction": flops / (best["compiled"] * batch * 1e-3) / 1e9 / mm,
+        "max_abs_difference": {k: float((got[k] - want[k]).abs().max()) for k in ("trajectory", "score")},
+    }
 
 
 def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: str) -> dict:
@@ -289,6 +320,9 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
             alone["share_of_b16_pass"] = alone["ms_per_scene"] / b16
             alone["rest_of_b16_pass_ms_per_scene"] = b16 - alone["ms_per_scene"]
             report["configs"][name]["counted_ops_alone_b16"] = alone
+        compiled = next((r["compiled_b16"] for r in cur if "compiled_b16" in r), None)
+        if compiled is not None:  # the switch's figure beside the default (eager) path's, same child, pair by pair
+            report["configs"][name]["compiled_b16"] = compiled
     return report
 
 

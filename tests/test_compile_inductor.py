@@ -11,18 +11,21 @@ forward-backward trace), built once. The training step builds scalar kernels (`c
 the prediction vectorised ones: what a CPU user compiles (`inference.compile`) is checked as it
 runs, and the training graph, which users compile on GPUs, builds faster (the whole test took
 ~170 s from a cold inductor cache on a 2-core machine, ~200 s all vectorised, ~120 s all scalar).
-`inference.compile` reaching `compile_model` is checked with the eager backend (fast).
+`inference.compile` on CPU compiles the parts after the encoder (`inference.compile_encoder: auto`):
+their prediction is checked compiled by inductor as well. `inference.compile` reaching
+`compile_model` is checked with the eager backend (fast).
 """
 
 from __future__ import annotations
 
 import copy
 
+import pytest
 import torch
 from batch_factory import random_batch
 from tiny_model import activate_field, tiny_config
 
-from flows.model.compile import is_compiled
+from flows.model.compile import compile_model, inference_skip, is_compiled
 from flows.module import FlowsModule
 
 TOL = dict(atol=1e-4, rtol=1e-4)
@@ -85,6 +88,37 @@ def test_training_step_and_prediction_compiled_equal_eager():
         torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)
 
 
+def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager():
+    """What `inference.compile` runs on CPU: prior, field and scoring compiled by inductor, the encoder eager."""
+    eager = _module().eval()
+    compiled = copy.deepcopy(eager)
+    torch._dynamo.reset()
+    try:
+        parts = compile_model(compiled.model, skip=inference_skip(compiled.model))
+        assert parts == ["prior", "field", "scoring"]
+        batch = _batch()
+        with torch.no_grad(), torch._inductor.config.patch({"cpp.simdlen": 1}):
+            pe, pc = eager.model.predict(batch), compiled.model.predict(batch)
+            pc2 = compiled.model.predict(_batch())  # the same graphs again (no recompilation needed for equality)
+    finally:
+        torch._dynamo.reset()
+    for key in ("trajectory", "score", "candidates", "candidate_score"):
+        torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)
+        torch.testing.assert_close(pc2[key], pc[key], atol=0.0, rtol=0.0, msg=key)
+
+
+def test_inference_skip_keeps_the_encoder_eager_on_cpu_only():
+    model = _module().model
+    assert inference_skip(model) == inference_skip(model, "auto") == ("encoder",)
+    assert inference_skip(model, True) == inference_skip(model, "True") == ()
+    assert inference_skip(model, False) == inference_skip(model, "false") == ("encoder",)
+    assert inference_skip(copy.deepcopy(model).to("meta")) == ()  # any other device: every part compiled
+    with pytest.raises(ValueError, match="compile_encoder"):
+        inference_skip(model, "sometimes")
+    with pytest.raises(ValueError, match="no parts named"):
+        compile_model(model, backend="eager", skip=("decoder",))
+
+
 def test_inference_compile_switch_compiles_the_evaluation_model_once(monkeypatch):
     """`inference.compile` compiles the EMA (evaluation) model's parts on first use, once; off by default."""
     real_compile = torch.compile
@@ -102,9 +136,15 @@ def test_inference_compile_switch_compiles_the_evaluation_model_once(monkeypatch
     try:
         model = module.eval_model()
         assert model is module.ema_model and is_compiled(model) and not is_compiled(module.model)
-        assert len(calls) == 4 and all(c.get("dynamic") is True for c in calls)
-        assert module.eval_model() is model and len(calls) == 4  # not twice
+        # on CPU the encoder stays eager (inference.compile_encoder: auto)
+        assert len(calls) == 3 and all(c.get("dynamic") is True for c in calls)
+        assert getattr(model.encoder, "_compiled_call_impl", None) is None
+        assert module.eval_model() is model and len(calls) == 3  # not twice
         out = model.predict(_batch())
         assert torch.isfinite(out["trajectory"]).all()
+        forced = _module(compile_inference=True).eval()
+        forced.inference_cfg["compile_encoder"] = True
+        forced.eval_model()
+        assert len(calls) == 7 and getattr(forced.ema_model.encoder, "_compiled_call_impl", None) is not None
     finally:
         torch._dynamo.reset()

@@ -107,3 +107,4 @@ inference:
   tau: 0.0                 # anchor temperature, also used to draw the training anchors
   use_ema: true
   compile: false           # torch.compile (inductor, dynamic shapes) the evaluation model on first use
+  compile_encoder: auto    # auto | true | false: with compile, the encoder too (auto: not on CPU, where its eager C kernels are faster)

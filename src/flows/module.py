@@ -20,7 +20,7 @@ _OPTIM_DEFAULTS = {
     "warmup_steps": 1000, "milestones": (22, 24, 26, 28), "gamma": 0.5, "min_lr_ratio": 0.01,
     "total_steps": None, "ema_decay": 0.999, "ema_warmup": True,
 }
-_INFERENCE_DEFAULTS = {"steps": 1, "tau": 0.0, "use_ema": True, "compile": False}
+_INFERENCE_DEFAULTS = {"steps": 1, "tau": 0.0, "use_ema": True, "compile": False, "compile_encoder": "auto"}
 
 
 def _with_defaults(section: str, given: dict | None, defaults: dict) -> dict:
@@ -103,13 +103,14 @@ class FlowsModule(PredictionSteps, L.LightningModule):
 
     # ---------------------------------------------------------------- evaluation
     def eval_model(self) -> FlowsModel:
-        """EMA weights when inference.use_ema, else the raw weights (torch.compile'd on first use when inference.compile)."""
+        """EMA weights when inference.use_ema, else the raw weights (torch.compile'd on first use when inference.compile,
+        the encoder as inference.compile_encoder says: `flows.model.compile.inference_skip`)."""
         model = self.ema_model if self.inference_cfg["use_ema"] else self.model
         if self.inference_cfg["compile"]:
-            from flows.model.compile import compile_model, is_compiled
+            from flows.model.compile import compile_model, inference_skip, is_compiled
 
             if not is_compiled(model):
-                compile_model(model)
+                compile_model(model, skip=inference_skip(model, self.inference_cfg["compile_encoder"]))
         return model
 
 

@@ -22,6 +22,10 @@ MINIMUM = {
     "model.prior.samples": 1,
     "model.nms.num_out": 1,
 }
+# key: allowed values (as a typed config holds them: `true` in a string field reads "True")
+CHOICES = {
+    "inference.compile_encoder": ("auto", "True", "False", "true", "false", True, False),
+}
 
 
 def _get(cfg: DictConfig, key: str) -> object:
@@ -34,6 +38,10 @@ def check_values(cfg: DictConfig) -> None:
         value = _get(cfg, key)
         if isinstance(value, int) and not isinstance(value, bool) and value < low:
             raise ConfigError(f"{key}={value}: expected an integer >= {low}")
+    for key, allowed in CHOICES.items():
+        value = _get(cfg, key)
+        if value is not None and value not in allowed:
+            raise ConfigError(f"{key}={value!r}: expected one of auto, true, false")
     modes, samples, num_out = (_get(cfg, k) for k in ("model.prior.num_modes", "model.prior.samples", "model.nms.num_out"))
     if all(isinstance(v, int) for v in (modes, samples, num_out)) and modes * samples < num_out:
         raise ConfigError(
