@@ -10,7 +10,9 @@ batch pads to its largest scene), at batch 1 (each scene alone) and batch 16, A/
 of `--baseline-commit` in interleaved child processes; FLOPs per scene (torch.utils.flop_counter),
 the fraction of the fp32 matmul rate measured in the same child, a torch.profiler op table, and the
 FLOP-counted ops of the batch-16 pass replayed alone (bench/counted_ops.py: the time its FLOPs need
-at its own shapes, against the rest of the pass).
+at its own shapes, against the rest of the pass), and `inference.compile` against eager in the same
+child (`compiled_b16`). `--skip-synthetic --real-size demo` reruns one config: the others stay when
+they measured the same clean commit.
 """
 
 from __future__ import annotations
@@ -326,6 +328,16 @@ def real_size_ab(names: list[str], rounds: int, repeats: int, baseline_commit: s
     return report
 
 
+def merge_real_size(previous: dict | None, new: dict) -> dict:
+    """`new`, plus the configs of `previous` it did not measure when both measured the same clean commit against
+    the same baseline (one config rerun); otherwise `new` alone (figures of other code are never mixed in)."""
+    same = (previous is not None and previous.get("commit") == new["commit"] and new["commit"].get("clean")
+            and previous.get("baseline_commit") == new["baseline_commit"] and previous.get("rounds") == new["rounds"])
+    if not same:
+        return new
+    return {**new, "configs": {**previous["configs"], **new["configs"]}}
+
+
 def main() -> int:
     """Runs every configuration and writes bench/results/latency.json."""
     parser = argparse.ArgumentParser(description=__doc__)
@@ -339,7 +351,9 @@ def main() -> int:
     parser.add_argument("--real-rounds", type=int, default=2, help="interleaved baseline/current child pairs per config")
     parser.add_argument("--real-repeats", type=int, default=2, help="timed passes per child")
     parser.add_argument("--baseline-commit", default=None, help="code compared against (default: real_size.BASELINE_COMMIT)")
-    parser.add_argument("--skip-synthetic", action="store_true", help="only the real-size A/B (keeps the previous synthetic figures)")
+    parser.add_argument("--skip-synthetic", action="store_true",
+                        help="only the real-size A/B (keeps the previous synthetic figures, and the previous real-size "
+                             "configs not rerun when they measured the same clean commit)")
     # one thread: on the shared 2-core machine two threads spin-wait on each other (bench/train.py)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
     parser.add_argument("--child-real", default=None, help=argparse.SUPPRESS)
@@ -356,8 +370,9 @@ def main() -> int:
     if args.skip_synthetic:
         report = {k: v for k, v in previous.items() if k != "real_size"}
         if args.real_size:
-            report["real_size"] = real_size_ab(args.real_size.split(","), args.real_rounds, args.real_repeats,
-                                               args.baseline_commit or BASELINE_COMMIT)
+            report["real_size"] = merge_real_size(
+                previous.get("real_size"), real_size_ab(args.real_size.split(","), args.real_rounds, args.real_repeats,
+                                                        args.baseline_commit or BASELINE_COMMIT))
         args.out.parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(args.out, json.dumps(report, indent=2))
         print(json.dumps(report.get("real_size", {}), indent=2))

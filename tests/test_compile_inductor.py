@@ -12,8 +12,9 @@ the prediction vectorised ones: what a CPU user compiles (`inference.compile`) i
 runs, and the training graph, which users compile on GPUs, builds faster (the whole test took
 ~170 s from a cold inductor cache on a 2-core machine, ~200 s all vectorised, ~120 s all scalar).
 `inference.compile` on CPU compiles the parts after the encoder (`inference.compile_encoder: auto`):
-their prediction is checked compiled by inductor as well. `inference.compile` reaching
-`compile_model` is checked with the eager backend (fast).
+their prediction is checked compiled by inductor as well, with scalar kernels (79 s from a cold
+cache on a 2-core machine, 129 s vectorised; the vectorised prediction is the encoder's above).
+`inference.compile` reaching `compile_model` is checked with the eager backend (fast).
 """
 
 from __future__ import annotations
