@@ -100,7 +100,7 @@ def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager():
         batch = _batch()
         with torch.no_grad(), torch._inductor.config.patch({"cpp.simdlen": 1}):
             pe, pc = eager.model.predict(batch), compiled.model.predict(batch)
-            pc2 = compiled.model.predict(_batch())  # the same graphs again (no recompilation needed for equality)
+            pc2 = compiled.model.predict(_batch())  # a second call reuses the graphs: the same values
     finally:
         torch._dynamo.reset()
     for key in ("trajectory", "score", "candidates", "candidate_score"):
