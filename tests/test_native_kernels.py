@@ -29,8 +29,10 @@ def _core_inputs(n, k, H, dh, P, seed=0, dtype=torch.float64):
     return [q, q_pose, kv, pose], flat, mask
 
 
-# k = 5, P = 6: the kernels' tails (4 neighbours and 16 pose features at a time); k = 8, P = 32: whole blocks only
-@pytest.mark.parametrize("shape", [(37, 5, 4, 8, 6), (300, 8, 2, 16, 32)])
+# k = 5, P = 6: the kernels' tails (4 neighbours and 16 pose features at a time); k = 8, P = 32: whole blocks only;
+# k = 12, 4 heads of 16 and k = 16, 8 heads of 32 (P = 64): the shapes the kernels are compiled for as constants
+# (the demo's and the paper's, SHAPE_DISPATCH in csrc/neighbour_kernels.c)
+@pytest.mark.parametrize("shape", [(37, 5, 4, 8, 6), (300, 8, 2, 16, 32), (96, 12, 4, 16, 64), (64, 16, 8, 32, 64)])
 @pytest.mark.parametrize("p", [0.0, 0.5])
 @pytest.mark.parametrize("threads", [1, 3])
 def test_native_core_equals_torch_core_values_and_gradients(shape, p, threads, monkeypatch):

@@ -43,7 +43,7 @@ static inline void NAME(sum4)(VEC v0, VEC v1, VEC v2, VEC v3, REAL *out) {
  * both products, reduced once. */
 /* one query's scores [H, k] (oc) from its a [H, dh] (ac), b rows (bc, b_head apart), pose [k, P] (pc), neighbour
  * rows fc [k] and mask mc [k] (NULL: none) */
-static inline void NAME(query_scores)(const REAL *restrict ac, const REAL *restrict bc, int64_t b_head,
+static inline ALWAYS_INLINE void NAME(query_scores)(const REAL *restrict ac, const REAL *restrict bc, int64_t b_head,
                                       const REAL *restrict table, const REAL *restrict pc, const int64_t *restrict fc,
                                       const uint8_t *restrict mc, REAL *restrict oc, int64_t k, int64_t H, int64_t dh,
                                       int64_t P, int64_t part) {
@@ -102,19 +102,29 @@ static inline void NAME(query_scores)(const REAL *restrict ac, const REAL *restr
     }
 }
 
-void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
-                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
-                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
-                            int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+static inline ALWAYS_INLINE void NAME(scores_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                                                          const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                                                          const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
+                                                          int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
     for (int64_t c = c0; c < c1; ++c)
         NAME(query_scores)(a + c * H * dh, b + c * b_token, b_head, table, pose + (pose_rows ? pose_rows[c] : c) * k * P,
                            flat + c * k, mask ? mask + c * k : 0, out + c * H * k, k, H, dh, P, part);
 }
 
+void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
+                            int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+#define SCORES_AT(k_, H_, dh_, P_) NAME(scores_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, c0, c1, \
+                                                    k_, H_, dh_, P_, part)
+    SHAPE_DISPATCH(SCORES_AT);
+#undef SCORES_AT
+}
+
 /* out[i] = sum_j w[j] src_j[i] for i in [i0, i0 + width * VLEN), src_j = base + offset[j] (offset NULL:
  * j * stride). The width vectors of outputs stay in registers through all k neighbours (a plain loop kept
  * them in memory and waited on each store); callers pass a constant width, so the loops over it unroll. */
-static inline void NAME(weighted_vectors)(const REAL *restrict w, const REAL *restrict base,
+static inline ALWAYS_INLINE void NAME(weighted_vectors)(const REAL *restrict w, const REAL *restrict base,
                                           const int64_t *restrict offset, int64_t stride, int64_t k, int64_t i0,
                                           int width, REAL *restrict out) {
     VEC acc[8] = {{0}};
@@ -128,7 +138,7 @@ static inline void NAME(weighted_vectors)(const REAL *restrict w, const REAL *re
 
 /* out[i] = sum_j w[j] src_j[i] for i < len: eight vectors at a time (fewer independent sums wait on the
  * multiply-add latency), then four, then one; outputs past the last whole vector one by one */
-static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
+static inline ALWAYS_INLINE void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
                                        int64_t stride, int64_t k, int64_t len, REAL *restrict out) {
     int64_t i = 0;
     for (; i + 8 * VLEN <= len; i += 8 * VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 8, out);
@@ -147,7 +157,7 @@ static inline void NAME(weighted_rows)(const REAL *restrict w, const REAL *restr
  * w [n, H, k], pose [., k, P] with r_c = pose_rows[c] (NULL: c). */
 /* one query's weighted sums from its weights wc [H, k], pose [k, P] (pc) and neighbour rows fc [k] into oc [H, dh]
  * and mc [H, mix_stride]; offset: scratch of k */
-static inline void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict table, const REAL *restrict pc,
+static inline ALWAYS_INLINE void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict table, const REAL *restrict pc,
                                    const int64_t *restrict fc, int64_t *restrict offset, REAL *restrict oc,
                                    REAL *restrict mc, int64_t mix_stride, int64_t k, int64_t H, int64_t dh, int64_t P,
                                    int64_t part) {
@@ -166,21 +176,30 @@ static inline void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict
     }
 }
 
-void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
-                         const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
-                         REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
-                         int64_t dh, int64_t P, int64_t part) {
+static inline ALWAYS_INLINE void NAME(mix_body)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
+                                                    const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
+                                                    REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
+                                                    int64_t dh, int64_t P, int64_t part) {
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c)
         NAME(query_mix)(w + c * H * k, table, pose + (pose_rows ? pose_rows[c] : c) * k * P, flat + c * k, offset,
                         out + c * H * dh, mix + c * H * mix_stride, mix_stride, k, H, dh, P, part);
 }
 
+void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
+                         const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
+                         REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
+                         int64_t dh, int64_t P, int64_t part) {
+#define MIX_AT(k_, H_, dh_, P_) NAME(mix_body)(w, table, pose, pose_rows, flat, out, mix, mix_stride, c0, c1, k_, H_, dh_, P_, part)
+    SHAPE_DISPATCH(MIX_AT);
+#undef MIX_AT
+}
+
 /* x[h, j] = softmax_j(x[h, j]) over each of the `rows` rows of k scores, -inf for a neighbour not allowed (weight 0);
  * each row's largest score is subtracted first, as torch's softmax does, so exp never overflows. A row without an
  * allowed neighbour gives NaN weights, as torch's. The exp runs once over all rows * k scores (lane by lane, so
  * the same values): a row of k = 12 alone would be one vector and a padded tail. */
-static inline void NAME(softmax_rows)(REAL *restrict x, int64_t rows, int64_t k) {
+static inline ALWAYS_INLINE void NAME(softmax_rows)(REAL *restrict x, int64_t rows, int64_t k) {
     for (int64_t h = 0; h < rows; ++h) {
         REAL *xh = x + h * k;
         REAL top = xh[0];
@@ -202,10 +221,10 @@ static inline void NAME(softmax_rows)(REAL *restrict x, int64_t rows, int64_t k)
  * pose rows (4 KiB at the paper's sizes) and its neighbours' key / value rows are read once, while they are in
  * cache, where the two kernels read each twice (every layer streams the shared pose features, tens of MB).
  * The weights differ from torch's softmax in the last bits of exp (NAME(exp_row)). */
-void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
-                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
-                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
-                            REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
+static inline ALWAYS_INLINE void NAME(attend_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                                                         const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                                                         const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
+                                                         REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
     REAL w[H * k];
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c) {
@@ -215,6 +234,16 @@ void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int6
         NAME(softmax_rows)(w, H, k);
         NAME(query_mix)(w, table, pc, flat + c * k, offset, out + c * H * dh, mix + c * H * P, P, k, H, dh, P, 1);
     }
+}
+
+void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
+                            const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
+                            const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
+                            REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
+#define ATTEND_AT(k_, H_, dh_, P_) NAME(attend_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, mix, c0, \
+                                                     c1, k_, H_, dh_, P_)
+    SHAPE_DISPATCH(ATTEND_AT);
+#undef ATTEND_AT
 }
 
 /* grad_pose[c, j, :] = sum_h w1[c, h, j] b1[c, h, :P] + w2[c, h, j] b2[c, h, :P]
