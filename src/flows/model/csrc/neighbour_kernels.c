@@ -29,7 +29,8 @@ static inline void sum4_avx_f64(vec_f64 v0, vec_f64 v1, vec_f64 v2, vec_f64 v3, 
 /* call(k, H, dh, P) with the shipped configs' attention shapes as constants, so that the compiler unrolls the
  * loops over neighbours, heads, channels and pose features for them (the demo's fused attention ran ~20 % faster
  * in the pass, the paper's ~5 %), and with the arguments as they are for any other shape. Either way the same
- * operations in the same order: at these shapes every sum runs over whole vectors, whose partial sums are explicit. Demo: k 12, 4 heads of 16; paper: k 16, 8 heads of 32; both 64 pose features. */
+ * operations in the same order: at these shapes every sum runs over whole vectors, whose partial sums are
+ * explicit. Demo: k 12, 4 heads of 16; paper: k 16, 8 heads of 32; both 64 pose features. */
 #define SHAPE_DISPATCH(call)                                          \
     do {                                                              \
         if (k == 12 && H == 4 && dh == 16 && P == 64)                 \

@@ -44,9 +44,10 @@ static inline void NAME(sum4)(VEC v0, VEC v1, VEC v2, VEC v3, REAL *out) {
 /* one query's scores [H, k] (oc) from its a [H, dh] (ac), b rows (bc, b_head apart), pose [k, P] (pc), neighbour
  * rows fc [k] and mask mc [k] (NULL: none) */
 static inline ALWAYS_INLINE void NAME(query_scores)(const REAL *restrict ac, const REAL *restrict bc, int64_t b_head,
-                                      const REAL *restrict table, const REAL *restrict pc, const int64_t *restrict fc,
-                                      const uint8_t *restrict mc, REAL *restrict oc, int64_t k, int64_t H, int64_t dh,
-                                      int64_t P, int64_t part) {
+                                                    const REAL *restrict table, const REAL *restrict pc,
+                                                    const int64_t *restrict fc, const uint8_t *restrict mc,
+                                                    REAL *restrict oc, int64_t k, int64_t H, int64_t dh, int64_t P,
+                                                    int64_t part) {
     const int64_t row_stride = 2 * H * dh, part_offset = part * H * dh;
     const int64_t dv = dh - dh % VLEN, pv = P - P % VLEN;
     int64_t j = 0;
@@ -102,10 +103,12 @@ static inline ALWAYS_INLINE void NAME(query_scores)(const REAL *restrict ac, con
     }
 }
 
-static inline ALWAYS_INLINE void NAME(scores_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
-                                                          const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
-                                                          const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
-                                                          int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
+static inline ALWAYS_INLINE void NAME(scores_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token,
+                                                   int64_t b_head, const REAL *restrict table, const REAL *restrict pose,
+                                                   const int64_t *restrict pose_rows, const int64_t *restrict flat,
+                                                   const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
+                                                   int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P,
+                                                   int64_t part) {
     for (int64_t c = c0; c < c1; ++c)
         NAME(query_scores)(a + c * H * dh, b + c * b_token, b_head, table, pose + (pose_rows ? pose_rows[c] : c) * k * P,
                            flat + c * k, mask ? mask + c * k : 0, out + c * H * k, k, H, dh, P, part);
@@ -115,8 +118,8 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
                             const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
                             const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out, int64_t c0,
                             int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P, int64_t part) {
-#define SCORES_AT(k_, H_, dh_, P_) NAME(scores_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, c0, c1, \
-                                                    k_, H_, dh_, P_, part)
+#define SCORES_AT(k_, H_, dh_, P_) \
+    NAME(scores_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, c0, c1, k_, H_, dh_, P_, part)
     SHAPE_DISPATCH(SCORES_AT);
 #undef SCORES_AT
 }
@@ -125,8 +128,8 @@ void NAME(neighbour_scores)(const REAL *restrict a, const REAL *restrict b, int6
  * j * stride). The width vectors of outputs stay in registers through all k neighbours (a plain loop kept
  * them in memory and waited on each store); callers pass a constant width, so the loops over it unroll. */
 static inline ALWAYS_INLINE void NAME(weighted_vectors)(const REAL *restrict w, const REAL *restrict base,
-                                          const int64_t *restrict offset, int64_t stride, int64_t k, int64_t i0,
-                                          int width, REAL *restrict out) {
+                                                        const int64_t *restrict offset, int64_t stride, int64_t k,
+                                                        int64_t i0, int width, REAL *restrict out) {
     VEC acc[8] = {{0}};
     for (int64_t j = 0; j < k; ++j) {
         const REAL *src = base + (offset ? offset[j] : j * stride) + i0;
@@ -138,8 +141,9 @@ static inline ALWAYS_INLINE void NAME(weighted_vectors)(const REAL *restrict w, 
 
 /* out[i] = sum_j w[j] src_j[i] for i < len: eight vectors at a time (fewer independent sums wait on the
  * multiply-add latency), then four, then one; outputs past the last whole vector one by one */
-static inline ALWAYS_INLINE void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base, const int64_t *restrict offset,
-                                       int64_t stride, int64_t k, int64_t len, REAL *restrict out) {
+static inline ALWAYS_INLINE void NAME(weighted_rows)(const REAL *restrict w, const REAL *restrict base,
+                                                     const int64_t *restrict offset, int64_t stride, int64_t k,
+                                                     int64_t len, REAL *restrict out) {
     int64_t i = 0;
     for (; i + 8 * VLEN <= len; i += 8 * VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 8, out);
     for (; i + 4 * VLEN <= len; i += 4 * VLEN) NAME(weighted_vectors)(w, base, offset, stride, k, i, 4, out);
@@ -157,10 +161,11 @@ static inline ALWAYS_INLINE void NAME(weighted_rows)(const REAL *restrict w, con
  * w [n, H, k], pose [., k, P] with r_c = pose_rows[c] (NULL: c). */
 /* one query's weighted sums from its weights wc [H, k], pose [k, P] (pc) and neighbour rows fc [k] into oc [H, dh]
  * and mc [H, mix_stride]; offset: scratch of k */
-static inline ALWAYS_INLINE void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict table, const REAL *restrict pc,
-                                   const int64_t *restrict fc, int64_t *restrict offset, REAL *restrict oc,
-                                   REAL *restrict mc, int64_t mix_stride, int64_t k, int64_t H, int64_t dh, int64_t P,
-                                   int64_t part) {
+static inline ALWAYS_INLINE void NAME(query_mix)(const REAL *restrict wc, const REAL *restrict table,
+                                                 const REAL *restrict pc, const int64_t *restrict fc,
+                                                 int64_t *restrict offset, REAL *restrict oc, REAL *restrict mc,
+                                                 int64_t mix_stride, int64_t k, int64_t H, int64_t dh, int64_t P,
+                                                 int64_t part) {
     const int64_t row_stride = 2 * H * dh;
     for (int64_t j = 0; j < k; ++j) offset[j] = fc[j] * row_stride;
     for (int64_t h = 0; h < H; ++h) {
@@ -176,10 +181,11 @@ static inline ALWAYS_INLINE void NAME(query_mix)(const REAL *restrict wc, const 
     }
 }
 
-static inline ALWAYS_INLINE void NAME(mix_body)(const REAL *restrict w, const REAL *restrict table, const REAL *restrict pose,
-                                                    const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
-                                                    REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
-                                                    int64_t dh, int64_t P, int64_t part) {
+static inline ALWAYS_INLINE void NAME(mix_body)(const REAL *restrict w, const REAL *restrict table,
+                                                const REAL *restrict pose, const int64_t *restrict pose_rows,
+                                                const int64_t *restrict flat, REAL *restrict out, REAL *restrict mix,
+                                                int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
+                                                int64_t dh, int64_t P, int64_t part) {
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c)
         NAME(query_mix)(w + c * H * k, table, pose + (pose_rows ? pose_rows[c] : c) * k * P, flat + c * k, offset,
@@ -190,7 +196,8 @@ void NAME(neighbour_mix)(const REAL *restrict w, const REAL *restrict table, con
                          const int64_t *restrict pose_rows, const int64_t *restrict flat, REAL *restrict out,
                          REAL *restrict mix, int64_t mix_stride, int64_t c0, int64_t c1, int64_t k, int64_t H,
                          int64_t dh, int64_t P, int64_t part) {
-#define MIX_AT(k_, H_, dh_, P_) NAME(mix_body)(w, table, pose, pose_rows, flat, out, mix, mix_stride, c0, c1, k_, H_, dh_, P_, part)
+#define MIX_AT(k_, H_, dh_, P_) \
+    NAME(mix_body)(w, table, pose, pose_rows, flat, out, mix, mix_stride, c0, c1, k_, H_, dh_, P_, part)
     SHAPE_DISPATCH(MIX_AT);
 #undef MIX_AT
 }
@@ -221,10 +228,12 @@ static inline ALWAYS_INLINE void NAME(softmax_rows)(REAL *restrict x, int64_t ro
  * pose rows (4 KiB at the paper's sizes) and its neighbours' key / value rows are read once, while they are in
  * cache, where the two kernels read each twice (every layer streams the shared pose features, tens of MB).
  * The weights differ from torch's softmax in the last bits of exp (NAME(exp_row)). */
-static inline ALWAYS_INLINE void NAME(attend_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token, int64_t b_head,
-                                                         const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
-                                                         const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
-                                                         REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
+static inline ALWAYS_INLINE void NAME(attend_body)(const REAL *restrict a, const REAL *restrict b, int64_t b_token,
+                                                   int64_t b_head, const REAL *restrict table, const REAL *restrict pose,
+                                                   const int64_t *restrict pose_rows, const int64_t *restrict flat,
+                                                   const uint8_t *restrict mask, REAL *restrict out, REAL *restrict mix,
+                                                   int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh,
+                                                   int64_t P) {
     REAL w[H * k];
     int64_t offset[k];
     for (int64_t c = c0; c < c1; ++c) {
@@ -240,8 +249,8 @@ void NAME(neighbour_attend)(const REAL *restrict a, const REAL *restrict b, int6
                             const REAL *restrict table, const REAL *restrict pose, const int64_t *restrict pose_rows,
                             const int64_t *restrict flat, const uint8_t *restrict mask, REAL *restrict out,
                             REAL *restrict mix, int64_t c0, int64_t c1, int64_t k, int64_t H, int64_t dh, int64_t P) {
-#define ATTEND_AT(k_, H_, dh_, P_) NAME(attend_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, mix, c0, \
-                                                     c1, k_, H_, dh_, P_)
+#define ATTEND_AT(k_, H_, dh_, P_) \
+    NAME(attend_body)(a, b, b_token, b_head, table, pose, pose_rows, flat, mask, out, mix, c0, c1, k_, H_, dh_, P_)
     SHAPE_DISPATCH(ATTEND_AT);
 #undef ATTEND_AT
 }
