@@ -7,7 +7,9 @@ csrc/neighbour_kernels* read each neighbour's key and value rows where they lie,
 product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU in place (torch's
 LayerNorm over 64 channels ran at a tenth of an elementwise op's speed); csrc/nearest_valid* is the
 scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors; csrc/relative_pose* its
-relative poses of gathered tokens in one pass (torch's cos, sin and sqrt kept). float32 and float64.
+relative poses of gathered tokens in one pass (torch's cos, sin and sqrt kept); csrc/temporal_refiner* the prior's
+temporal refiner (three convolutions and two GELUs per row, in L1), its own library with FMA contraction and
+AVX-512 where the CPU has it. float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
@@ -61,9 +63,18 @@ _SIGNATURES = {
     "relative_pose_gather": [_P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
 }
 _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
+# The prior's temporal refiner is its own library (csrc/temporal_refiner*): its convolutions are products, built with
+# FMA contraction and, where the CPU has it, AVX-512 (16-lane vectors: oneDNN's own speed for them). The other kernels
+# keep their flags, and so their values bit for bit.
+REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h")
+# coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a shape
+# it does not take)
+_REFINER_SIGNATURE = [_P] * 9 + [_I] * 5
 
 _lock = threading.Lock()
 _state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
+_refiner_lock = threading.Lock()
+_refiner_state: dict = {"tried": False, "lib": None, "reason": None}
 
 
 def compile_flags() -> list[str]:
@@ -73,6 +84,15 @@ def compile_flags() -> list[str]:
     # cache shared by several machines never holds code one of them cannot run
     if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() in ("AVX2", "AVX512"):
         flags += ["-mavx2", "-mfma"]
+    return flags
+
+
+def refiner_flags() -> list[str]:
+    """Flags of the refiner's build: compile_flags() with FMA contraction, and AVX-512F where torch runs its AVX-512
+    kernels (its products then take 16-lane vectors)."""
+    flags = [*compile_flags(), "-ffp-contract=fast"]
+    if platform.machine().lower() in ("x86_64", "amd64") and torch.backends.cpu.get_cpu_capability() == "AVX512":
+        flags.append("-mavx512f")
     return flags
 
 
@@ -88,6 +108,21 @@ def library() -> ctypes.CDLL | None:
     """The built kernels (built and cached on first call), or None where they cannot be built (warned once)."""
     return load_once(_state, _lock, lambda: _load(build("flows_kernels", SOURCE_DIR, SOURCES, compile_flags())),
                      "flows: the C kernels are unavailable ({}); the layers run on torch ops instead "
+                     "(same values, slower on CPU)")
+
+
+def _load_refiner(lib: ctypes.CDLL) -> ctypes.CDLL:
+    for suffix in DTYPES.values():
+        fn = getattr(lib, f"temporal_refiner_{suffix}")
+        fn.argtypes, fn.restype = _REFINER_SIGNATURE, ctypes.c_int
+    return lib
+
+
+def refiner_library() -> ctypes.CDLL | None:
+    """The refiner's kernel (built and cached on first call), or None where it cannot be built (warned once)."""
+    return load_once(_refiner_state, _refiner_lock,
+                     lambda: _load_refiner(build("flows_refiner", SOURCE_DIR, REFINER_SOURCES, refiner_flags())),
+                     "flows: the C refiner kernel is unavailable ({}); the prior's refiner runs on torch ops instead "
                      "(same values, slower on CPU)")
 
 
@@ -245,6 +280,45 @@ def relative_pose_gather(pose: torch.Tensor, query: torch.Tensor, index: torch.T
     return out
 
 
+REFINER_LANES = {torch.float32: 16, torch.float64: 8}  # the kernel's vector: C is a multiple, at most 16 of them
+
+
+def takes_refiner(channels: int, kernel_size: int, x: torch.Tensor) -> bool:
+    """Whether `temporal_refiner` can run a refiner of `channels` and an odd `kernel_size` on x (CPU float32 / float64,
+    not under torch.compile, the kernel built)."""
+    lanes = REFINER_LANES.get(x.dtype)
+    return (lanes is not None and channels % lanes == 0 and channels // lanes <= 16 and kernel_size % 2 == 1
+            and x.device.type == "cpu" and not torch.compiler.is_compiling() and refiner_library() is not None)
+
+
+def temporal_refiner(coarse: torch.Tensor, shift: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor,
+                     w_mid: torch.Tensor, b_mid: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+    """The prior's TemporalRefiner with replicate padding (csrc/temporal_refiner_body.h) for coarse [R, T, 2] and the
+    condition's share of conv_in shift [R, C] -> coarse + its refinement [R, T, 2]. Weights in the kernel's layout:
+    w_in [K, 2, C], w_mid [K, C, C] (tap, input, output channel), w_out [2, K, C]; biases b_in, b_mid [C], b_out [2].
+    `takes_refiner` must hold."""
+    R, T, _ = coarse.shape
+    K, C = w_mid.shape[0], w_mid.shape[2]
+    tensors = (coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out)
+    shapes = ((R, T, 2), (R, C), (K, 2, C), (C,), (K, C, C), (C,), (2, K, C), (2,))
+    if any(tuple(t.shape) != sh or t.dtype != coarse.dtype for t, sh in zip(tensors, shapes, strict=True)):
+        raise ValueError("native_kernels.temporal_refiner: expected " + ", ".join(
+            f"{coarse.dtype}{sh}" for sh in shapes) + ", got " + ", ".join(f"{t.dtype}{tuple(t.shape)}" for t in tensors))
+    if not takes_refiner(C, K, coarse):
+        raise ValueError(f"native_kernels.temporal_refiner: cannot take {C} channels, kernel {K}, {coarse.dtype} on "
+                         f"{coarse.device} (takes_refiner)")
+    tensors = tuple(t.contiguous() for t in tensors)  # held: the kernel reads them after this line
+    out = torch.empty_like(tensors[0])
+    fn = getattr(refiner_library(), f"temporal_refiner_{DTYPES[coarse.dtype]}")
+    ranges = thread_ranges(R)
+    status = parallel(lambda i: fn(*(ptr(t) for t in tensors), ptr(out), *ranges[i], T, C, K), len(ranges))
+    if any(s == -1 for s in status):
+        raise MemoryError(f"native_kernels.temporal_refiner: no memory for a row's buffers ({T + K - 1} x {C} x 2)")
+    if any(status):
+        raise ValueError(f"native_kernels.temporal_refiner: the kernel refused T {T}, C {C}, kernel {K}")
+    return out
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -253,5 +327,5 @@ def ptr(t: torch.Tensor) -> int:
 
 
 __all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
-           "polyline_norm_relu_", "ptr", "relative_pose_gather",
-           "run", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
+           "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
+           "run", "takes_refiner", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

@@ -1,4 +1,4 @@
-"""The attention kernels of native_kernels as torch operators (torch.library), with their FLOPs for the flop counter.
+"""The attention and refiner kernels of native_kernels as torch operators (torch.library), with their FLOPs for the flop counter.
 
 As operators they pass through torch's dispatcher, so `torch.utils.flop_counter.FlopCounterMode`
 sees them and counts their products as it counts the batched products they replace (2 FLOPs per
@@ -97,6 +97,21 @@ def neighbour_scatter(w_key: torch.Tensor, a_key: torch.Tensor, w_value: torch.T
     return tables[0] if len(ranges) == 1 else tables.sum(0)
 
 
+@torch.library.custom_op("flows::temporal_refiner", mutates_args=())
+def temporal_refiner(coarse: torch.Tensor, shift: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor,
+                     w_mid: torch.Tensor, b_mid: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
+    """The prior's TemporalRefiner by its C kernel (native_kernels.temporal_refiner: its arguments) -> [R, T, 2]."""
+    return nk.temporal_refiner(coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out)
+
+
+@register_flop_formula(torch.ops.flows.temporal_refiner)
+def _refiner_flops(coarse_shape, shift_shape, w_in_shape, b_in_shape, w_mid_shape, *args, out_shape=None, **kwargs) -> int:
+    R, T, _ = coarse_shape
+    K, C = w_mid_shape[0], w_mid_shape[2]
+    # as the torch path's three convolutions count: conv_in over the path's 2 channels, conv_mid, conv_out's 2 outputs
+    return 2 * R * T * C * K * (2 + C + 2)
+
+
 @register_flop_formula(torch.ops.flows.neighbour_scores)
 def _scores_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
     n, H, dh = a_shape
@@ -127,4 +142,5 @@ def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) ->
     return 2 * 2 * n * H * k * a_key_shape[-1]
 
 
-__all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores"]
+__all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores",
+           "temporal_refiner"]

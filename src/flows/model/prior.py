@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model import native_kernels, native_ops
 from flows.model.embeddings import ResidualMLP
 from flows.model.film import ModeFiLM
 from flows.model.linear import Linear
@@ -27,6 +28,8 @@ class PriorOutput:
 
 class TemporalRefiner(nn.Module):
     """Small 1D temporal conv decoder refining interpolated coarse waypoints over the T steps."""
+
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: inference with replicate padding by the C kernel or torch
 
     def __init__(self, cond_dim: int, channels: int, kernel_size: int = 5, padding_mode: str = "zeros") -> None:
         super().__init__()
@@ -98,12 +101,26 @@ class TemporalRefiner(nn.Module):
             # (sum over the kernel of its weights) cond at every step, one [C, C] product per row
             # instead of a C-channel convolution over T steps (the same sum, in another order)
             w = self.conv_in.weight  # [C, 2 + C, kernel]
-            h = self._conv(x, self.conv_in, w[:, :2], shift=F.linear(cond, w[:, 2:].sum(dim=-1)))
+            shift = F.linear(cond, w[:, 2:].sum(dim=-1))  # [R, C]
+            if (self.cpu_kernels == "native" and not torch.is_grad_enabled()
+                    and native_kernels.takes_refiner(w.shape[0], w.shape[2], coarse)):
+                return self._native(coarse, shift)
+            h = self._conv(x, self.conv_in, w[:, :2], shift=shift)
         else:
             h = self._conv(torch.cat([x, cond[:, None, None].expand(-1, 1, steps, -1)], dim=-1), self.conv_in)
         h = F.gelu(h)  # [R, 1, T, C]
         h = F.gelu(self._conv(h, self.conv_mid)).add_(h)  # in place: no backward reads a GELU's output
         return coarse + self._narrow_conv(h, self.conv_out)
+
+    def _native(self, coarse: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+        """forward's value by the C kernel (replicate padding, no autograd): coarse [R, T, 2], shift [R, C] -> [R, T, 2].
+
+        Each row's [T, C] activations stay in L1 through the three convolutions and two GELUs; the torch path
+        writes five [R, T, C] tensors and the padded copies of two (docs/decisions.md)."""
+        w_in, w_mid, w_out = self.conv_in.weight, self.conv_mid.weight, self.conv_out.weight  # [C_out, C_in, kernel]
+        return native_ops.temporal_refiner(  # an operator: the flop counter counts its convolutions
+            coarse, shift, w_in[:, :2].permute(2, 1, 0), self.conv_in.bias, w_mid.permute(2, 1, 0), self.conv_mid.bias,
+            w_out.permute(0, 2, 1), self.conv_out.bias)
 
 
 class LearnedPrior(nn.Module):
