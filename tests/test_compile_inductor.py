@@ -26,6 +26,7 @@ import torch
 from batch_factory import random_batch
 from tiny_model import activate_field, tiny_config
 
+from flows.model import native_kernels
 from flows.model.compile import compile_model, inference_skip, is_compiled
 from flows.module import FlowsModule
 
@@ -89,8 +90,12 @@ def test_training_step_and_prediction_compiled_equal_eager():
         torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)
 
 
-def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager():
-    """What `inference.compile` runs on CPU: prior, field and scoring compiled by inductor, the encoder eager."""
+def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager(monkeypatch):
+    """What `inference.compile` runs on CPU: prior, field and scoring compiled by inductor, the encoder eager (and the
+    prior's refiner, whose C kernel the compiled prior calls across a graph break)."""
+    refiner_calls = []
+    real_refiner = native_kernels.temporal_refiner
+    monkeypatch.setattr(native_kernels, "temporal_refiner", lambda *a: refiner_calls.append(1) or real_refiner(*a))
     eager = _module().eval()
     compiled = copy.deepcopy(eager)
     torch._dynamo.reset()
@@ -103,6 +108,8 @@ def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager():
             pc2 = compiled.model.predict(_batch())  # a second call reuses the graphs: the same values
     finally:
         torch._dynamo.reset()
+    if native_kernels.refiner_library() is not None:
+        assert len(refiner_calls) == 3  # eager, and both compiled calls
     for key in ("trajectory", "score", "candidates", "candidate_score"):
         torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)
         torch.testing.assert_close(pc2[key], pc[key], atol=0.0, rtol=0.0, msg=key)

@@ -123,6 +123,12 @@ class TemporalRefiner(nn.Module):
             w_out.permute(0, 2, 1), self.conv_out.bias)
 
 
+@torch.compiler.disable
+def _refine_eagerly(refiner: TemporalRefiner, coarse: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+    """refiner(coarse, z) outside any compiled graph, where it can take its C kernel (opaque to the compiler)."""
+    return refiner(coarse, z)
+
+
 class LearnedPrior(nn.Module):
     """h(c) residual MLP -> z_k = gamma_k * h + beta_k -> heads for mu_k, sigma_k, pi_k."""
 
@@ -181,7 +187,12 @@ class LearnedPrior(nn.Module):
         else:
             coarse = F.interpolate(waypoints.transpose(1, 2), size=T, mode="linear", align_corners=True).transpose(1, 2)
         if self.refiner is not None:
-            coarse = self.refiner(coarse, z.reshape(B * N * K, -1))
+            z_rows = z.reshape(B * N * K, -1)
+            if (torch.compiler.is_compiling() and not torch.is_grad_enabled() and self.refiner.cpu_kernels == "native"
+                    and coarse.device.type == "cpu"):
+                coarse = _refine_eagerly(self.refiner, coarse, z_rows)  # a graph break: the C kernel runs in eager
+            else:
+                coarse = self.refiner(coarse, z_rows)
         mu = coarse.reshape(B, N, K, T, 2)
         raw = self.sigma_head(z).reshape(B, N, K, T, 2) + self.log_sigma_base
         if self.sigma_min > 0:
