@@ -11,7 +11,7 @@
 # the field and scoring from the prior section.
 model:
   cpu_gemm: onednn        # onednn | blas: how float32 CPU linears multiply (same fp32 arithmetic; oneDNN ran 2.2x MKL on AMD, docs/decisions.md)
-  cpu_kernels: native     # native | torch: on CPU, the local attention's core, the polyline encoders' inference LayerNorm + ReLU and the neighbour search by C kernels built on first use (torch ops where no C compiler works), or by torch ops; the same functions
+  cpu_kernels: native     # native | torch: on CPU, the local attention's core, the polyline encoders' inference point layers, the prior's refiner at inference and the neighbour search by C kernels built on first use (torch ops where no C compiler works), or by torch ops; the same functions
   encoder:
     d_model: 256
     num_layers: 6

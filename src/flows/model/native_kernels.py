@@ -8,8 +8,9 @@ product; csrc/layer_norm* is the polyline encoders' inference LayerNorm + ReLU i
 LayerNorm over 64 channels ran at a tenth of an elementwise op's speed); csrc/nearest_valid* is the
 scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors; csrc/relative_pose* its
 relative poses of gathered tokens in one pass (torch's cos, sin and sqrt kept); csrc/temporal_refiner* the prior's
-temporal refiner (three convolutions and two GELUs per row, in L1), its own library with FMA contraction and
-AVX-512 where the CPU has it. float32 and float64.
+temporal refiner (three convolutions and two GELUs per row, in L1) and csrc/polyline_mlp* the polyline encoders'
+point layers and pools (each polyline's elements in L1 through every layer): a second library, of products, with
+FMA contraction and AVX-512 where the CPU has it. float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
@@ -63,13 +64,17 @@ _SIGNATURES = {
     "relative_pose_gather": [_P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _I, _I, _I],
 }
 _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
-# The prior's temporal refiner is its own library (csrc/temporal_refiner*): its convolutions are products, built with
-# FMA contraction and, where the CPU has it, AVX-512 (16-lane vectors: oneDNN's own speed for them). The other kernels
-# keep their flags, and so their values bit for bit.
-REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h")
-# coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a shape
-# it does not take)
-_REFINER_SIGNATURE = [_P] * 9 + [_I] * 5
+# The prior's temporal refiner and the polyline encoders' point layers are a library of their own (csrc/temporal_refiner*,
+# csrc/polyline_mlp*): their work is products, built with FMA contraction and, where the CPU has it, AVX-512 (16-lane
+# vectors: oneDNN's own speed for them). The other kernels keep their flags, and so their values bit for bit.
+REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h")
+_REFINER_SIGNATURES = {
+    # coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a
+    # shape it does not take)
+    "temporal_refiner": [_P] * 9 + [_I] * 5,
+    # feat, valid, params, in_dims, eps, L, concat, out, s0, s1, P, F, H (returns as temporal_refiner)
+    "polyline_mlp": [_P] * 5 + [_I] * 2 + [_P] + [_I] * 5,
+}
 
 _lock = threading.Lock()
 _state: dict = {"tried": False, "lib": None, "reason": None, "pool": None, "pool_pid": None, "pool_size": 0}
@@ -112,18 +117,20 @@ def library() -> ctypes.CDLL | None:
 
 
 def _load_refiner(lib: ctypes.CDLL) -> ctypes.CDLL:
-    for suffix in DTYPES.values():
-        fn = getattr(lib, f"temporal_refiner_{suffix}")
-        fn.argtypes, fn.restype = _REFINER_SIGNATURE, ctypes.c_int
+    for name, argtypes in _REFINER_SIGNATURES.items():
+        for suffix in DTYPES.values():
+            fn = getattr(lib, f"{name}_{suffix}")
+            fn.argtypes, fn.restype = argtypes, ctypes.c_int
     return lib
 
 
 def refiner_library() -> ctypes.CDLL | None:
-    """The refiner's kernel (built and cached on first call), or None where it cannot be built (warned once)."""
+    """The product kernels' library, the refiner's and the polyline encoders' (built and cached on first call), or None
+    where it cannot be built (warned once)."""
     return load_once(_refiner_state, _refiner_lock,
                      lambda: _load_refiner(build("flows_refiner", SOURCE_DIR, REFINER_SOURCES, refiner_flags())),
-                     "flows: the C refiner kernel is unavailable ({}); the prior's refiner runs on torch ops instead "
-                     "(same values, slower on CPU)")
+                     "flows: the C product kernels are unavailable ({}); the prior's refiner and the polyline "
+                     "encoders' point layers run on torch ops instead (same values, slower on CPU)")
 
 
 def unavailable_reason() -> str | None:
@@ -319,6 +326,48 @@ def temporal_refiner(coarse: torch.Tensor, shift: torch.Tensor, w_in: torch.Tens
     return out
 
 
+def takes_polyline_mlp(hidden: int, x: torch.Tensor) -> bool:
+    """Whether `polyline_mlp` can run point layers `hidden` wide on x (CPU float32 / float64, not under torch.compile,
+    the kernel built)."""
+    lanes = REFINER_LANES.get(x.dtype)
+    return (lanes is not None and hidden % lanes == 0 and hidden // lanes <= 64 and x.device.type == "cpu"
+            and not torch.compiler.is_compiling() and refiner_library() is not None)
+
+
+def polyline_mlp(features: torch.Tensor, valid: torch.Tensor, params: torch.Tensor, in_dims: list[int],
+                 eps: list[float], concat: int, hidden: int) -> torch.Tensor:
+    """PolylineEncoder's point layers and pools (csrc/polyline_mlp_body.h) for features [S, P, F] and valid [S, P] bool
+    -> the max over each polyline's valid elements of its last layer [S, hidden] (0 where none is valid). params: the
+    layers' W^T [in, hidden], b, LayerNorm weight and bias, and after layer `concat`'s (-1: none) its pooled half's
+    W_p^T [hidden, hidden], flat, in order; in_dims and eps per layer. `takes_polyline_mlp` must hold."""
+    S, P, F = features.shape
+    L, H = len(in_dims), hidden
+    size = sum(i * H + 3 * H for i in in_dims) + (H * H if concat >= 0 else 0)
+    if (valid.shape != (S, P) or valid.dtype != torch.bool or params.dtype != features.dtype or params.dim() != 1
+            or params.numel() != size or len(eps) != L or not in_dims or in_dims[0] != F
+            or any(i != H for i in in_dims[1:]) or not (concat == -1 or 0 < concat < L)):
+        raise ValueError(f"native_kernels.polyline_mlp: expected valid bool{(S, P)}, {features.dtype} params of {size}, "
+                         f"in_dims [{F}, {H}, ...] with one eps each and concat -1 or in [1, {L}), got valid "
+                         f"{valid.dtype}{tuple(valid.shape)}, params {params.dtype}{tuple(params.shape)}, in_dims "
+                         f"{in_dims}, {len(eps)} eps, concat {concat}")
+    if not takes_polyline_mlp(H, features):
+        raise ValueError(f"native_kernels.polyline_mlp: cannot take {H} channels of {features.dtype} on "
+                         f"{features.device} (takes_polyline_mlp)")
+    features, valid, params = features.contiguous(), valid.contiguous(), params.contiguous()
+    dims = torch.tensor(in_dims, dtype=torch.int64)
+    epsilons = torch.tensor(eps, dtype=torch.float64)
+    out = features.new_empty(S, H)
+    fn = getattr(refiner_library(), f"polyline_mlp_{DTYPES[features.dtype]}")
+    ranges = thread_ranges(S)
+    status = parallel(lambda i: fn(ptr(features), ptr(valid), ptr(params), ptr(dims), ptr(epsilons), L, concat,
+                                   ptr(out), *ranges[i], P, F, H), len(ranges))
+    if any(s == -1 for s in status):
+        raise MemoryError(f"native_kernels.polyline_mlp: no memory for a polyline's buffers ({P} x {max(F, H)} x 2)")
+    if any(status):
+        raise ValueError(f"native_kernels.polyline_mlp: the kernel refused P {P}, F {F}, H {H}, in_dims {in_dims}")
+    return out
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -327,5 +376,5 @@ def ptr(t: torch.Tensor) -> int:
 
 
 __all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
-           "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
-           "run", "takes_refiner", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
+           "polyline_mlp", "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
+           "run", "takes_polyline_mlp", "takes_refiner", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

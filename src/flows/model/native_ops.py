@@ -112,6 +112,21 @@ def _refiner_flops(coarse_shape, shift_shape, w_in_shape, b_in_shape, w_mid_shap
     return 2 * R * T * C * K * (2 + C + 2)
 
 
+@torch.library.custom_op("flows::polyline_mlp", mutates_args=())
+def polyline_mlp(features: torch.Tensor, valid: torch.Tensor, params: torch.Tensor, in_dims: list[int],
+                 eps: list[float], concat: int, hidden: int) -> torch.Tensor:
+    """PolylineEncoder's point layers and pools by their C kernel (native_kernels.polyline_mlp: its arguments) -> [S, H]."""
+    return nk.polyline_mlp(features, valid, params, in_dims, eps, concat, hidden)
+
+
+@register_flop_formula(torch.ops.flows.polyline_mlp)
+def _polyline_flops(features_shape, valid_shape, params_shape, in_dims, eps, concat, hidden, *args, out_shape=None,
+                    **kwargs) -> int:
+    S, P, _ = features_shape
+    # as the torch path's products count: each layer over every element, the concat layer's pooled half per polyline
+    return 2 * S * P * hidden * sum(in_dims) + (2 * S * hidden * hidden if concat >= 0 else 0)
+
+
 @register_flop_formula(torch.ops.flows.neighbour_scores)
 def _scores_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
     n, H, dh = a_shape
@@ -143,4 +158,4 @@ def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) ->
 
 
 __all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores",
-           "temporal_refiner"]
+           "polyline_mlp", "temporal_refiner"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from flows.model import native_kernels
+from flows.model import native_kernels, native_ops
 from flows.model.linear import Linear, linear, linear_relu
 
 
@@ -75,7 +75,7 @@ class PolylineEncoder(nn.Module):
     final max-pool over valid elements plus an MLP gives the token.
     """
 
-    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the inference LayerNorm + ReLU by a C kernel or torch
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: inference's point layers and pools by C kernels or torch
 
     def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 3) -> None:
         super().__init__()
@@ -99,8 +99,11 @@ class PolylineEncoder(nn.Module):
             raise ValueError(
                 f"PolylineEncoder: valid mask shape {tuple(valid.shape)} does not match features {tuple(features.shape)}"
             )
+        x = features.to(self.pre[0][0].weight.dtype)
+        if not torch.is_grad_enabled() and not torch.compiler.is_compiling() and self._fused_applies(x, valid):
+            return self._infer_fused(x, valid)
         # Garbage in invalid elements must not reach anything: zero them before the MLP.
-        x = features.to(self.pre[0][0].weight.dtype).masked_fill(~valid[..., None], 0.0)
+        x = x.masked_fill(~valid[..., None], 0.0)
         if not torch.is_grad_enabled() and not torch.compiler.is_compiling():
             return self._infer(x, valid)
         x = self.pre(x)  # [B, S, P, H]
@@ -111,6 +114,41 @@ class PolylineEncoder(nn.Module):
             x = self.post[1:](first[1:](x))
         token = self.out(masked_max(x, valid))  # [B, S, out_dim]
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)
+
+    def _fused_applies(self, x: torch.Tensor, valid: torch.Tensor) -> bool:
+        """Whether the point layers and pools can run as one C kernel (native_kernels.polyline_mlp) on x: plain Linear
+        + affine LayerNorm + ReLU layers (not a stacked ensemble's), the kernel built and taking their width."""
+        if self.cpu_kernels != "native" or valid.device.type != "cpu":
+            return False
+        H = self.hidden_dim
+        for layer in (*self.pre, *self.post):
+            product, norm, act = layer
+            if not (isinstance(product, Linear) and product.bias is not None and type(norm) is nn.LayerNorm
+                    and norm.weight is not None and norm.bias is not None and tuple(norm.weight.shape) == (H,)
+                    and type(act) is nn.ReLU and product.weight.dtype == x.dtype):
+                return False
+        return native_kernels.takes_polyline_mlp(H, x)
+
+    def _infer_fused(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """forward's values by one C kernel per call (no autograd): each polyline's elements stay in L1 through every
+        point layer and pool, none of the [B, S, P, H] tensors of `_infer` is written (docs/decisions.md)."""
+        H = self.hidden_dim
+        S, P, F = x.shape[-3:]
+        concat = len(self.pre) if len(self.post) > 0 else -1  # the PooledConcatLinear's layer
+        parts, in_dims, eps = [], [], []
+        for i, (product, norm, _) in enumerate((*self.pre, *self.post)):
+            w = product.weight.detach()  # [H, in] (the concat layer: [H, 2 H], its element half first)
+            parts += [w[:, :H].t().reshape(-1) if i == concat else w.t().reshape(-1), product.bias.detach(),
+                      norm.weight.detach(), norm.bias.detach()]
+            if i == concat:
+                parts.append(w[:, H:].t().reshape(-1))
+            in_dims.append(H if i == concat else w.shape[1])
+            eps.append(float(norm.eps))
+        pooled = native_ops.polyline_mlp(x.reshape(-1, P, F), valid.reshape(-1, P), torch.cat(parts), in_dims, eps,
+                                         concat, H).reshape(*x.shape[:-2], H)  # [B, S, H]
+        first, _, last = self.out  # Linear, ReLU, Linear
+        token = last(linear_relu(first, pooled))  # [B, S, out_dim]
+        return token.mul_(valid.any(dim=-1, keepdim=True).to(token.dtype))
 
     def _infer(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """forward's values without autograd, in place where nothing reads the overwritten tensor again."""

@@ -1,0 +1,28 @@
+/* The polyline encoders' point layers and pools for inference (flows.model.native_kernels), float32 and float64 (C11
+ * with the GCC / clang vector extensions); in the refiner's library (FMA contraction, AVX-512 where the CPU has it). */
+#include <math.h>
+#include <stdint.h>
+#include <stdlib.h>
+#include <string.h>
+
+#define ALWAYS_INLINE __attribute__((always_inline))
+
+#define REAL float
+#define NAME(f) f##_f32
+#define SQRT sqrtf
+#define PINT int32_t
+#include "polyline_mlp_body.h"
+#undef REAL
+#undef NAME
+#undef SQRT
+#undef PINT
+
+#define REAL double
+#define NAME(f) f##_f64
+#define SQRT sqrt
+#define PINT int64_t
+#include "polyline_mlp_body.h"
+#undef REAL
+#undef NAME
+#undef SQRT
+#undef PINT
