@@ -29,6 +29,24 @@ static inline ALWAYS_INLINE VEC NAME(load)(const REAL *p) {
 
 static inline ALWAYS_INLINE void NAME(store)(REAL *p, VEC v) { memcpy(p, &v, sizeof v); }
 
+typedef REAL NAME(half) __attribute__((vector_size(32)));
+typedef REAL NAME(quarter) __attribute__((vector_size(16)));
+
+/* the sum of v's lanes as a tree (halves, quarters, then the quarter's lanes) */
+static inline ALWAYS_INLINE REAL NAME(lanes_sum)(VEC v) {
+    NAME(half) lo, hi;
+    memcpy(&lo, &v, sizeof lo);
+    memcpy(&hi, (const char *)&v + sizeof lo, sizeof hi);
+    const NAME(half) h = lo + hi;
+    NAME(quarter) a, b;
+    memcpy(&a, &h, sizeof a);
+    memcpy(&b, (const char *)&h + sizeof a, sizeof b);
+    const NAME(quarter) q = a + b;
+    REAL s = q[0];
+    for (int64_t l = 1; l < (int64_t)(sizeof q / sizeof(REAL)); ++l) s += q[l];
+    return s;
+}
+
 /* hh rows [t0, t0 + TB) (of T, after pad rows) = conv_mid(g) + b_mid, for NV vectors of C = NV LANES channels:
  * TB x NV accumulators in registers, each weight vector loaded once for the TB steps. */
 static inline ALWAYS_INLINE void NAME(mid_block)(const REAL *restrict g, const REAL *restrict w_mid,
@@ -93,17 +111,29 @@ static inline ALWAYS_INLINE void NAME(refine_row)(const REAL *restrict x, const 
     GELU_ROW(hh + pad * C, g + pad * C, T * C);
     NAME(replicate)(hh, T, C, pad);
     /* out = x + conv_out(hh) + b_out: per step and output channel one dot product over the K padded rows around
-     * the step, contiguous in hh ([K][C]), as w_out's row of that channel is */
+     * the step, contiguous in hh ([K][C]), as w_out's row of that channel is; 4 steps x 2 channels side by side
+     * (8 chains of FMAs), each sum of lanes a tree */
     const int64_t span = K * C;
-    for (int64_t t = 0; t < T; ++t) {
-        const REAL *rows = hh + t * C;
+    int64_t t = 0;
+    for (; t + 4 <= T; t += 4) {
+        VEC acc[8];
+        for (int64_t q = 0; q < 8; ++q) acc[q] = (VEC){0};
+        for (int64_t i = 0; i < span; i += LANES) {
+            const VEC w0 = NAME(load)(w_out + i), w1 = NAME(load)(w_out + span + i);
+            for (int64_t q = 0; q < 4; ++q) {
+                const VEC h = NAME(load)(hh + (t + q) * C + i);
+                acc[2 * q] += h * w0;
+                acc[2 * q + 1] += h * w1;
+            }
+        }
+        for (int64_t q = 0; q < 8; ++q) out[t * 2 + q] = x[t * 2 + q] + (NAME(lanes_sum)(acc[q]) + b_out[q % 2]);
+    }
+    for (; t < T; ++t) {
         for (int64_t o = 0; o < 2; ++o) {
-            const REAL *w = w_out + o * span;
+            const REAL *w = w_out + o * span, *rows = hh + t * C;
             VEC acc = NAME(load)(rows) * NAME(load)(w);
             for (int64_t i = LANES; i < span; i += LANES) acc += NAME(load)(rows + i) * NAME(load)(w + i);
-            REAL sum = 0;
-            for (int64_t l = 0; l < LANES; ++l) sum += acc[l];
-            out[t * 2 + o] = x[t * 2 + o] + (sum + b_out[o]);
+            out[t * 2 + o] = x[t * 2 + o] + (NAME(lanes_sum)(acc) + b_out[o]);
         }
     }
 }
