@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model import native_ops
 from flows.model.context import SceneContext
 from flows.model.dropout import Dropout
 from flows.model.embeddings import sinusoidal_embedding
@@ -39,6 +40,8 @@ class KeyValueProjection(PoseProjection):
 
 class CrossAttentionBlock(nn.Module):
     """Pre-norm cross-attention of Q query tokens to a target's memory, then an FFN."""
+
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the own keys' scores by a C kernel or torch's baddbmm
 
     def __init__(self, dim: int, memory_dim: int, num_heads: int, dropout: float = 0.0) -> None:
         super().__init__()
@@ -94,7 +97,8 @@ class CrossAttentionBlock(nn.Module):
         # of one row per query in place of W rows (8-11x fewer FLOPs at the demo and paper sizes).
         m_own = self.norm_m(path)  # [R * Q, W, Dm]
         q_rows = q.reshape(R * Q, h, dh)
-        s_own = torch.baddbmm(self.kv.key_bias(q_rows), self.kv.query_pose(q_rows), m_own.transpose(1, 2))  # [R * Q, h, W]
+        s_own = native_ops.bmm_nt(self.kv.query_pose(q_rows), m_own, self.kv.key_bias(q_rows),
+                                  self.cpu_kernels)  # [R * Q, h, W]
         scores = torch.cat([torch.matmul(q.transpose(1, 2), k_mem.transpose(-1, -2)),  # [R, h, Q, Km]
                             s_own.reshape(R, Q, h, W).transpose(1, 2)], dim=-1).mul_(dh ** -0.5)  # [R, h, Q, Km + W]
         allowed = memory_attention_mask(torch.cat([memory_mask[:, None].expand(R, Q, Km), path_mask.reshape(R, Q, W)], -1))

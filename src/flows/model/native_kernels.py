@@ -67,13 +67,16 @@ _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
 # The prior's temporal refiner and the polyline encoders' point layers are a library of their own (csrc/temporal_refiner*,
 # csrc/polyline_mlp*): their work is products, built with FMA contraction and, where the CPU has it, AVX-512 (16-lane
 # vectors: oneDNN's own speed for them). The other kernels keep their flags, and so their values bit for bit.
-REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h")
+REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h",
+                   "small_products.c", "small_products_body.h")
 _REFINER_SIGNATURES = {
     # coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a
     # shape it does not take)
     "temporal_refiner": [_P] * 9 + [_I] * 5,
     # feat, valid, params, in_dims, eps, L, concat, out, s0, s1, P, F, H (returns as temporal_refiner)
     "polyline_mlp": [_P] * 5 + [_I] * 2 + [_P] + [_I] * 5,
+    # a, b, bias, out, c0, c1, M, N, K (returns 0)
+    "small_bmm_nt": [_P] * 4 + [_I] * 5,
 }
 
 _lock = threading.Lock()
@@ -368,6 +371,34 @@ def polyline_mlp(features: torch.Tensor, valid: torch.Tensor, params: torch.Tens
     return out
 
 
+def takes_small_bmm(*tensors: torch.Tensor) -> bool:
+    """Whether `small_bmm` can take these tensors (CPU, one dtype of float32 / float64, not under torch.compile, no
+    autograd to record, the kernels built)."""
+    first = tensors[0]
+    return (first.device.type == "cpu" and first.dtype in DTYPES and not torch.compiler.is_compiling()
+            and not (torch.is_grad_enabled() and any(t.requires_grad for t in tensors))
+            and all(t.device.type == "cpu" and t.dtype == first.dtype for t in tensors) and refiner_library() is not None)
+
+
+def small_bmm(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """Batched products of small matrices a b^T (+ bias on each row; csrc/small_products_body.h): a [n, M, K], b [n, N,
+    K], bias [n, M, 1] or None -> [n, M, N]. `takes_small_bmm` must hold."""
+    n, M, K = a.shape
+    N = b.shape[1]
+    if b.dim() != 3 or tuple(b.shape) != (n, N, K) or (bias is not None and tuple(bias.shape) != (n, M, 1)):
+        raise ValueError(f"native_kernels.small_bmm: expected b {(n, 'N', K)} and bias {(n, M, 1)} or None for a "
+                         f"{tuple(a.shape)}, got b {tuple(b.shape)}, bias {None if bias is None else tuple(bias.shape)}")
+    if not takes_small_bmm(a, b, *(() if bias is None else (bias,))):
+        raise ValueError(f"native_kernels.small_bmm: cannot take {a.dtype} on {a.device} (takes_small_bmm)")
+    a, b = a.contiguous(), b.contiguous()
+    bias = None if bias is None else bias.contiguous()
+    out = a.new_empty(n, M, N)
+    fn, ranges = getattr(refiner_library(), f"small_bmm_nt_{DTYPES[a.dtype]}"), thread_ranges(n)
+    parallel(lambda i: fn(ptr(a), ptr(b), None if bias is None else ptr(bias), ptr(out), *ranges[i], M, N, K),
+             len(ranges))
+    return out
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -377,4 +408,4 @@ def ptr(t: torch.Tensor) -> int:
 
 __all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
            "polyline_mlp", "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
-           "run", "takes_polyline_mlp", "takes_refiner", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
+           "run", "small_bmm", "takes_polyline_mlp", "takes_refiner", "takes_small_bmm", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

@@ -127,6 +127,26 @@ def _polyline_flops(features_shape, valid_shape, params_shape, in_dims, eps, con
     return 2 * S * P * hidden * sum(in_dims) + (2 * S * hidden * hidden if concat >= 0 else 0)
 
 
+@torch.library.custom_op("flows::small_bmm", mutates_args=())
+def small_bmm(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """Batched products a b^T of small matrices by their C kernel (native_kernels.small_bmm: its arguments) -> [n, M, N]."""
+    return nk.small_bmm(a, b, bias)
+
+
+@register_flop_formula(torch.ops.flows.small_bmm)
+def _small_bmm_flops(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
+    n, M, K = a_shape
+    return 2 * n * M * K * b_shape[1]  # as torch's bmm counts
+
+
+def bmm_nt(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, cpu_kernels: str = "native") -> torch.Tensor:
+    """(bias +) a b^T for a [n, M, K], b [n, N, K], bias [n, M, 1]: by the small-product kernel on CPU without autograd
+    where `cpu_kernels` is "native", else torch's bmm / baddbmm (~1 us per item of a few rows)."""
+    if cpu_kernels == "native" and nk.takes_small_bmm(a, b, *(() if bias is None else (bias,))):
+        return small_bmm(a, b, bias)
+    return torch.bmm(a, b.transpose(1, 2)) if bias is None else torch.baddbmm(bias, a, b.transpose(1, 2))
+
+
 @register_flop_formula(torch.ops.flows.neighbour_scores)
 def _scores_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
     n, H, dh = a_shape
@@ -158,4 +178,4 @@ def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) ->
 
 
 __all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores",
-           "polyline_mlp", "temporal_refiner"]
+           "bmm_nt", "polyline_mlp", "small_bmm", "temporal_refiner"]
