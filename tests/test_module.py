@@ -132,4 +132,7 @@ def test_tiny_model_overfits_a_handful_of_scenes():
     end = min_ade()
     assert start > 2.0  # untrained: metres off
     print(f"overfit minADE {start:.3f} -> {end:.3f}")
-    assert end < 0.3, f"minADE after overfitting {end:.3f} m (start {start:.3f} m)"
+    # 240 steps of this fit are chaotic: the EMA teacher's LayerNorm outputs scaled by 1 + 1e-7 moved the end from 0.23
+    # to 0.32 m (seed 0) and from 0.18 to 0.11 m (seed 1), and the C LayerNorm's roundings to 0.38 and 0.27 m; a bound
+    # with room for that still fails a model that does not fit (it stays at metres)
+    assert end < 0.6 and end < start / 4, f"minADE after overfitting {end:.3f} m (start {start:.3f} m)"

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model import native_ops
+from flows.model import native_kernels, native_ops
 from flows.model.context import SceneContext
 from flows.model.dropout import Dropout
 from flows.model.embeddings import sinusoidal_embedding
@@ -41,7 +41,7 @@ class KeyValueProjection(PoseProjection):
 class CrossAttentionBlock(nn.Module):
     """Pre-norm cross-attention of Q query tokens to a target's memory, then an FFN."""
 
-    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the own keys' scores by a C kernel or torch's baddbmm
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the own keys' norm and scores by C kernels or torch
 
     def __init__(self, dim: int, memory_dim: int, num_heads: int, dropout: float = 0.0) -> None:
         super().__init__()
@@ -95,7 +95,7 @@ class CrossAttentionBlock(nn.Module):
         # goes to the memory space, q . (W_k m_j + b_k) = (W_k^T q) . m_j + q . b_k, and the values are projected
         # after their weighted sum, sum_j w_j (W_v m_j + b_v) = W_v (sum_j w_j m_j) + (sum_j w_j) b_v: 2 products
         # of one row per query in place of W rows (8-11x fewer FLOPs at the demo and paper sizes).
-        m_own = self.norm_m(path)  # [R * Q, W, Dm]
+        m_own = native_kernels.layer_norm(self.norm_m, path, self.cpu_kernels)  # [R * Q, W, Dm]
         q_rows = q.reshape(R * Q, h, dh)
         s_own = native_ops.bmm_nt(self.kv.query_pose(q_rows), m_own, self.kv.key_bias(q_rows),
                                   self.cpu_kernels)  # [R * Q, h, W]

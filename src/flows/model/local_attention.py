@@ -495,7 +495,10 @@ class LocalAttentionLayer(nn.Module):
         xf = x.reshape(n, D)
         keys = xf if x_all is None else x_all[0]  # [n or n_all, D]: the tokens whose keys and values are read
         # the keys' blocks copy each product's output into kv: one block where their normalised rows stay under 24 MiB
-        kv = row_blocks(lambda t: self.kv_proj(self.norm_attn(t)), keys,
+        def norm(module: nn.Module, t: torch.Tensor) -> torch.Tensor:
+            return native_kernels.layer_norm(module, t, self.cpu_kernels)
+
+        kv = row_blocks(lambda t: self.kv_proj(norm(self.norm_attn, t)), keys,
                         rows=max(_ROW_BLOCK, _KEY_BLOCK_ELEMENTS // D)).reshape(-1, dh)  # row (token, key/value, head)
         # one row of packed tokens (x_all): neighbour indices are already rows of it
         flat = (flat_token_index(nbr_index, L) if x_all is None else nbr_index).reshape(n, k)
@@ -511,7 +514,7 @@ class LocalAttentionLayer(nn.Module):
         for s in range(0, n, _ROW_BLOCK):
             e = min(n, s + _ROW_BLOCK)
             xb = xf[s:e]
-            q = self.q_proj(self.norm_attn(xb)).mul_(1.0 / math.sqrt(dh)).reshape(e - s, H, dh)
+            q = self.q_proj(norm(self.norm_attn, xb)).mul_(1.0 / math.sqrt(dh)).reshape(e - s, H, dh)
             any_valid = valid[s:e].any(dim=-1)
             mask = valid[s:e].clone()
             mask[:, 0] |= ~any_valid  # as in _factored_attention
@@ -525,7 +528,7 @@ class LocalAttentionLayer(nn.Module):
             # the residual sums and the FFN's ReLU ride along with the products (the same float operations)
             y = linear_add(self.out_proj, attn, xb)  # xb + out_proj(attn)
             first, _, _, last = self.ffn  # Linear, ReLUDropout (a ReLU: no dropout runs here), Identity, Linear
-            y = linear_add(last, linear_relu(first, self.norm_ffn(y)), y)  # y + ffn(norm_ffn(y))
+            y = linear_add(last, linear_relu(first, norm(self.norm_ffn, y)), y)  # y + ffn(norm_ffn(y))
             if out is None:
                 return y.reshape(B, L, D)
             if every_kept:

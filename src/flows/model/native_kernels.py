@@ -68,7 +68,7 @@ _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
 # csrc/polyline_mlp*): their work is products, built with FMA contraction and, where the CPU has it, AVX-512 (16-lane
 # vectors: oneDNN's own speed for them). The other kernels keep their flags, and so their values bit for bit.
 REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h",
-                   "small_products.c", "small_products_body.h")
+                   "small_products.c", "small_products_body.h", "row_norm.c", "row_norm_body.h")
 _REFINER_SIGNATURES = {
     # coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a
     # shape it does not take)
@@ -77,6 +77,8 @@ _REFINER_SIGNATURES = {
     "polyline_mlp": [_P] * 5 + [_I] * 2 + [_P] + [_I] * 5,
     # a, b, bias, out, c0, c1, M, N, K (returns 0)
     "small_bmm_nt": [_P] * 4 + [_I] * 5,
+    # x, weight, bias, out, r0, r1, C, eps (returns 0)
+    "layer_norm_rows": [_P] * 4 + [_I] * 3 + [ctypes.c_double],
 }
 
 _lock = threading.Lock()
@@ -399,6 +401,42 @@ def small_bmm(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None
     return out
 
 
+def takes_layer_norm_rows(norm: torch.nn.Module, x: torch.Tensor) -> bool:
+    """Whether `layer_norm_rows` can run `norm` on x: a plain affine nn.LayerNorm over x's last axis, its width a
+    multiple of the vector's lanes, x on the CPU in its dtype, no autograd to record, not under torch.compile, the
+    kernels built."""
+    lanes = REFINER_LANES.get(x.dtype)
+    C = x.shape[-1] if x.dim() else 0
+    return (lanes is not None and C % lanes == 0 and C > 0 and type(norm) is torch.nn.LayerNorm
+            and norm.weight is not None and norm.bias is not None and tuple(norm.weight.shape) == (C,)
+            and norm.weight.dtype == x.dtype and x.device.type == "cpu" and not torch.compiler.is_compiling()
+            and not (torch.is_grad_enabled() and (x.requires_grad or norm.weight.requires_grad))
+            and refiner_library() is not None)
+
+
+def layer_norm_rows(x: torch.Tensor, norm: torch.nn.LayerNorm) -> torch.Tensor:
+    """norm(x) for x [..., C] into a new tensor (csrc/row_norm_body.h); `takes_layer_norm_rows` must hold."""
+    if not takes_layer_norm_rows(norm, x):
+        raise ValueError(f"native_kernels.layer_norm_rows: needs a plain affine LayerNorm over the last axis of a CPU "
+                         f"float tensor, {REFINER_LANES.get(x.dtype, 16)} channels a vector, no autograd, got {norm} for "
+                         f"{x.dtype}{tuple(x.shape)}")
+    C = x.shape[-1]
+    x = x.contiguous()
+    weight, bias = norm.weight.detach().contiguous(), norm.bias.detach().contiguous()
+    out = torch.empty_like(x)
+    fn, ranges = getattr(refiner_library(), f"layer_norm_rows_{DTYPES[x.dtype]}"), thread_ranges(x.numel() // C)
+    parallel(lambda i: fn(ptr(x), ptr(weight), ptr(bias), ptr(out), *ranges[i], C, float(norm.eps)), len(ranges))
+    return out
+
+
+def layer_norm(norm: torch.nn.Module, x: torch.Tensor, cpu_kernels: str = "native") -> torch.Tensor:
+    """norm(x) [..., C]: by `layer_norm_rows` where `cpu_kernels` is "native" and it takes them (2.2-2.4x torch's
+    LayerNorm over 64 channels at 2048-9216 rows), else by the module itself."""
+    if cpu_kernels == "native" and takes_layer_norm_rows(norm, x):
+        return layer_norm_rows(x, norm)
+    return norm(x)
+
+
 def ptr(t: torch.Tensor) -> int:
     """The address of a C-contiguous tensor's first element (ValueError for any other layout)."""
     if not t.is_contiguous():
@@ -406,6 +444,6 @@ def ptr(t: torch.Tensor) -> int:
     return t.data_ptr()
 
 
-__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm_relu_", "library", "nearest_valid", "parallel",
+__all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm", "layer_norm_relu_", "layer_norm_rows", "library", "nearest_valid", "parallel",
            "polyline_mlp", "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
-           "run", "small_bmm", "takes_polyline_mlp", "takes_refiner", "takes_small_bmm", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
+           "run", "small_bmm", "takes_polyline_mlp", "takes_layer_norm_rows", "takes_refiner", "takes_small_bmm", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

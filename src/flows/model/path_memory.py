@@ -14,6 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from flows.model import native_kernels
 from flows.model.local_attention import nearest_valid
 from flows.model.relative_pose import RelativePoseEmbedding
 
@@ -21,7 +22,7 @@ from flows.model.relative_pose import RelativePoseEmbedding
 class PathMemory(nn.Module):
     """Per-candidate memory of pool tokens near its waypoints -> ([..., W*k, D], mask [..., W*k])."""
 
-    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the nearest-token search by the C kernel or torch
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the nearest-token search and the norm by C kernels or torch
 
     def __init__(self, context_dim: int, waypoint_steps: Sequence[int], neighbors: int, pose_hidden_dim: int = 64) -> None:
         super().__init__()
@@ -66,7 +67,8 @@ class PathMemory(nn.Module):
         wp_index = torch.arange(W, device=pool.device).expand(B, W)  # [B, W]
         wp_emb = self.waypoint_embedding(wp_index)[:, None, None, :, None, :]  # [B, 1, 1, W, 1, D]
         # feats + pose(rel), the sum fused into the pose MLP's last product (a fresh tensor: the in-place add is safe)
-        mem = self.norm(self.pose(rel, add=feats).add_(wp_emb)).reshape(B, N, Q, W * k, D)
+        mem = native_kernels.layer_norm(self.norm, self.pose(rel, add=feats).add_(wp_emb),
+                                        self.cpu_kernels).reshape(B, N, Q, W * k, D)
         keep = valid[..., None].to(mem.dtype)
         # in place without autograd only: with it, a norm other than nn.LayerNorm (a stacked ensemble's) may keep its output
         return (mem * keep if torch.is_grad_enabled() else mem.mul_(keep)), valid

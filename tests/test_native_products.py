@@ -1,4 +1,5 @@
-"""The small batched products' C kernel (csrc/small_products*, native_ops.bmm_nt) against torch's baddbmm."""
+"""The small batched products' C kernel (csrc/small_products*, native_ops.bmm_nt) against torch's baddbmm, and the
+out-of-place LayerNorm kernel (csrc/row_norm*, native_kernels.layer_norm) against nn.LayerNorm."""
 
 from __future__ import annotations
 
@@ -51,3 +52,39 @@ def test_threads_autograd_flops_and_refusals(monkeypatch):
     out = native_ops.bmm_nt(w, b, bias)  # autograd: torch's baddbmm, whose gradient flows
     out.sum().backward()
     assert w.grad is not None and not nk.takes_small_bmm(w, b)
+
+
+# 64: the encoder's and the field's width (a constant in the kernel); 32 and 48: the general path; 8: float64 only
+@pytest.mark.parametrize("C", [64, 32, 48, 8])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_layer_norm_kernel_equals_torch(C, dtype):
+    g = torch.Generator().manual_seed(3)
+    norm = torch.nn.LayerNorm(C).to(dtype)
+    with torch.no_grad():
+        norm.weight.normal_(generator=g)
+        norm.bias.normal_(generator=g)
+    x = torch.randn(3, 7, C, generator=g, dtype=dtype) * 4 + 2  # 21 rows: blocks of 4 and a tail
+    with torch.no_grad():
+        expected = norm(x)
+        applies = nk.takes_layer_norm_rows(norm, x)
+        got = nk.layer_norm(norm, x)
+    assert applies == (C % nk.REFINER_LANES[dtype] == 0)
+    assert got.shape == x.shape and got.data_ptr() != x.data_ptr()
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(got, expected, rtol=tol, atol=tol)
+
+
+def test_layer_norm_leaves_autograd_and_other_norms_to_torch():
+    norm = torch.nn.LayerNorm(64)
+    x = torch.randn(5, 64)
+    with torch.no_grad():
+        assert nk.takes_layer_norm_rows(norm, x)
+        assert not nk.takes_layer_norm_rows(torch.nn.LayerNorm(64, elementwise_affine=False), x)
+        assert not nk.takes_layer_norm_rows(norm, x.double())  # the weight's dtype differs
+        assert torch.equal(nk.layer_norm(norm, x, cpu_kernels="torch"), norm(x))
+    assert not nk.takes_layer_norm_rows(norm, x)  # autograd on: the module's own LayerNorm records the graph
+    out = nk.layer_norm(norm, x)
+    out.sum().backward()
+    assert norm.weight.grad is not None
+    with pytest.raises(ValueError, match="plain affine LayerNorm"):
+        nk.layer_norm_rows(x, norm)  # autograd on: refused

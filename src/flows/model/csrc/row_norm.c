@@ -1,0 +1,23 @@
+/* LayerNorm out of place for inference (flows.model.native_kernels), float32 and float64 (C11 with the GCC / clang
+ * vector extensions); in the library of products (FMA contraction, AVX-512 where the CPU has it). */
+#include <math.h>
+#include <stdint.h>
+#include <string.h>
+
+#define ALWAYS_INLINE __attribute__((always_inline))
+
+#define REAL float
+#define NAME(f) f##_f32
+#define SQRT sqrtf
+#include "row_norm_body.h"
+#undef REAL
+#undef NAME
+#undef SQRT
+
+#define REAL double
+#define NAME(f) f##_f64
+#define SQRT sqrt
+#include "row_norm_body.h"
+#undef REAL
+#undef NAME
+#undef SQRT
