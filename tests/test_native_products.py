@@ -88,3 +88,46 @@ def test_layer_norm_leaves_autograd_and_other_norms_to_torch():
     assert norm.weight.grad is not None
     with pytest.raises(ValueError, match="plain affine LayerNorm"):
         nk.layer_norm_rows(x, norm)  # autograd on: refused
+
+
+# 12 and 16 keys of 16 channels: the scoring head's self- and cross-attention (strided views of its projections); 1 key;
+# 32 channels in two vectors
+@pytest.mark.parametrize("Lq,Lk,dh", [(12, 12, 16), (12, 16, 16), (5, 1, 16), (3, 7, 32)])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("with_mask", [True, False])
+def test_small_attention_equals_torch_sdpa(Lq, Lk, dh, dtype, with_mask):
+    g = torch.Generator().manual_seed(4)
+    lanes = nk.REFINER_LANES[dtype]
+    q = torch.randn(6, Lq, 4, dh, generator=g, dtype=dtype).transpose(1, 2)  # [R, H, Lq, dh], heads strided
+    kv = torch.randn(6, Lk, 2, 4, dh, generator=g, dtype=dtype).permute(2, 0, 3, 1, 4)
+    k, v = kv[0] * 3, kv[1]
+    mask = torch.rand(6, Lk, generator=g) > 0.3 if with_mask else None
+    if mask is not None:
+        mask[:, 0] = True
+    with torch.no_grad():
+        got = native_ops.attention(q, k, v, mask)
+        expected = native_ops.attention(q, k, v, mask, cpu_kernels="torch")
+    assert nk.takes_small_attention(q, k, v) == (Lk <= lanes and dh % lanes == 0)
+    assert got.shape == (6, Lq, 4, dh)
+    tol = 1e-12 if dtype == torch.float64 else 1e-5
+    torch.testing.assert_close(got, expected, rtol=tol, atol=tol)
+
+
+def test_small_attention_flops_nan_rows_and_autograd():
+    q, k, v = torch.randn(3, 4, 12, 16), torch.randn(3, 4, 12, 16), torch.randn(3, 4, 12, 16)
+    mask = torch.ones(3, 12, dtype=torch.bool)
+    mask[1] = False  # a row without an allowed key: NaN, as torch's softmax gives
+    with torch.no_grad():
+        out = native_ops.attention(q, k, v, mask)
+        assert torch.isnan(out[1]).all() and not torch.isnan(out[0]).any() and not torch.isnan(out[2]).any()
+        with FlopCounterMode(display=False) as kernel:
+            native_ops.attention(q, k, v, mask)
+        # torch's counter has no formula for CPU SDPA (it counts 0 there): the reference is the two products themselves
+        with FlopCounterMode(display=False) as reference:
+            torch.matmul(torch.matmul(q, k.transpose(-1, -2)).softmax(-1), v)
+        assert kernel.get_total_flops() == reference.get_total_flops() == 4 * 3 * 4 * 12 * 12 * 16
+        with pytest.raises(ValueError, match="mask bool"):
+            nk.small_attention(q, k, v, mask[:, :5])
+    w = q.clone().requires_grad_()
+    native_ops.attention(w, k, v, mask).nan_to_num().sum().backward()  # autograd: torch's SDPA
+    assert w.grad is not None and not nk.takes_small_attention(w, k, v)

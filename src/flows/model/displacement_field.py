@@ -41,7 +41,7 @@ class KeyValueProjection(PoseProjection):
 class CrossAttentionBlock(nn.Module):
     """Pre-norm cross-attention of Q query tokens to a target's memory, then an FFN."""
 
-    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the own keys' norm and scores by C kernels or torch
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: the own keys' norm and scores, the shared keys' attention by C kernels or torch
 
     def __init__(self, dim: int, memory_dim: int, num_heads: int, dropout: float = 0.0) -> None:
         super().__init__()
@@ -75,10 +75,12 @@ class CrossAttentionBlock(nn.Module):
         h = self.num_heads
         q = self.q(self.norm_q(x)).reshape(R, Q, h, H // h).transpose(1, 2)
         k, v = self.kv(self.norm_m(memory)).reshape(R, -1, 2, h, H // h).permute(2, 0, 3, 1, 4)
-        attn = F.scaled_dot_product_attention(
-            q, k, v, attn_mask=allowed[:, None, None, :], dropout_p=self.dropout if self.training else 0.0
-        )
-        x = x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
+        if self.training and self.dropout > 0:
+            attn = F.scaled_dot_product_attention(q, k, v, attn_mask=allowed[:, None, None, :], dropout_p=self.dropout)
+            attn = attn.transpose(1, 2)
+        else:
+            attn = native_ops.attention(q, k, v, allowed, self.cpu_kernels)  # [R, Q, h, dh]
+        x = x + self.out(attn.reshape(R, Q, H))
         return x + self.ffn(x)
 
     def _shared_and_own_keys(

@@ -68,7 +68,8 @@ _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
 # csrc/polyline_mlp*): their work is products, built with FMA contraction and, where the CPU has it, AVX-512 (16-lane
 # vectors: oneDNN's own speed for them). The other kernels keep their flags, and so their values bit for bit.
 REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h",
-                   "small_products.c", "small_products_body.h", "row_norm.c", "row_norm_body.h")
+                   "small_products.c", "small_products_body.h", "row_norm.c", "row_norm_body.h", "small_attention.c",
+                   "small_attention_body.h")
 _REFINER_SIGNATURES = {
     # coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a
     # shape it does not take)
@@ -79,6 +80,8 @@ _REFINER_SIGNATURES = {
     "small_bmm_nt": [_P] * 4 + [_I] * 5,
     # x, weight, bias, out, r0, r1, C, eps (returns 0)
     "layer_norm_rows": [_P] * 4 + [_I] * 3 + [ctypes.c_double],
+    # q, k, v, mask, out, r0, r1, H, Lq, Lk, dh, strides, scale (returns 0, -2 a shape it does not take)
+    "small_attention": [_P] * 5 + [_I] * 6 + [_P, ctypes.c_double],
 }
 
 _lock = threading.Lock()
@@ -429,6 +432,41 @@ def layer_norm_rows(x: torch.Tensor, norm: torch.nn.LayerNorm) -> torch.Tensor:
     return out
 
 
+def takes_small_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> bool:
+    """Whether `small_attention` can take q [R, H, Lq, dh], k and v [R, H, Lk, dh]: CPU float32 / float64 of one dtype,
+    channels contiguous, at most a vector's lanes of keys and 1-4 vectors of channels, no autograd to record, not under
+    torch.compile, the kernels built."""
+    lanes = REFINER_LANES.get(q.dtype)
+    if lanes is None or q.dim() != 4 or k.shape != v.shape or k.dim() != 4:
+        return False
+    R, H, _, dh = q.shape
+    return (k.shape[0] == R and k.shape[1] == H and k.shape[3] == dh and 1 <= k.shape[2] <= lanes and dh % lanes == 0
+            and dh <= 4 * lanes and all(t.stride(-1) == 1 and t.device.type == "cpu" and t.dtype == q.dtype
+                                        for t in (q, k, v))
+            and not torch.compiler.is_compiling() and not (torch.is_grad_enabled() and any(
+                t.requires_grad for t in (q, k, v))) and refiner_library() is not None)
+
+
+def small_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """softmax(q k^T / sqrt(dh), -inf where mask [R, Lk] is False) v for q [R, H, Lq, dh], k, v [R, H, Lk, dh] (any
+    strides but the channels') -> [R, Lq, H, dh] contiguous (csrc/small_attention_body.h). `takes_small_attention`
+    must hold."""
+    R, H, Lq, dh = q.shape
+    Lk = k.shape[2]
+    if not takes_small_attention(q, k, v) or (mask is not None and (tuple(mask.shape) != (R, Lk)
+                                                                    or mask.dtype != torch.bool)):
+        raise ValueError(f"native_kernels.small_attention: expected q [R, H, Lq, dh], k and v [R, H, Lk, dh] with Lk <= "
+                         f"{REFINER_LANES.get(q.dtype)} and mask bool [R, Lk] or None, got {tuple(q.shape)}, "
+                         f"{tuple(k.shape)}, {tuple(v.shape)}, {None if mask is None else (mask.dtype, tuple(mask.shape))}")
+    strides = torch.tensor([*q.stride()[:3], *k.stride()[:3], *v.stride()[:3]], dtype=torch.int64)
+    mask = None if mask is None else mask.contiguous()
+    out = q.new_empty(R, Lq, H, dh)
+    fn, ranges = getattr(refiner_library(), f"small_attention_{DTYPES[q.dtype]}"), thread_ranges(R)
+    parallel(lambda i: fn(q.data_ptr(), k.data_ptr(), v.data_ptr(), None if mask is None else ptr(mask), ptr(out),
+                          *ranges[i], H, Lq, Lk, dh, ptr(strides), dh ** -0.5), len(ranges))
+    return out
+
+
 def layer_norm(norm: torch.nn.Module, x: torch.Tensor, cpu_kernels: str = "native") -> torch.Tensor:
     """norm(x) [..., C]: by `layer_norm_rows` where `cpu_kernels` is "native" and it takes them (2.2-2.4x torch's
     LayerNorm over 64 channels at 2048-9216 rows), else by the module itself."""
@@ -446,4 +484,4 @@ def ptr(t: torch.Tensor) -> int:
 
 __all__ = ["CPU_KERNELS", "DTYPES", "applies", "compile_flags", "layer_norm", "layer_norm_relu_", "layer_norm_rows", "library", "nearest_valid", "parallel",
            "polyline_mlp", "polyline_norm_relu_", "ptr", "refiner_flags", "refiner_library", "relative_pose_gather",
-           "run", "small_bmm", "takes_polyline_mlp", "takes_layer_norm_rows", "takes_refiner", "takes_small_bmm", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]
+           "run", "small_attention", "small_bmm", "takes_polyline_mlp", "takes_layer_norm_rows", "takes_refiner", "takes_small_attention", "takes_small_bmm", "temporal_refiner", "set_cpu_kernels", "takes_layer_norm", "thread_ranges", "unavailable_reason"]

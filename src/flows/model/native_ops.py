@@ -10,6 +10,7 @@ Inputs must be C-contiguous; no autograd of their own (native_attention.NativeNe
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch.utils.flop_counter import register_flop_formula
 
 from flows.model import native_kernels as nk
@@ -147,6 +148,31 @@ def bmm_nt(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, c
     return torch.bmm(a, b.transpose(1, 2)) if bias is None else torch.baddbmm(bias, a, b.transpose(1, 2))
 
 
+@torch.library.custom_op("flows::small_attention", mutates_args=())
+def small_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Dense softmax attention over a few keys by its C kernel (native_kernels.small_attention: its arguments)
+    -> [R, Lq, H, dh]."""
+    return nk.small_attention(q, k, v, mask)
+
+
+@register_flop_formula(torch.ops.flows.small_attention)
+def _small_attention_flops(q_shape, k_shape, *args, out_shape=None, **kwargs) -> int:
+    R, H, Lq, dh = q_shape
+    return 4 * R * H * Lq * k_shape[2] * dh  # as torch's scaled_dot_product_attention counts: q k^T and the weights' v
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None,
+              cpu_kernels: str = "native") -> torch.Tensor:
+    """softmax(q k^T / sqrt(dh) over the keys mask [R, Lk] allows) v for q [R, H, Lq, dh], k, v [R, H, Lk, dh] ->
+    [R, Lq, H, dh] (heads after the queries, contiguous): by the small-attention kernel on CPU without autograd where
+    `cpu_kernels` is "native" and it takes the shapes, else torch's scaled_dot_product_attention (~2 us per (row,
+    head) at a few keys). No dropout (inference)."""
+    if cpu_kernels == "native" and nk.takes_small_attention(q, k, v):
+        return small_attention(q, k, v, mask)
+    attn_mask = None if mask is None else mask[:, None, None, :]
+    return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask).transpose(1, 2)
+
+
 @register_flop_formula(torch.ops.flows.neighbour_scores)
 def _scores_flops(a_shape, b_shape, table_shape, pose_shape, flat_shape, *args, out_shape=None, **kwargs) -> int:
     n, H, dh = a_shape
@@ -178,4 +204,4 @@ def _scatter_flops(w_key_shape, a_key_shape, *args, out_shape=None, **kwargs) ->
 
 
 __all__ = ["neighbour_attend", "neighbour_mix", "neighbour_pose_grad", "neighbour_scatter", "neighbour_scores",
-           "bmm_nt", "polyline_mlp", "small_bmm", "temporal_refiner"]
+           "attention", "bmm_nt", "polyline_mlp", "small_attention", "small_bmm", "temporal_refiner"]

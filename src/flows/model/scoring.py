@@ -6,6 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flows.model import native_ops
 from flows.model.context import SceneContext
 from flows.model.displacement_field import CrossAttentionBlock, memory_attention_mask
 from flows.model.linear import Linear
@@ -13,6 +14,8 @@ from flows.model.linear import Linear
 
 class SelfAttentionBlock(nn.Module):
     """Pre-norm self-attention across the Q candidates of one target."""
+
+    cpu_kernels: str = "native"  # native_kernels.CPU_KERNELS: inference's attention by the C kernel or torch's SDPA
 
     def __init__(self, dim: int, num_heads: int, dropout: float = 0.0) -> None:
         super().__init__()
@@ -26,7 +29,9 @@ class SelfAttentionBlock(nn.Module):
         R, Q, H = x.shape
         h = self.num_heads
         q, k, v = self.qkv(self.norm(x)).reshape(R, Q, 3, h, H // h).permute(2, 0, 3, 1, 4)
-        attn = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout if self.training else 0.0)
+        if not (self.training and self.dropout > 0):
+            return x + self.out(native_ops.attention(q, k, v, cpu_kernels=self.cpu_kernels).reshape(R, Q, H))
+        attn = F.scaled_dot_product_attention(q, k, v, dropout_p=self.dropout)
         return x + self.out(attn.transpose(1, 2).reshape(R, Q, H))
 
 
