@@ -9,8 +9,9 @@ LayerNorm over 64 channels ran at a tenth of an elementwise op's speed); csrc/ne
 scene geometry's k-nearest-neighbour search without the [B, Lq, Lk] distance tensors; csrc/relative_pose* its
 relative poses of gathered tokens in one pass (torch's cos, sin and sqrt kept); csrc/temporal_refiner* the prior's
 temporal refiner (three convolutions and two GELUs per row, in L1) and csrc/polyline_mlp* the polyline encoders'
-point layers and pools (each polyline's elements in L1 through every layer): a second library, of products, with
-FMA contraction and AVX-512 where the CPU has it. float32 and float64.
+point layers and pools (each polyline's elements in L1 through every layer), csrc/small_products* batched products
+of small matrices, csrc/row_norm* an out-of-place LayerNorm and csrc/small_attention* dense attention over a few
+keys: a second library, of products, with FMA contraction and AVX-512 where the CPU has it. float32 and float64.
 
 They are compiled with the system's C compiler (`$CC`, else cc / gcc / clang) into a shared
 library cached under `$FLOWS_KERNEL_CACHE` (default `~/.cache/flows/kernels`) by `flows.c_library`.
