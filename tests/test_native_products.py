@@ -131,3 +131,36 @@ def test_small_attention_flops_nan_rows_and_autograd():
     w = q.clone().requires_grad_()
     native_ops.attention(w, k, v, mask).nan_to_num().sum().backward()  # autograd: torch's SDPA
     assert w.grad is not None and not nk.takes_small_attention(w, k, v)
+
+
+def test_without_a_compiler_every_product_kernel_falls_back_to_torch(monkeypatch, tmp_path):
+    """No product library (no compiler): one warning, and the refiner, the polyline encoder, the small products, the
+    LayerNorm and the attention give the torch paths' values."""
+    from flows import c_library
+    from flows.model.polyline_encoder import PolylineEncoder
+    from flows.model.prior import TemporalRefiner
+
+    monkeypatch.setattr(nk, "_refiner_state", {"tried": False, "lib": None, "reason": None})
+    monkeypatch.setenv(c_library.CACHE_ENV, str(tmp_path / "kernels"))
+    monkeypatch.setenv("CC", "/nonexistent/cc")
+    with pytest.warns(RuntimeWarning, match="C product kernels are unavailable"):
+        assert nk.refiner_library() is None
+    torch.manual_seed(0)
+    ref, enc, norm = TemporalRefiner(16, 32).eval(), PolylineEncoder(5, 32, 16, 3).eval(), torch.nn.LayerNorm(64)
+    coarse, z = torch.randn(3, 20, 2), torch.randn(3, 16)
+    feats, valid = torch.randn(2, 4, 6, 5), torch.rand(2, 4, 6) > 0.3
+    q, x = torch.randn(3, 4, 5, 16), torch.randn(7, 64)
+    with torch.no_grad():
+        assert not (nk.takes_refiner(32, 5, coarse) or nk.takes_polyline_mlp(32, feats) or nk.takes_small_bmm(q, q)
+                    or nk.takes_layer_norm_rows(norm, x) or nk.takes_small_attention(q, q, q))
+        got = (ref(coarse, z), enc(feats, valid), native_ops.bmm_nt(q[0], q[1]), nk.layer_norm(norm, x),
+               native_ops.attention(q, q, q))
+        for module in (ref, enc):
+            module.cpu_kernels = "torch"
+        want = (ref(coarse, z), enc(feats, valid), native_ops.bmm_nt(q[0], q[1], cpu_kernels="torch"), norm(x),
+                native_ops.attention(q, q, q, cpu_kernels="torch"))
+    for i, (a, b) in enumerate(zip(got, want, strict=True)):
+        # the encoder's native path without the product library is the LayerNorm kernel of the other library, whose
+        # sums may round apart from torch's; every other part falls back to the torch path itself
+        tol = 1e-6 if i == 1 else 0.0
+        torch.testing.assert_close(a, b, atol=tol, rtol=tol)
