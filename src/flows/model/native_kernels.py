@@ -70,7 +70,7 @@ _RETURNS_STATUS = ("nearest_valid", "relative_pose_gather")
 # vectors: oneDNN's own speed for them). The other kernels keep their flags, and so their values bit for bit.
 REFINER_SOURCES = ("temporal_refiner.c", "temporal_refiner_body.h", "polyline_mlp.c", "polyline_mlp_body.h",
                    "small_products.c", "small_products_body.h", "row_norm.c", "row_norm_body.h", "small_attention.c",
-                   "small_attention_body.h")
+                   "small_attention_body.h", "vec64.h")
 _REFINER_SIGNATURES = {
     # coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out, out, r0, r1, T, C, K (returns 0, -1 out of memory, -2 a
     # shape it does not take)

@@ -14,67 +14,38 @@
  * H is a multiple of the vector's lanes (16 float32, 8 float64), at most 64 of them. Returns 0, -1 when a
  * polyline's buffers cannot be allocated, -2 for a shape it does not take. */
 
-typedef REAL NAME(pvec) __attribute__((vector_size(64)));
+#include "vec64.h"
 typedef PINT NAME(pmask) __attribute__((vector_size(64))); /* a comparison's lanes: all bits set where true */
-#define PVEC NAME(pvec)
-#define PLANES ((int64_t)(64 / sizeof(REAL)))
 #define PCHUNK 4 /* output vectors per block of rows: TB x PCHUNK accumulators */
-
-static inline ALWAYS_INLINE PVEC NAME(pload)(const REAL *p) {
-    PVEC v;
-    memcpy(&v, p, sizeof v);
-    return v;
-}
-
-static inline ALWAYS_INLINE void NAME(pstore)(REAL *p, PVEC v) { memcpy(p, &v, sizeof v); }
-
-typedef REAL NAME(phalf) __attribute__((vector_size(32)));
-typedef REAL NAME(pquarter) __attribute__((vector_size(16)));
-
-/* the sum of v's lanes as a tree (halves, quarters, then the quarter's lanes): fewer dependent additions than a
- * chain */
-static inline ALWAYS_INLINE REAL NAME(lanes_sum)(PVEC v) {
-    NAME(phalf) lo, hi;
-    memcpy(&lo, &v, sizeof lo);
-    memcpy(&hi, (const char *)&v + sizeof lo, sizeof hi);
-    const NAME(phalf) h = lo + hi;
-    NAME(pquarter) a, b;
-    memcpy(&a, &h, sizeof a);
-    memcpy(&b, (const char *)&h + sizeof a, sizeof b);
-    const NAME(pquarter) q = a + b;
-    REAL s = q[0];
-    for (int64_t l = 1; l < (int64_t)(sizeof q / sizeof(REAL)); ++l) s += q[l];
-    return s;
-}
 
 /* y rows [t0, t0 + TB), vectors [v0, v0 + NV) = init + x W^T: x [.., in] rows of stride in, w [in][H]; init one
  * row [H] for every step (the bias, or the concat layer's shift). */
 static inline ALWAYS_INLINE void NAME(rows_block)(const REAL *restrict x, int64_t in, const REAL *restrict w,
                                                   const REAL *restrict init, REAL *restrict y, int64_t H, int64_t t0,
                                                   int64_t v0, const int64_t NV, const int64_t TB) {
-    PVEC acc[16];
+    VEC acc[16];
     for (int64_t v = 0; v < NV; ++v) {
-        const PVEC b = NAME(pload)(init + (v0 + v) * PLANES);
+        const VEC b = NAME(load)(init + (v0 + v) * LANES);
         for (int64_t s = 0; s < TB; ++s) acc[s * NV + v] = b;
     }
     const REAL *xr = x + t0 * in;
     for (int64_t k = 0; k < in; ++k) {
-        PVEC wv[PCHUNK];
-        for (int64_t v = 0; v < NV; ++v) wv[v] = NAME(pload)(w + k * H + (v0 + v) * PLANES);
+        VEC wv[PCHUNK];
+        for (int64_t v = 0; v < NV; ++v) wv[v] = NAME(load)(w + k * H + (v0 + v) * LANES);
         for (int64_t s = 0; s < TB; ++s) {
             const REAL a = xr[s * in + k];
             for (int64_t v = 0; v < NV; ++v) acc[s * NV + v] += a * wv[v];
         }
     }
     for (int64_t s = 0; s < TB; ++s)
-        for (int64_t v = 0; v < NV; ++v) NAME(pstore)(y + (t0 + s) * H + (v0 + v) * PLANES, acc[s * NV + v]);
+        for (int64_t v = 0; v < NV; ++v) NAME(store)(y + (t0 + s) * H + (v0 + v) * LANES, acc[s * NV + v]);
 }
 
 /* y [P][H] = init + x [P][in] W^T, in blocks of TB rows x PCHUNK vectors */
 static inline ALWAYS_INLINE void NAME(rows_product)(const REAL *restrict x, int64_t in, const REAL *restrict w,
                                                     const REAL *restrict init, REAL *restrict y, int64_t P, int64_t H,
                                                     const int64_t TB) {
-    const int64_t nv = H / PLANES;
+    const int64_t nv = H / LANES;
     for (int64_t v0 = 0; v0 < nv; v0 += PCHUNK) {
         const int64_t left = nv - v0;
         int64_t t0 = 0;
@@ -92,20 +63,20 @@ static inline ALWAYS_INLINE void NAME(rows_product)(const REAL *restrict x, int6
 static inline ALWAYS_INLINE void NAME(rows_norm_relu_block)(REAL *restrict y, int64_t t0, int64_t H,
                                                             const REAL *restrict g, const REAL *restrict b, double eps,
                                                             const int64_t R) {
-    const int64_t nv = H / PLANES;
+    const int64_t nv = H / LANES;
     const REAL inv_h = (REAL)1 / (REAL)H;
     REAL mean[4], rstd[4];
     for (int64_t r = 0; r < R; ++r) {
         const REAL *row = y + (t0 + r) * H;
-        PVEC s = NAME(pload)(row);
-        for (int64_t v = 1; v < nv; ++v) s += NAME(pload)(row + v * PLANES);
+        VEC s = NAME(load)(row);
+        for (int64_t v = 1; v < nv; ++v) s += NAME(load)(row + v * LANES);
         mean[r] = NAME(lanes_sum)(s) * inv_h;
     }
     for (int64_t r = 0; r < R; ++r) {
         const REAL *row = y + (t0 + r) * H;
-        PVEC q = (PVEC){0};
+        VEC q = (VEC){0};
         for (int64_t v = 0; v < nv; ++v) {
-            const PVEC d = NAME(pload)(row + v * PLANES) - mean[r];
+            const VEC d = NAME(load)(row + v * LANES) - mean[r];
             q += d * d;
         }
         rstd[r] = (REAL)1 / SQRT(NAME(lanes_sum)(q) * inv_h + (REAL)eps);
@@ -113,10 +84,10 @@ static inline ALWAYS_INLINE void NAME(rows_norm_relu_block)(REAL *restrict y, in
     for (int64_t r = 0; r < R; ++r) {
         REAL *row = y + (t0 + r) * H;
         for (int64_t v = 0; v < nv; ++v) {
-            PVEC o = (NAME(pload)(row + v * PLANES) - mean[r]) * rstd[r] * NAME(pload)(g + v * PLANES) +
-                     NAME(pload)(b + v * PLANES);
-            o = (PVEC)(~(o < 0) & (NAME(pmask))o); /* relu: 0 where o < 0, o elsewhere (a NaN stays NaN) */
-            NAME(pstore)(row + v * PLANES, o);
+            VEC o = (NAME(load)(row + v * LANES) - mean[r]) * rstd[r] * NAME(load)(g + v * LANES) +
+                     NAME(load)(b + v * LANES);
+            o = (VEC)(~(o < 0) & (NAME(pmask))o); /* relu: 0 where o < 0, o elsewhere (a NaN stays NaN) */
+            NAME(store)(row + v * LANES, o);
         }
     }
 }
@@ -178,7 +149,7 @@ static inline ALWAYS_INLINE void NAME(polyline_rows)(const REAL *restrict feat, 
 int NAME(polyline_mlp)(const REAL *restrict feat, const uint8_t *restrict valid, const REAL *restrict params,
                        const int64_t *restrict in_dims, const double *restrict eps, int64_t L, int64_t concat,
                        REAL *restrict out, int64_t s0, int64_t s1, int64_t P, int64_t F, int64_t H) {
-    if (H % PLANES != 0 || H / PLANES > 64 || L < 1 || in_dims[0] != F || concat == 0 || concat >= L) return -2;
+    if (H % LANES != 0 || H / LANES > 64 || L < 1 || in_dims[0] != F || concat == 0 || concat >= L) return -2;
     for (int64_t l = 1; l < L; ++l)
         if (in_dims[l] != H) return -2;
     const int64_t width = F > H ? F : H;
@@ -210,6 +181,6 @@ int NAME(polyline_mlp)(const REAL *restrict feat, const uint8_t *restrict valid,
     return 0;
 }
 
-#undef PVEC
-#undef PLANES
+#undef VEC
+#undef LANES
 #undef PCHUNK

@@ -6,61 +6,36 @@
  * L1), for rows [r0, r1) of x [R, C] (C-contiguous, C a multiple of the vector's lanes); out may not alias x.
  * Returns 0. */
 
-typedef REAL NAME(nvec) __attribute__((vector_size(64)));
-#define NVEC NAME(nvec)
-#define NLANES ((int64_t)(64 / sizeof(REAL)))
-
-static inline ALWAYS_INLINE NVEC NAME(nload)(const REAL *p) {
-    NVEC v;
-    memcpy(&v, p, sizeof v);
-    return v;
-}
-
-typedef REAL NAME(nhalf) __attribute__((vector_size(32)));
-typedef REAL NAME(nquarter) __attribute__((vector_size(16)));
-
-static inline ALWAYS_INLINE REAL NAME(nlanes_sum)(NVEC v) {
-    NAME(nhalf) lo, hi;
-    memcpy(&lo, &v, sizeof lo);
-    memcpy(&hi, (const char *)&v + sizeof lo, sizeof hi);
-    const NAME(nhalf) h = lo + hi;
-    NAME(nquarter) a, b;
-    memcpy(&a, &h, sizeof a);
-    memcpy(&b, (const char *)&h + sizeof a, sizeof b);
-    const NAME(nquarter) q = a + b;
-    REAL s = q[0];
-    for (int64_t l = 1; l < (int64_t)(sizeof q / sizeof(REAL)); ++l) s += q[l];
-    return s;
-}
+#include "vec64.h"
 
 static inline ALWAYS_INLINE void NAME(norm_rows)(const REAL *restrict x, const REAL *restrict w,
                                                  const REAL *restrict b, REAL *restrict out, int64_t r, int64_t C,
                                                  double eps, const int64_t R) {
-    const int64_t nv = C / NLANES;
+    const int64_t nv = C / LANES;
     const REAL inv_c = (REAL)1 / (REAL)C;
     REAL mean[4], rstd[4];
     for (int64_t i = 0; i < R; ++i) {
         const REAL *row = x + (r + i) * C;
-        NVEC s = NAME(nload)(row);
-        for (int64_t v = 1; v < nv; ++v) s += NAME(nload)(row + v * NLANES);
-        mean[i] = NAME(nlanes_sum)(s) * inv_c;
+        VEC s = NAME(load)(row);
+        for (int64_t v = 1; v < nv; ++v) s += NAME(load)(row + v * LANES);
+        mean[i] = NAME(lanes_sum)(s) * inv_c;
     }
     for (int64_t i = 0; i < R; ++i) {
         const REAL *row = x + (r + i) * C;
-        NVEC q = (NVEC){0};
+        VEC q = (VEC){0};
         for (int64_t v = 0; v < nv; ++v) {
-            const NVEC d = NAME(nload)(row + v * NLANES) - mean[i];
+            const VEC d = NAME(load)(row + v * LANES) - mean[i];
             q += d * d;
         }
-        rstd[i] = (REAL)1 / SQRT(NAME(nlanes_sum)(q) * inv_c + (REAL)eps);
+        rstd[i] = (REAL)1 / SQRT(NAME(lanes_sum)(q) * inv_c + (REAL)eps);
     }
     for (int64_t i = 0; i < R; ++i) {
         const REAL *row = x + (r + i) * C;
         REAL *o = out + (r + i) * C;
         for (int64_t v = 0; v < nv; ++v) {
-            const NVEC y = (NAME(nload)(row + v * NLANES) - mean[i]) * rstd[i] * NAME(nload)(w + v * NLANES) +
-                           NAME(nload)(b + v * NLANES);
-            memcpy(o + v * NLANES, &y, sizeof y);
+            const VEC y = (NAME(load)(row + v * LANES) - mean[i]) * rstd[i] * NAME(load)(w + v * LANES) +
+                           NAME(load)(b + v * LANES);
+            memcpy(o + v * LANES, &y, sizeof y);
         }
     }
 }
@@ -78,5 +53,5 @@ int NAME(layer_norm_rows)(const REAL *restrict x, const REAL *restrict w, const 
     return 0;
 }
 
-#undef NVEC
-#undef NLANES
+#undef VEC
+#undef LANES

@@ -91,7 +91,7 @@ static inline ALWAYS_INLINE void softmax_lanes_f64(const double *s, const double
 #define NAME(f) f##_f64
 #define SOFTMAX_LANES(s, allowed, w)                                                                    \
     do {                                                                                               \
-        const NAME(avec) s_ = (s);                                                                     \
+        const NAME(vec) s_ = (s);                                                                     \
         softmax_lanes_f64((const double *)&s_, (const double *)&(allowed), (w));                       \
     } while (0)
 #include "small_attention_body.h"

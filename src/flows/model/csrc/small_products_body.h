@@ -6,41 +6,16 @@
  * out [n, M, N]: each entry one dot product over K (whole vectors, then the tail), its lanes summed as a tree.
  * Items [c0, c1); every array C-contiguous. Returns 0. */
 
-typedef REAL NAME(svec) __attribute__((vector_size(64)));
-#define SVEC NAME(svec)
-#define SLANES ((int64_t)(64 / sizeof(REAL)))
-
-static inline ALWAYS_INLINE SVEC NAME(sload)(const REAL *p) {
-    SVEC v;
-    memcpy(&v, p, sizeof v);
-    return v;
-}
-
-typedef REAL NAME(shalf) __attribute__((vector_size(32)));
-typedef REAL NAME(squarter) __attribute__((vector_size(16)));
-
-static inline ALWAYS_INLINE REAL NAME(slanes_sum)(SVEC v) {
-    NAME(shalf) lo, hi;
-    memcpy(&lo, &v, sizeof lo);
-    memcpy(&hi, (const char *)&v + sizeof lo, sizeof hi);
-    const NAME(shalf) h = lo + hi;
-    NAME(squarter) x, y;
-    memcpy(&x, &h, sizeof x);
-    memcpy(&y, (const char *)&h + sizeof x, sizeof y);
-    const NAME(squarter) q = x + y;
-    REAL s = q[0];
-    for (int64_t l = 1; l < (int64_t)(sizeof q / sizeof(REAL)); ++l) s += q[l];
-    return s;
-}
+#include "vec64.h"
 
 /* a_row . b_row over K: whole vectors, then the tail lane by lane */
 static inline ALWAYS_INLINE REAL NAME(sdot)(const REAL *restrict a, const REAL *restrict b, int64_t K) {
     int64_t k = 0;
     REAL s = 0;
-    if (K >= SLANES) {
-        SVEC acc = NAME(sload)(a) * NAME(sload)(b);
-        for (k = SLANES; k + SLANES <= K; k += SLANES) acc += NAME(sload)(a + k) * NAME(sload)(b + k);
-        s = NAME(slanes_sum)(acc);
+    if (K >= LANES) {
+        VEC acc = NAME(load)(a) * NAME(load)(b);
+        for (k = LANES; k + LANES <= K; k += LANES) acc += NAME(load)(a + k) * NAME(load)(b + k);
+        s = NAME(lanes_sum)(acc);
     }
     for (; k < K; ++k) s += a[k] * b[k];
     return s;
@@ -71,5 +46,5 @@ int NAME(small_bmm_nt)(const REAL *restrict a, const REAL *restrict b, const REA
     return 0;
 }
 
-#undef SVEC
-#undef SLANES
+#undef VEC
+#undef LANES

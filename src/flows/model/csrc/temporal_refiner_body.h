@@ -14,38 +14,10 @@
  * vector's lanes (16 float32, 8 float64), at most 16 of them. Returns 0, -1 when a row's buffers cannot be
  * allocated, -2 for a shape it does not take. */
 
-typedef REAL NAME(vec) __attribute__((vector_size(64)));
-#define VEC NAME(vec)
-#define LANES ((int64_t)(64 / sizeof(REAL)))
+#include "vec64.h"
 #ifndef MAX_ACC
 #define MAX_ACC 16 /* accumulator vectors of a block: C <= 16 LANES */
 #endif
-
-static inline ALWAYS_INLINE VEC NAME(load)(const REAL *p) {
-    VEC v;
-    memcpy(&v, p, sizeof v);
-    return v;
-}
-
-static inline ALWAYS_INLINE void NAME(store)(REAL *p, VEC v) { memcpy(p, &v, sizeof v); }
-
-typedef REAL NAME(half) __attribute__((vector_size(32)));
-typedef REAL NAME(quarter) __attribute__((vector_size(16)));
-
-/* the sum of v's lanes as a tree (halves, quarters, then the quarter's lanes) */
-static inline ALWAYS_INLINE REAL NAME(lanes_sum)(VEC v) {
-    NAME(half) lo, hi;
-    memcpy(&lo, &v, sizeof lo);
-    memcpy(&hi, (const char *)&v + sizeof lo, sizeof hi);
-    const NAME(half) h = lo + hi;
-    NAME(quarter) a, b;
-    memcpy(&a, &h, sizeof a);
-    memcpy(&b, (const char *)&h + sizeof a, sizeof b);
-    const NAME(quarter) q = a + b;
-    REAL s = q[0];
-    for (int64_t l = 1; l < (int64_t)(sizeof q / sizeof(REAL)); ++l) s += q[l];
-    return s;
-}
 
 /* hh rows [t0, t0 + TB) (of T, after pad rows) = conv_mid(g) + b_mid, for NV vectors of C = NV LANES channels:
  * TB x NV accumulators in registers, each weight vector loaded once for the TB steps. */
