@@ -26,7 +26,7 @@ import torch
 from batch_factory import random_batch
 from tiny_model import activate_field, tiny_config
 
-from flows.model import native_kernels
+from flows.model import product_kernels
 from flows.model.compile import compile_model, inference_skip, is_compiled
 from flows.module import FlowsModule
 
@@ -94,8 +94,8 @@ def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager(monke
     """What `inference.compile` runs on CPU: prior, field and scoring compiled by inductor, the encoder eager (and the
     prior's refiner, whose C kernel the compiled prior calls across a graph break)."""
     refiner_calls = []
-    real_refiner = native_kernels.temporal_refiner
-    monkeypatch.setattr(native_kernels, "temporal_refiner", lambda *a: refiner_calls.append(1) or real_refiner(*a))
+    real_refiner = product_kernels.temporal_refiner
+    monkeypatch.setattr(product_kernels, "temporal_refiner", lambda *a: refiner_calls.append(1) or real_refiner(*a))
     eager = _module().eval()
     compiled = copy.deepcopy(eager)
     torch._dynamo.reset()
@@ -108,7 +108,7 @@ def test_prediction_with_the_parts_after_the_encoder_compiled_equals_eager(monke
             pc2 = compiled.model.predict(_batch())  # a second call reuses the graphs: the same values
     finally:
         torch._dynamo.reset()
-    if native_kernels.refiner_library() is not None:
+    if product_kernels.library() is not None:
         assert len(refiner_calls) == 3  # eager, and both compiled calls
     for key in ("trajectory", "score", "candidates", "candidate_score"):
         torch.testing.assert_close(pc[key], pe[key], **TOL, msg=key)

@@ -6,6 +6,7 @@ import warnings
 
 import pytest
 import torch
+from kernel_threads import kernel_threads
 
 from flows import c_library
 from flows.model import local_attention, native_attention
@@ -43,10 +44,7 @@ def test_native_core_equals_torch_core_values_and_gradients(shape, p, threads, m
     monkeypatch.setattr(native_attention, "dropout", fixed)
     monkeypatch.setattr(local_attention, "dropout", fixed)
     monkeypatch.setattr(local_attention, "_GATHER_CHUNK_ELEMENTS", 1 << 30)  # one chunk: the mask applies whole
-    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
-    old_threads = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with kernel_threads(threads, monkeypatch):
         assert len(nk.thread_ranges(n)) == threads
         xs = [t.clone().requires_grad_(True) for t in tensors]
         ys = [t.clone().requires_grad_(True) for t in tensors]
@@ -57,8 +55,6 @@ def test_native_core_equals_torch_core_values_and_gradients(shape, p, threads, m
         g_want = torch.autograd.grad(sum((a * w).sum() for a, w in zip(want, weights, strict=True)), ys)
         with torch.no_grad():
             no_grad = local_attention.neighbour_mix(*tensors, flat, mask, p, p > 0, cpu_kernels="native")
-    finally:
-        torch.set_num_threads(old_threads)
     for a, b in zip([*got, *g_got, *no_grad], [*want, *g_want, *want], strict=True):
         torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
 
@@ -199,17 +195,11 @@ def test_polyline_norm_relu_adds_the_shift_normalises_and_pools_the_valid_elemen
     valid[0, 3, 2] = True  # a NaN in a valid element stays in the pool, as amax keeps it
     want = torch.relu(norm(x + shift[..., None, :]))
     want_pool = (want * valid[..., None]).amax(dim=-2)
-    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
-    old = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            got = x.clone()
-            pooled = nk.polyline_norm_relu_(got, norm, shift, valid)
-            plain = x.clone()
-            assert nk.polyline_norm_relu_(plain, norm) is None
-    finally:
-        torch.set_num_threads(old)
+    with kernel_threads(threads, monkeypatch), torch.no_grad():
+        got = x.clone()
+        pooled = nk.polyline_norm_relu_(got, norm, shift, valid)
+        plain = x.clone()
+        assert nk.polyline_norm_relu_(plain, norm) is None
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol, equal_nan=True)
     torch.testing.assert_close(pooled, want_pool.detach(), atol=tol, rtol=tol, equal_nan=True)
@@ -279,14 +269,8 @@ def test_layer_norm_relu_equals_torch(dtype, relu, threads, monkeypatch):
     x = (torch.randn(5, 301, 64, generator=g) * 3 + 1).to(dtype)
     x[0, 0] = 7.0  # a constant row: variance 0, the output is the bias
     want = torch.relu(norm(x)) if relu else norm(x)
-    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
-    old = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
-        with torch.no_grad():
-            got = nk.layer_norm_relu_(x, norm, relu)
-    finally:
-        torch.set_num_threads(old)
+    with kernel_threads(threads, monkeypatch), torch.no_grad():
+        got = nk.layer_norm_relu_(x, norm, relu)
     tol = 1e-5 if dtype == torch.float32 else 1e-12
     torch.testing.assert_close(got, want.detach(), atol=tol, rtol=tol)
     assert got.data_ptr() == x.data_ptr()

@@ -5,14 +5,16 @@ from __future__ import annotations
 
 import pytest
 import torch
+from kernel_threads import kernel_threads
 from torch.utils.flop_counter import FlopCounterMode
 
 from flows.model import native_kernels as nk
+from flows.model import product_kernels as pk
 from flows.model.polyline_encoder import PolylineEncoder
 from flows.model.prior import TemporalRefiner
 
-pytestmark = pytest.mark.skipif(nk.refiner_library() is None,
-                                reason=f"C product kernels unavailable: {nk._refiner_state['reason']}")
+pytestmark = pytest.mark.skipif(pk.library() is None,
+                                reason=f"C product kernels unavailable: {pk.unavailable_reason()}")
 
 
 def _encoder(in_dim: int, hidden: int, layers: int, dtype: torch.dtype) -> PolylineEncoder:
@@ -62,14 +64,9 @@ def test_polylines_split_across_threads_give_the_same_tokens(threads, monkeypatc
     enc = _encoder(11, 64, 3, torch.float32)
     features, valid = _inputs(torch.float32, 11)
     one = _both(enc, features, valid)[1]
-    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
-    old = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with kernel_threads(threads, monkeypatch):
         assert len(nk.thread_ranges(58)) == threads
         split = _both(enc, features, valid)[1]
-    finally:
-        torch.set_num_threads(old)
     assert torch.equal(split, one)
     # one polyline's token does not depend on the others (to the rounding of torch's output MLP, whose product of one
     # row may sum in another order than of 58)
@@ -79,8 +76,8 @@ def test_polylines_split_across_threads_give_the_same_tokens(threads, monkeypatc
 
 def test_the_kernel_is_called_only_where_it_applies(monkeypatch):
     calls = []
-    real = nk.polyline_mlp
-    monkeypatch.setattr(nk, "polyline_mlp", lambda *a: calls.append(1) or real(*a))
+    real = pk.polyline_mlp
+    monkeypatch.setattr(pk, "polyline_mlp", lambda *a: calls.append(1) or real(*a))
     features, valid = _inputs(torch.float32, 11)
     enc = _encoder(11, 64, 3, torch.float32)
     with torch.no_grad():
@@ -97,13 +94,13 @@ def test_wrong_arguments_are_refused_with_what_was_expected():
     features, valid = torch.randn(3, 5, 4), torch.ones(3, 5, dtype=torch.bool)
     params = torch.zeros(4 * 16 + 3 * 16)
     with torch.no_grad():
-        nk.polyline_mlp(features, valid, params, [4], [1e-5], -1, 16)
+        pk.polyline_mlp(features, valid, params, [4], [1e-5], -1, 16)
         with pytest.raises(ValueError, match=r"expected valid bool\(3, 5\)"):
-            nk.polyline_mlp(features, valid[:, :4], params, [4], [1e-5], -1, 16)
+            pk.polyline_mlp(features, valid[:, :4], params, [4], [1e-5], -1, 16)
         with pytest.raises(ValueError, match="params of 112"):
-            nk.polyline_mlp(features, valid, params[:-1], [4], [1e-5], -1, 16)
+            pk.polyline_mlp(features, valid, params[:-1], [4], [1e-5], -1, 16)
         with pytest.raises(ValueError, match="concat -1 or in"):
-            nk.polyline_mlp(features, valid, params, [4], [1e-5], 0, 16)
+            pk.polyline_mlp(features, valid, params, [4], [1e-5], 0, 16)
 
 
 def _flops(module: torch.nn.Module, *args) -> int:

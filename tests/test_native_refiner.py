@@ -6,12 +6,14 @@ import math
 
 import pytest
 import torch
+from kernel_threads import kernel_threads
 
 from flows.model import native_kernels as nk
+from flows.model import product_kernels as pk
 from flows.model.prior import TemporalRefiner
 
-pytestmark = pytest.mark.skipif(nk.refiner_library() is None,
-                                reason=f"C refiner kernel unavailable: {nk._refiner_state['reason']}")
+pytestmark = pytest.mark.skipif(pk.library() is None,
+                                reason=f"C refiner kernel unavailable: {pk.unavailable_reason()}")
 
 
 def _refiner(cond_dim: int, channels: int, kernel: int, dtype: torch.dtype, seed: int = 0) -> TemporalRefiner:
@@ -62,20 +64,15 @@ def test_rows_split_across_threads_give_the_same_rows(threads, monkeypatch):
     g = torch.Generator().manual_seed(2)
     coarse, z = torch.randn(50, 80, 2, generator=g), torch.randn(50, 16, generator=g)
     one = _both(ref, coarse, z)[1]
-    monkeypatch.setattr(nk, "_MIN_ROWS_PER_THREAD", 1)
-    old = torch.get_num_threads()
-    torch.set_num_threads(threads)
-    try:
+    with kernel_threads(threads, monkeypatch):
         assert len(nk.thread_ranges(50)) == threads
         split = _both(ref, coarse, z)[1]
-    finally:
-        torch.set_num_threads(old)
     assert torch.equal(split, one)  # each row's arithmetic does not depend on which thread runs it
     # nor on its neighbours (one row's call, with the same condition: torch's products of 1 and 50 rows may round apart)
     shift = torch.nn.functional.linear(ref.cond(z), ref.conv_in.weight[:, 2:].sum(-1)).detach()
     with torch.no_grad():
-        rows = nk.temporal_refiner(coarse, shift, *_weights(ref))
-        row = nk.temporal_refiner(coarse[7:8], shift[7:8], *_weights(ref))
+        rows = pk.temporal_refiner(coarse, shift, *_weights(ref))
+        row = pk.temporal_refiner(coarse[7:8], shift[7:8], *_weights(ref))
     assert torch.equal(rows, one) and torch.equal(row[0], one[7])
 
 
@@ -106,8 +103,8 @@ def test_gelu_of_the_kernel_against_float64_erf():
 
 def test_the_torch_path_runs_where_the_kernel_does_not_apply(monkeypatch):
     calls = []
-    real = nk.temporal_refiner
-    monkeypatch.setattr(nk, "temporal_refiner", lambda *a: calls.append(1) or real(*a))
+    real = pk.temporal_refiner
+    monkeypatch.setattr(pk, "temporal_refiner", lambda *a: calls.append(1) or real(*a))
     coarse, z = torch.randn(4, 80, 2), torch.randn(4, 16)
     ref = _refiner(16, 32, 5, torch.float32)
     with torch.no_grad():
@@ -132,8 +129,8 @@ def test_wrong_shapes_are_refused_with_what_was_expected():
     coarse, shift = torch.randn(3, 80, 2), torch.randn(3, 32)
     w = _weights(ref)
     with torch.no_grad():
-        nk.temporal_refiner(coarse, shift, *w)
+        pk.temporal_refiner(coarse, shift, *w)
         with pytest.raises(ValueError, match=r"expected torch.float32\(3, 80, 2\), torch.float32\(3, 32\)"):
-            nk.temporal_refiner(coarse, shift[:, :16], *w)
+            pk.temporal_refiner(coarse, shift[:, :16], *w)
         with pytest.raises(ValueError, match="expected"):
-            nk.temporal_refiner(coarse.double(), shift, *w)
+            pk.temporal_refiner(coarse.double(), shift, *w)

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model import native_kernels, native_ops
+from flows.model import native_ops, product_kernels
 from flows.model.context import SceneContext
 from flows.model.dropout import Dropout
 from flows.model.embeddings import sinusoidal_embedding
@@ -97,7 +97,7 @@ class CrossAttentionBlock(nn.Module):
         # goes to the memory space, q . (W_k m_j + b_k) = (W_k^T q) . m_j + q . b_k, and the values are projected
         # after their weighted sum, sum_j w_j (W_v m_j + b_v) = W_v (sum_j w_j m_j) + (sum_j w_j) b_v: 2 products
         # of one row per query in place of W rows (8-11x fewer FLOPs at the demo and paper sizes).
-        m_own = native_kernels.layer_norm(self.norm_m, path, self.cpu_kernels)  # [R * Q, W, Dm]
+        m_own = product_kernels.layer_norm(self.norm_m, path, self.cpu_kernels)  # [R * Q, W, Dm]
         q_rows = q.reshape(R * Q, h, dh)
         s_own = native_ops.bmm_nt(self.kv.query_pose(q_rows), m_own, self.kv.key_bias(q_rows),
                                   self.cpu_kernels)  # [R * Q, h, W]

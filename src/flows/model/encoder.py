@@ -9,7 +9,7 @@ from torch import nn
 
 from data_prep.womd import NUM_MAP_TYPES
 from flows.data.features import AGENT_FEATURE_DIM, MAP_FEATURE_DIM
-from flows.model import local_attention, native_kernels
+from flows.model import local_attention, product_kernels
 from flows.model.context import SceneContext
 from flows.model.local_attention import LocalAttentionLayer, gather_tokens, row_blocks
 from flows.model.polyline_encoder import PolylineEncoder
@@ -313,7 +313,7 @@ class SceneEncoder(nn.Module):
                 tokens = layer(tokens, nbr[None], nbr_valid.index_select(0, query)[None], pose_act, ones,
                                pose_act=pose_act, query_rows=None if every else at,
                                pose_rows=pose_rows)  # [1, m, D]: the next layer's input
-        tokens = native_kernels.layer_norm(self.final_norm, tokens[0], self.cpu_kernels)  # [n or m, D]
+        tokens = product_kernels.layer_norm(self.final_norm, tokens[0], self.cpu_kernels)  # [n or m, D]
         out = tokens.new_zeros(B * L, tokens.shape[-1])
         out.index_copy_(0, rows if plan is None else rows.index_select(0, plan.queries[-1]), tokens)  # in place: no copy of the zeros
         return out.reshape(B, L, -1)  # [B, L, D], zeros at padding (and at tokens nothing reads, with a plan)

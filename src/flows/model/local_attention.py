@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model import native_attention, native_kernels
+from flows.model import native_attention, native_kernels, product_kernels
 from flows.model.dropout import Dropout, ReLUDropout, dropout
 from flows.model.linear import Linear, linear_add, linear_relu
 from flows.model.softmax import softmax_lastdim
@@ -496,7 +496,7 @@ class LocalAttentionLayer(nn.Module):
         keys = xf if x_all is None else x_all[0]  # [n or n_all, D]: the tokens whose keys and values are read
         # the keys' blocks copy each product's output into kv: one block where their normalised rows stay under 24 MiB
         def norm(module: nn.Module, t: torch.Tensor) -> torch.Tensor:
-            return native_kernels.layer_norm(module, t, self.cpu_kernels)
+            return product_kernels.layer_norm(module, t, self.cpu_kernels)
 
         kv = row_blocks(lambda t: self.kv_proj(norm(self.norm_attn, t)), keys,
                         rows=max(_ROW_BLOCK, _KEY_BLOCK_ELEMENTS // D)).reshape(-1, dh)  # row (token, key/value, head)

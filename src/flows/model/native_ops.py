@@ -14,6 +14,7 @@ import torch.nn.functional as F
 from torch.utils.flop_counter import register_flop_formula
 
 from flows.model import native_kernels as nk
+from flows.model import product_kernels as pk
 
 
 def _head_rows(b: torch.Tensor, op: str) -> tuple[int, int, int]:
@@ -101,8 +102,8 @@ def neighbour_scatter(w_key: torch.Tensor, a_key: torch.Tensor, w_value: torch.T
 @torch.library.custom_op("flows::temporal_refiner", mutates_args=())
 def temporal_refiner(coarse: torch.Tensor, shift: torch.Tensor, w_in: torch.Tensor, b_in: torch.Tensor,
                      w_mid: torch.Tensor, b_mid: torch.Tensor, w_out: torch.Tensor, b_out: torch.Tensor) -> torch.Tensor:
-    """The prior's TemporalRefiner by its C kernel (native_kernels.temporal_refiner: its arguments) -> [R, T, 2]."""
-    return nk.temporal_refiner(coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out)
+    """The prior's TemporalRefiner by its C kernel (product_kernels.temporal_refiner: its arguments) -> [R, T, 2]."""
+    return pk.temporal_refiner(coarse, shift, w_in, b_in, w_mid, b_mid, w_out, b_out)
 
 
 @register_flop_formula(torch.ops.flows.temporal_refiner)
@@ -116,8 +117,8 @@ def _refiner_flops(coarse_shape, shift_shape, w_in_shape, b_in_shape, w_mid_shap
 @torch.library.custom_op("flows::polyline_mlp", mutates_args=())
 def polyline_mlp(features: torch.Tensor, valid: torch.Tensor, params: torch.Tensor, in_dims: list[int],
                  eps: list[float], concat: int, hidden: int) -> torch.Tensor:
-    """PolylineEncoder's point layers and pools by their C kernel (native_kernels.polyline_mlp: its arguments) -> [S, H]."""
-    return nk.polyline_mlp(features, valid, params, in_dims, eps, concat, hidden)
+    """PolylineEncoder's point layers and pools by their C kernel (product_kernels.polyline_mlp: its arguments) -> [S, H]."""
+    return pk.polyline_mlp(features, valid, params, in_dims, eps, concat, hidden)
 
 
 @register_flop_formula(torch.ops.flows.polyline_mlp)
@@ -130,8 +131,8 @@ def _polyline_flops(features_shape, valid_shape, params_shape, in_dims, eps, con
 
 @torch.library.custom_op("flows::small_bmm", mutates_args=())
 def small_bmm(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """Batched products a b^T of small matrices by their C kernel (native_kernels.small_bmm: its arguments) -> [n, M, N]."""
-    return nk.small_bmm(a, b, bias)
+    """Batched products a b^T of small matrices by their C kernel (product_kernels.small_bmm: its arguments) -> [n, M, N]."""
+    return pk.small_bmm(a, b, bias)
 
 
 @register_flop_formula(torch.ops.flows.small_bmm)
@@ -143,16 +144,16 @@ def _small_bmm_flops(a_shape, b_shape, *args, out_shape=None, **kwargs) -> int:
 def bmm_nt(a: torch.Tensor, b: torch.Tensor, bias: torch.Tensor | None = None, cpu_kernels: str = "native") -> torch.Tensor:
     """(bias +) a b^T for a [n, M, K], b [n, N, K], bias [n, M, 1]: by the small-product kernel on CPU without autograd
     where `cpu_kernels` is "native", else torch's bmm / baddbmm (~1 us per item of a few rows)."""
-    if cpu_kernels == "native" and nk.takes_small_bmm(a, b, *(() if bias is None else (bias,))):
+    if cpu_kernels == "native" and pk.takes_small_bmm(a, b, *(() if bias is None else (bias,))):
         return small_bmm(a, b, bias)
     return torch.bmm(a, b.transpose(1, 2)) if bias is None else torch.baddbmm(bias, a, b.transpose(1, 2))
 
 
 @torch.library.custom_op("flows::small_attention", mutates_args=())
 def small_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Dense softmax attention over a few keys by its C kernel (native_kernels.small_attention: its arguments)
+    """Dense softmax attention over a few keys by its C kernel (product_kernels.small_attention: its arguments)
     -> [R, Lq, H, dh]."""
-    return nk.small_attention(q, k, v, mask)
+    return pk.small_attention(q, k, v, mask)
 
 
 @register_flop_formula(torch.ops.flows.small_attention)
@@ -167,7 +168,7 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Ten
     [R, Lq, H, dh] (heads after the queries, contiguous): by the small-attention kernel on CPU without autograd where
     `cpu_kernels` is "native" and it takes the shapes, else torch's scaled_dot_product_attention (~2 us per (row,
     head) at a few keys). No dropout (inference)."""
-    if cpu_kernels == "native" and nk.takes_small_attention(q, k, v):
+    if cpu_kernels == "native" and pk.takes_small_attention(q, k, v):
         return small_attention(q, k, v, mask)
     attn_mask = None if mask is None else mask[:, None, None, :]
     return F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask).transpose(1, 2)

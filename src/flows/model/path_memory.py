@@ -14,7 +14,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from flows.model import native_kernels
+from flows.model import product_kernels
 from flows.model.local_attention import nearest_valid
 from flows.model.relative_pose import RelativePoseEmbedding
 
@@ -67,7 +67,7 @@ class PathMemory(nn.Module):
         wp_index = torch.arange(W, device=pool.device).expand(B, W)  # [B, W]
         wp_emb = self.waypoint_embedding(wp_index)[:, None, None, :, None, :]  # [B, 1, 1, W, 1, D]
         # feats + pose(rel), the sum fused into the pose MLP's last product (a fresh tensor: the in-place add is safe)
-        mem = native_kernels.layer_norm(self.norm, self.pose(rel, add=feats).add_(wp_emb),
+        mem = product_kernels.layer_norm(self.norm, self.pose(rel, add=feats).add_(wp_emb),
                                         self.cpu_kernels).reshape(B, N, Q, W * k, D)
         keep = valid[..., None].to(mem.dtype)
         # in place without autograd only: with it, a norm other than nn.LayerNorm (a stacked ensemble's) may keep its output

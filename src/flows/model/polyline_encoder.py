@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from flows.model import native_kernels, native_ops
+from flows.model import native_kernels, native_ops, product_kernels
 from flows.model.linear import Linear, linear, linear_relu
 
 
@@ -116,18 +116,18 @@ class PolylineEncoder(nn.Module):
         return token * valid.any(dim=-1, keepdim=True).to(token.dtype)
 
     def _fused_applies(self, x: torch.Tensor, valid: torch.Tensor) -> bool:
-        """Whether the point layers and pools can run as one C kernel (native_kernels.polyline_mlp) on x: plain Linear
+        """Whether the point layers and pools can run as one C kernel (product_kernels.polyline_mlp) on x: plain Linear
         + affine LayerNorm + ReLU layers (not a stacked ensemble's), the kernel built and taking their width."""
         if self.cpu_kernels != "native" or valid.device.type != "cpu":
             return False
         H = self.hidden_dim
         for layer in (*self.pre, *self.post):
             product, norm, act = layer
-            if not (isinstance(product, Linear) and product.bias is not None and type(norm) is nn.LayerNorm
-                    and norm.weight is not None and norm.bias is not None and tuple(norm.weight.shape) == (H,)
-                    and type(act) is nn.ReLU and product.weight.dtype == x.dtype):
+            if not (isinstance(product, Linear) and product.bias is not None
+                    and native_kernels.is_plain_layer_norm(norm, H) and type(act) is nn.ReLU
+                    and product.weight.dtype == x.dtype):
                 return False
-        return native_kernels.takes_polyline_mlp(H, x)
+        return product_kernels.takes_polyline_mlp(H, x)
 
     def _infer_fused(self, x: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """forward's values by one C kernel per call (no autograd): each polyline's elements stay in L1 through every

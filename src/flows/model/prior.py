@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flows.model import native_kernels, native_ops
+from flows.model import native_ops, product_kernels
 from flows.model.embeddings import ResidualMLP
 from flows.model.film import ModeFiLM
 from flows.model.linear import Linear
@@ -103,7 +103,7 @@ class TemporalRefiner(nn.Module):
             w = self.conv_in.weight  # [C, 2 + C, kernel]
             shift = F.linear(cond, w[:, 2:].sum(dim=-1))  # [R, C]
             if (self.cpu_kernels == "native" and not torch.is_grad_enabled()
-                    and native_kernels.takes_refiner(w.shape[0], w.shape[2], coarse)):
+                    and product_kernels.takes_refiner(w.shape[0], w.shape[2], coarse)):
                 return self._native(coarse, shift)
             h = self._conv(x, self.conv_in, w[:, :2], shift=shift)
         else:

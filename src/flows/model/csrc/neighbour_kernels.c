@@ -2,6 +2,8 @@
  * vector extensions). */
 #include <math.h>
 #include <stdint.h>
+
+#include "exp_le0.h"
 #if defined(__AVX__)
 #include <immintrin.h>
 #endif
@@ -43,28 +45,8 @@ static inline void sum4_avx_f64(vec_f64 v0, vec_f64 v1, vec_f64 v2, vec_f64 v3, 
 
 typedef int32_t vec_i32 __attribute__((vector_size(32)));
 
-/* e^x for the 8 lanes of x <= 0 (a softmax's scores less their maximum): Cephes' expf. x = n ln 2 + r with
- * |r| <= ln 2 / 2 (ln 2 in two parts, so that r keeps its bits), e^r by its polynomial, times 2^n put in the
- * exponent bits; within 2 ulp of e^x. 0 below -87.3 (2^n would leave the normal range) and at -inf, as the
- * weight of a neighbour the mask forbids must be; a NaN stays NaN. */
-static inline vec_f32 exp_le0_f32(vec_f32 x) {
-    const vec_f32 low = (vec_f32){0} - 87.3f;
-    const vec_i32 under = x < low, nan = x != x;
-    const vec_f32 xc = (vec_f32)(((vec_i32)x & ~under) | ((vec_i32)low & under));
-    const vec_f32 fx = xc * 1.44269504088896341f + 0.5f;
-    vec_i32 n = __builtin_convertvector(fx, vec_i32);  /* towards 0: one less where that rounded up */
-    n += (vec_i32)(__builtin_convertvector(n, vec_f32) > fx);
-    const vec_f32 nf = __builtin_convertvector(n, vec_f32);
-    const vec_f32 r = xc - nf * 0.693359375f - nf * -2.12194440e-4f;
-    vec_f32 p = (vec_f32){0} + 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    const vec_f32 y = (p * r * r + r + 1.0f) * (vec_f32)((n + 127) << 23);
-    return (vec_f32)(((vec_i32)y & ~under & ~nan) | ((vec_i32)x & nan));
-}
+/* e^x for the 8 lanes of x <= 0 (exp_le0.h) */
+EXP_LE0(exp_le0_f32, vec_f32, vec_i32)
 
 /* x[j] = e^x[j] for j < k, x <= 0: whole vectors, then the tail through a vector padded with -inf (e^-inf = 0) */
 static inline void exp_row_f32(float *x, int64_t k) {

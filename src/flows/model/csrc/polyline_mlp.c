@@ -1,5 +1,6 @@
-/* The polyline encoders' point layers and pools for inference (flows.model.native_kernels), float32 and float64 (C11
- * with the GCC / clang vector extensions); in the refiner's library (FMA contraction, AVX-512 where the CPU has it). */
+/* The polyline encoders' point layers and pools for inference (flows.model.product_kernels), float32 and float64 (C11
+ * with the GCC / clang vector extensions); in the library of products (FMA contraction, AVX-512 where the CPU has
+ * it). */
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
@@ -10,19 +11,15 @@
 #define REAL float
 #define NAME(f) f##_f32
 #define SQRT sqrtf
-#define PINT int32_t
 #include "polyline_mlp_body.h"
 #undef REAL
 #undef NAME
 #undef SQRT
-#undef PINT
 
 #define REAL double
 #define NAME(f) f##_f64
 #define SQRT sqrt
-#define PINT int64_t
 #include "polyline_mlp_body.h"
 #undef REAL
 #undef NAME
 #undef SQRT
-#undef PINT

@@ -1,5 +1,5 @@
 /* The polyline encoders' point layers and pools (flows.model.polyline_encoder) without autograd, for one REAL type
- * (polyline_mlp.c includes this once per type); flows.model.native_kernels calls it.
+ * (polyline_mlp.c includes this once per type); flows.model.product_kernels calls it.
  *
  * Per polyline s of [s0, s1), its P elements in two [P, H] buffers that stay in L1 (L2 for wide layers):
  *   x   = features[s] with the invalid elements' rows at 0 (valid[s, p] of 0 / 1 bytes)
@@ -15,7 +15,7 @@
  * polyline's buffers cannot be allocated, -2 for a shape it does not take. */
 
 #include "vec64.h"
-typedef PINT NAME(pmask) __attribute__((vector_size(64))); /* a comparison's lanes: all bits set where true */
+#include "norm_rows.h"
 #define PCHUNK 4 /* output vectors per block of rows: TB x PCHUNK accumulators */
 
 /* y rows [t0, t0 + TB), vectors [v0, v0 + NV) = init + x W^T: x [.., in] rows of stride in, w [in][H]; init one
@@ -58,45 +58,12 @@ static inline ALWAYS_INLINE void NAME(rows_product)(const REAL *restrict x, int6
     }
 }
 
-/* relu(layer_norm(row)) in place for rows [t0, t0 + R) of y [P][H]: the biased variance, two passes (the rows are in
- * L1). R rows side by side (a row's sums are chains of dependent additions: R of them keep the adders busy). */
-static inline ALWAYS_INLINE void NAME(rows_norm_relu_block)(REAL *restrict y, int64_t t0, int64_t H,
-                                                            const REAL *restrict g, const REAL *restrict b, double eps,
-                                                            const int64_t R) {
-    const int64_t nv = H / LANES;
-    const REAL inv_h = (REAL)1 / (REAL)H;
-    REAL mean[4], rstd[4];
-    for (int64_t r = 0; r < R; ++r) {
-        const REAL *row = y + (t0 + r) * H;
-        VEC s = NAME(load)(row);
-        for (int64_t v = 1; v < nv; ++v) s += NAME(load)(row + v * LANES);
-        mean[r] = NAME(lanes_sum)(s) * inv_h;
-    }
-    for (int64_t r = 0; r < R; ++r) {
-        const REAL *row = y + (t0 + r) * H;
-        VEC q = (VEC){0};
-        for (int64_t v = 0; v < nv; ++v) {
-            const VEC d = NAME(load)(row + v * LANES) - mean[r];
-            q += d * d;
-        }
-        rstd[r] = (REAL)1 / SQRT(NAME(lanes_sum)(q) * inv_h + (REAL)eps);
-    }
-    for (int64_t r = 0; r < R; ++r) {
-        REAL *row = y + (t0 + r) * H;
-        for (int64_t v = 0; v < nv; ++v) {
-            VEC o = (NAME(load)(row + v * LANES) - mean[r]) * rstd[r] * NAME(load)(g + v * LANES) +
-                     NAME(load)(b + v * LANES);
-            o = (VEC)(~(o < 0) & (NAME(pmask))o); /* relu: 0 where o < 0, o elsewhere (a NaN stays NaN) */
-            NAME(store)(row + v * LANES, o);
-        }
-    }
-}
-
+/* relu(layer_norm(row)) in place for each of the P rows [H] of y (norm_rows.h), four rows at a time */
 static inline ALWAYS_INLINE void NAME(rows_norm_relu)(REAL *restrict y, int64_t P, int64_t H, const REAL *restrict g,
                                                       const REAL *restrict b, double eps) {
     int64_t t = 0;
-    for (; t + 4 <= P; t += 4) NAME(rows_norm_relu_block)(y, t, H, g, b, eps, 4);
-    for (; t < P; ++t) NAME(rows_norm_relu_block)(y, t, H, g, b, eps, 1);
+    for (; t + 4 <= P; t += 4) NAME(norm_rows)(y, g, b, y, t, H, eps, 4, 1);
+    for (; t < P; ++t) NAME(norm_rows)(y, g, b, y, t, H, eps, 1, 1);
 }
 
 /* m [H] = the max over the rows of y [P][H] with valid[p], 0 where none (rows >= 0 after the ReLU; a NaN stays) */

@@ -1,4 +1,4 @@
-/* LayerNorm out of place for inference (flows.model.native_kernels), float32 and float64 (C11 with the GCC / clang
+/* LayerNorm out of place for inference (flows.model.product_kernels), float32 and float64 (C11 with the GCC / clang
  * vector extensions); in the library of products (FMA contraction, AVX-512 where the CPU has it). */
 #include <math.h>
 #include <stdint.h>

@@ -1,8 +1,10 @@
-/* Dense softmax attention over a few keys for inference (flows.model.native_kernels), float32 and float64 (C11 with
+/* Dense softmax attention over a few keys for inference (flows.model.product_kernels), float32 and float64 (C11 with
  * the GCC / clang vector extensions); in the library of products (FMA contraction, AVX-512 where the CPU has it). */
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+
+#include "exp_le0.h"
 
 #define ALWAYS_INLINE __attribute__((always_inline))
 
@@ -13,26 +15,8 @@ typedef int32_t v8i __attribute__((vector_size(32)));
 typedef float v4f __attribute__((vector_size(16)));
 typedef int32_t v4i __attribute__((vector_size(16)));
 
-/* e^x for the 16 lanes of x <= 0 (scores less their maximum), as the neighbour kernels' exp_le0_f32 does it for 8:
- * Cephes' expf (x = n ln 2 + r, e^r by its polynomial, 2^n in the exponent bits), 0 below -87.3 and at -inf. */
-static inline ALWAYS_INLINE v16f exp_le0_v16(v16f x) {
-    const v16f low = (v16f){0} - 87.3f;
-    const v16i under = x < low;
-    const v16f xc = (v16f)(((v16i)x & ~under) | ((v16i)low & under));
-    const v16f fx = xc * 1.44269504088896341f + 0.5f;
-    v16i n = __builtin_convertvector(fx, v16i);
-    n += (v16i)(__builtin_convertvector(n, v16f) > fx);
-    const v16f nf = __builtin_convertvector(n, v16f);
-    const v16f r = xc - nf * 0.693359375f - nf * -2.12194440e-4f;
-    v16f p = (v16f){0} + 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    const v16f y = (p * r * r + r + 1.0f) * (v16f)((n + 127) << 23);
-    return (v16f)((v16i)y & ~under);
-}
+/* e^x for the 16 lanes of x <= 0 (exp_le0.h) */
+EXP_LE0(exp_le0_v16, v16f, v16i)
 
 static inline ALWAYS_INLINE v8f max8(v8f a, v8f b) {
     const v8i m = a > b;

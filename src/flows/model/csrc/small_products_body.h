@@ -1,5 +1,5 @@
 /* Batched products a b^T of small matrices (one [M, K] x [N, K]^T per item, M and N of a few to tens), for one REAL
- * type (small_products.c includes this once per type); flows.model.native_kernels calls it. torch's baddbmm of a
+ * type (small_products.c includes this once per type); flows.model.product_kernels calls it. torch's baddbmm of a
  * transposed b took ~1.2 us per item at the field's [4, 64] x [64, 16], 3.5x this kernel's time.
  *
  * small_bmm_nt: out[c] = a[c] b[c]^T (+ bias[c, i] on row i), a [n, M, K], b [n, N, K], bias [n, M] or NULL,

@@ -1,4 +1,4 @@
-/* The prior's temporal refiner for inference (flows.model.native_kernels), float32 and float64 (C11 with the GCC /
+/* The prior's temporal refiner for inference (flows.model.product_kernels), float32 and float64 (C11 with the GCC /
  * clang vector extensions). Built as its own library, with AVX-512 where the CPU has it: its convolutions are
  * products that run at oneDNN's speed only with 16-lane vectors. */
 #include <math.h>

@@ -1,5 +1,5 @@
 /* The prior's TemporalRefiner (flows.model.prior) without autograd, replicate padding, for one REAL type
- * (temporal_refiner.c includes this once per type); flows.model.native_kernels calls it.
+ * (temporal_refiner.c includes this once per type); flows.model.product_kernels calls it.
  *
  * Per row r of [r0, r1), its T steps and C channels held in two buffers of T + K - 1 rows that stay in L1:
  *   h1 = conv_in(coarse[r]) + b_in + shift[r]   (coarse's 2 channels; shift = the condition's constant share)
@@ -9,7 +9,7 @@
  * each convolution over its input padded by repeating the first and last step (K // 2 of each). The torch path
  * makes each of these a tensor of [R, T, C] with its own pass; here they are never written out.
  *
- * Weights as flows.model.native_kernels lays them out: w_in [K][2][C] (w_in[j][c][o] = conv_in.weight[o, c, j]),
+ * Weights as flows.model.prior lays them out: w_in [K][2][C] (w_in[j][c][o] = conv_in.weight[o, c, j]),
  * w_mid [K][C][C] (likewise), w_out [2][K][C] (w_out[o][j][c] = conv_out.weight[o, c, j]). C is a multiple of the
  * vector's lanes (16 float32, 8 float64), at most 16 of them. Returns 0, -1 when a row's buffers cannot be
  * allocated, -2 for a shape it does not take. */
